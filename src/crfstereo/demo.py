@@ -1,0 +1,96 @@
+"""``crfstereo demo``: the default pipeline on the embedded Middlebury 2014 Motorcycle pair.
+
+The pair ships inside scikit-image's wheel (``skimage.data.stereo_motorcycle()``), so the demo
+needs no download. It writes ``disparity.pfm`` (float32, left-referenced), ``disparity.png``
+(colour-mapped), ``error.png`` (KITTI-devkit-style error map) and prints the scores of the main
+pipeline beside the comparison pipelines.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from crfstereo.pipeline import PIPELINES, build_pipeline
+from crfstereo.predict import array_to_batch, predict_disparity
+
+__all__ = ["DemoConfig", "run_demo", "embedded_pair", "DEMO_MAX_DISPARITY"]
+
+# ndisp of Middlebury 2014 Motorcycle at quarter resolution (calib.txt of trainingQ).
+DEMO_MAX_DISPARITY = 70
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    """Attributes:
+    output: folder for the written files.
+    pipeline: the main pipeline; ``None`` = :func:`default_pipeline`.
+    compare: further pipelines scored beside it (those not installed are skipped).
+    """
+
+    output: Path = Path("demo-output")
+    pipeline: str | None = None
+    compare: tuple[str, ...] = ("census", "wta", "sgm", "crf")
+
+
+def default_pipeline() -> str:
+    """The best pipeline this installation has, by the measured ranking in docs/results.md."""
+    for name in ("sgm", "crf-sgm", "crf", "wta", "census"):
+        if name in PIPELINES:
+            return name
+    raise AssertionError("no pipeline registered")
+
+
+def embedded_pair() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``(left, right, disparity, valid_mask)`` of skimage's Motorcycle pair (500 x 741)."""
+    from skimage.data import stereo_motorcycle
+
+    left, right, disparity = stereo_motorcycle()
+    valid = np.isfinite(disparity) & (disparity > 0)
+    return left, right, np.where(valid, disparity, 0).astype(np.float32), valid
+
+
+def run_demo(config: DemoConfig) -> list[dict[str, object]]:
+    """Run the demo; returns one row per pipeline with its scores and seconds."""
+    from crfstereo.io import write_pfm
+    from crfstereo.metrics import disparity_metrics
+    from crfstereo.visualize import colorize_disparity, error_map, save_png
+
+    left_array, right_array, truth, valid = embedded_pair()
+    left, right = array_to_batch(left_array), array_to_batch(right_array)
+    main = config.pipeline or default_pipeline()
+    names = [main] + [name for name in config.compare if name != main and name in PIPELINES]
+    output = Path(config.output)
+    output.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for name in names:
+        start = time.perf_counter()
+        pipeline = build_pipeline(name)
+        disparity = predict_disparity(pipeline, left, right, DEMO_MAX_DISPARITY)[0, 0].numpy()
+        seconds = time.perf_counter() - start
+        metrics = disparity_metrics(disparity, truth, valid, max_disparity=DEMO_MAX_DISPARITY)
+        rows.append(
+            {
+                "pipeline": name,
+                "bad1": metrics.bad1,
+                "bad3": metrics.bad3,
+                "epe": metrics.epe,
+                "seconds": seconds,
+            }
+        )
+        if name == main:
+            write_pfm(output / "disparity.pfm", disparity)
+            save_png(
+                output / "disparity.png",
+                colorize_disparity(disparity, max_disparity=DEMO_MAX_DISPARITY),
+            )
+            save_png(output / "error.png", error_map(disparity, truth, valid))
+        else:
+            save_png(
+                output / f"disparity-{name}.png",
+                colorize_disparity(disparity, max_disparity=DEMO_MAX_DISPARITY),
+            )
+    return rows

@@ -1,0 +1,114 @@
+"""Scoring disparity files and folders of predictions: ``crfstereo score`` and ``evaluate``."""
+
+from __future__ import annotations
+
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from crfstereo.errors import InputError
+
+__all__ = ["read_prediction", "score_files", "evaluate_predictions", "find_prediction"]
+
+PREDICTION_SUFFIXES = (".pfm", ".png")
+
+
+def read_prediction(path: str | Path, *, scale: float | None = None) -> np.ndarray:
+    """A predicted disparity map as ``(H, W)`` float32; pixels the file marks as invalid
+    (KITTI/Middlebury 0, PFM non-finite) become ``inf``, which the metrics count as bad and
+    leave out of the end-point error (Middlebury SDK semantics)."""
+    from crfstereo.io import read_disparity
+
+    disparity, valid = read_disparity(path, scale=scale)
+    return np.where(valid, disparity, np.inf).astype(np.float32)
+
+
+def score_files(
+    prediction: str | Path,
+    ground_truth: str | Path,
+    *,
+    gt_scale: float | None = None,
+    max_disparity: int | None = None,
+) -> dict[str, float]:
+    """Score one predicted map against one ground truth; the keys of ``crfstereo score --json``.
+
+    Args:
+        prediction, ground_truth: PFM, KITTI 16-bit PNG, or 8-bit PNG divided by ``gt_scale``.
+        gt_scale: divisor for 8-bit PNG disparities (Middlebury 2001: 8, 2003 quarter: 4, ...).
+        max_disparity: clip predictions to ``[0, max_disparity]`` (Middlebury SDK), if given.
+
+    Returns:
+        ``{"bad1", "bad2", "bad3", "d1"}`` in percent, ``"epe"`` in pixels, ``"density"`` in
+        percent (valid GT pixels with a finite prediction).
+    """
+    from crfstereo.io import read_disparity
+    from crfstereo.metrics import disparity_metrics
+
+    predicted = read_prediction(prediction, scale=gt_scale)
+    truth, valid = read_disparity(ground_truth, scale=gt_scale)
+    if predicted.shape != truth.shape:
+        raise InputError(
+            f"prediction '{prediction}' is {predicted.shape} (H, W) but ground truth "
+            f"'{ground_truth}' is {truth.shape}; score a map of the ground truth's size"
+        )
+    metrics = disparity_metrics(predicted, truth, valid, max_disparity=max_disparity)
+    keys = ("bad1", "bad2", "bad3", "d1", "epe", "density")
+    values = asdict(metrics)
+    return {key: float(values[key]) for key in keys}
+
+
+def find_prediction(predictions: Path, name: str) -> Path:
+    """The prediction file for sample ``name`` (e.g. ``kitti2015/000000_10``): the first of
+    ``DIR/NAME.ext``, ``DIR/NAME-with-slashes-as-underscores.ext``, ``DIR/BASENAME.ext``
+    with ``ext`` in ``.pfm``, ``.png``."""
+    stems = [name, name.replace("/", "_"), name.rsplit("/", 1)[-1]]
+    for stem in stems:
+        for suffix in PREDICTION_SUFFIXES:
+            candidate = predictions / f"{stem}{suffix}"
+            if candidate.is_file():
+                return candidate
+    tried = ", ".join(f"{stem}.pfm|png" for stem in stems)
+    raise InputError(f"no prediction for pair {name!r} in '{predictions}' (looked for {tried})")
+
+
+def evaluate_predictions(dataset, predictions: str | Path) -> dict[str, object]:
+    """Score a folder of predictions over every pair of ``dataset`` that has ground truth.
+
+    Returns:
+        ``{"pairs": [{"name", "bad1", ..., "density", "num_pixels"}, ...],
+        "mean_over_images": {...}, "pixel_weighted": {...}}``.
+    """
+    from crfstereo.metrics import aggregate_metrics, disparity_metrics
+
+    predictions = Path(predictions)
+    if not predictions.is_dir():
+        raise InputError(f"predictions folder '{predictions}' does not exist")
+    rows, all_metrics = [], []
+    for index in range(len(dataset)):
+        sample = dataset[index]
+        if sample.disparity is None:
+            continue
+        predicted = read_prediction(find_prediction(predictions, sample.name))
+        truth = sample.disparity[0].numpy()
+        if predicted.shape != truth.shape:
+            raise InputError(
+                f"prediction for {sample.name!r} is {predicted.shape} (H, W), ground truth is "
+                f"{truth.shape}"
+            )
+        metrics = disparity_metrics(
+            predicted,
+            truth,
+            sample.valid_mask[0].numpy(),
+            max_disparity=sample.max_disparity,
+        )
+        all_metrics.append(metrics)
+        rows.append({"name": sample.name, **asdict(metrics)})
+    if not rows:
+        raise InputError("the dataset has no pairs with ground truth to evaluate against")
+    aggregate = aggregate_metrics(all_metrics)
+    return {
+        "pairs": rows,
+        "mean_over_images": asdict(aggregate["mean_over_images"]),
+        "pixel_weighted": asdict(aggregate["pixel_weighted"]),
+    }
