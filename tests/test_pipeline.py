@@ -1,0 +1,79 @@
+import pytest
+import torch
+from torch import nn
+
+from crfstereo.errors import InputError
+from crfstereo.pipeline import (
+    PIPELINES,
+    CostVolume,
+    StereoPipeline,
+    WinnerTakeAll,
+    build_pipeline,
+    check_pair,
+)
+
+
+def _pair(disparity: int = 3, height: int = 24, width: int = 40):
+    scene = torch.rand(1, 3, height, width + disparity, generator=torch.Generator().manual_seed(2))
+    return scene[..., :width].contiguous(), scene[..., disparity:].contiguous()
+
+
+class ConstantCost(nn.Module):
+    """A tiny injected part: lowest cost at one fixed label everywhere."""
+
+    def __init__(self, label: int) -> None:
+        super().__init__()
+        self.label = label
+
+    def forward(self, left, right, max_disparity):
+        B, _, H, W = left.shape
+        cost = torch.ones(B, max_disparity, H, W)
+        cost[:, self.label] = 0
+        return CostVolume(cost=cost, match_mask=torch.ones(1, max_disparity, 1, W, dtype=bool))
+
+
+class AddToLabel(nn.Module):
+    """A tiny regularizer that makes another label the cheapest."""
+
+    def forward(self, volume, left, right):
+        cost = volume.cost.clone()
+        cost[:, 1] = -1
+        return volume.with_cost(cost)
+
+
+def test_pipeline_is_composed_from_injected_parts():
+    left, right = _pair()
+    pipeline = StereoPipeline(cost=ConstantCost(2), readout=WinnerTakeAll(subpixel=False))
+    assert (pipeline(left, right, 5) == 2).all()
+    pipeline.regularizer = AddToLabel()
+    assert (pipeline(left, right, 5) == 1).all()
+
+
+def test_census_pipeline_recovers_shift():
+    left, right = _pair(disparity=4)
+    disparity = build_pipeline("census")(left, right, max_disparity=10)
+    assert disparity.shape == (1, 1, 24, 40)
+    assert ((disparity[..., 5:-5, 12:-5] - 4).abs() < 0.5).float().mean() > 0.95
+
+
+def test_unknown_pipeline_lists_valid_names():
+    with pytest.raises(InputError, match="valid pipelines: .*census"):
+        build_pipeline("no-such-pipeline")
+
+
+@pytest.mark.parametrize("max_disparity", [0, -3, 40, 41])
+def test_max_disparity_must_be_inside_the_image(max_disparity):
+    left, right = _pair()
+    with pytest.raises(InputError, match="max-disparity"):
+        check_pair(left, right, max_disparity)
+
+
+def test_mismatched_sizes_are_rejected():
+    left, right = _pair()
+    with pytest.raises(InputError, match="same size"):
+        check_pair(left, right[..., :-2], 8)
+
+
+def test_every_registered_pipeline_builds():
+    for name in PIPELINES:
+        assert isinstance(build_pipeline(name), StereoPipeline)
