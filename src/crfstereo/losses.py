@@ -1,0 +1,160 @@
+"""Losses on a distribution over disparity labels, for training the CRF end to end.
+
+The paper (DESIGN.md section 3, "Training") trains on the CRF marginals ``Q`` with per-pixel
+cross-entropy (CE) or the piecewise-linear loss (PL, StixelNet) plus an entropy penalty
+``alpha * H(Q)`` (alpha = 0.1) that pushes wrong bins down. All functions take
+**log-probabilities** ``log Q`` of shape ``(B, D, H, W)`` (e.g. ``log_softmax(logits, 1)``), which
+is stabler than ``log`` of ``Q``, and a real-valued left-referenced ground truth with its mask.
+
+Masking: only pixels with ``valid_mask`` True and a ground truth inside the label range
+``[0, D - 1]`` contribute. Pixels are *selected*, never multiplied by zero, so masked pixels get
+gradients that are exactly zero (and a ``-inf`` log-probability there cannot make a NaN).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from crfstereo.errors import InputError
+
+__all__ = [
+    "cross_entropy_loss",
+    "piecewise_linear_loss",
+    "entropy_penalty",
+    "disparity_distribution_loss",
+    "DisparityDistributionLoss",
+    "training_mask",
+]
+
+
+def _check(log_probabilities: torch.Tensor, disparity: torch.Tensor, valid_mask: torch.Tensor):
+    if log_probabilities.dim() != 4:
+        raise InputError(
+            "expected log-probabilities of shape (B, D, H, W), got "
+            f"{tuple(log_probabilities.shape)}"
+        )
+    B, D, H, W = log_probabilities.shape
+    if disparity.shape != (B, 1, H, W) or valid_mask.shape != (B, 1, H, W):
+        raise InputError(
+            f"expected disparity and valid_mask of shape {(B, 1, H, W)}, got "
+            f"{tuple(disparity.shape)} and {tuple(valid_mask.shape)}"
+        )
+    if valid_mask.dtype != torch.bool:
+        raise InputError(f"expected a bool valid_mask, got {valid_mask.dtype}")
+
+
+def training_mask(disparity: torch.Tensor, valid_mask: torch.Tensor, num_labels: int):
+    """``(B, 1, H, W)`` bool: valid pixels whose ground truth lies in ``[0, num_labels - 1]``."""
+    inside = (disparity >= 0) & (disparity <= num_labels - 1) & torch.isfinite(disparity)
+    return valid_mask & inside
+
+
+def _selected(log_probabilities: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """``(B, D, H, W)`` and ``(B, 1, H, W)`` mask -> ``(N, D)`` rows of the selected pixels."""
+    D = log_probabilities.shape[1]
+    # (B, D, H, W) -> (B, H, W, D) -> (N, D)
+    return log_probabilities.permute(0, 2, 3, 1)[mask[:, 0]].reshape(-1, D)
+
+
+def _mean(values: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    if values.numel() == 0:
+        # No supervised pixel: a zero that still belongs to the graph (zero gradients).
+        return like.sum() * 0.0
+    return values.mean()
+
+
+def cross_entropy_loss(
+    log_probabilities: torch.Tensor, disparity: torch.Tensor, valid_mask: torch.Tensor
+) -> torch.Tensor:
+    """Mean over supervised pixels of ``-log Q(round(d_gt))``.
+
+    Args:
+        log_probabilities: ``(B, D, H, W)`` log ``Q``.
+        disparity: ``(B, 1, H, W)`` ground truth in pixels.
+        valid_mask: ``(B, 1, H, W)`` bool.
+    """
+    _check(log_probabilities, disparity, valid_mask)
+    mask = training_mask(disparity, valid_mask, log_probabilities.shape[1])
+    rows = _selected(log_probabilities, mask)
+    target = disparity[mask].round().long()
+    picked = rows.gather(1, target[:, None])[:, 0]
+    return _mean(-picked, log_probabilities)
+
+
+def piecewise_linear_loss(
+    log_probabilities: torch.Tensor, disparity: torch.Tensor, valid_mask: torch.Tensor
+) -> torch.Tensor:
+    """Cross-entropy against a target split linearly over the two bins around ``d_gt``.
+
+    For ``d_gt = k + f`` (``k`` integer, ``0 <= f < 1``) the target is ``1 - f`` at ``k`` and ``f``
+    at ``k + 1`` (StixelNet's PL loss); shapes as :func:`cross_entropy_loss`.
+    """
+    _check(log_probabilities, disparity, valid_mask)
+    D = log_probabilities.shape[1]
+    mask = training_mask(disparity, valid_mask, D)
+    rows = _selected(log_probabilities, mask)
+    target = disparity[mask]
+    lower = target.floor().long().clamp(max=D - 1)
+    upper = (lower + 1).clamp(max=D - 1)
+    fraction = (target - lower.to(target.dtype)).clamp(0, 1)
+    log_lower = rows.gather(1, lower[:, None])[:, 0]
+    log_upper = rows.gather(1, upper[:, None])[:, 0]
+    # At d_gt = D - 1 exactly, fraction is 0 and both bins are the last one.
+    return _mean(-((1 - fraction) * log_lower + fraction * log_upper), log_probabilities)
+
+
+def entropy_penalty(log_probabilities: torch.Tensor, valid_mask: torch.Tensor) -> torch.Tensor:
+    """Mean over ``valid_mask`` pixels of ``H(Q) = -sum_l Q(l) log Q(l)`` (``0 log 0 = 0``)."""
+    if valid_mask.dim() != 4 or valid_mask.shape[1] != 1:
+        raise InputError(f"expected valid_mask (B, 1, H, W), got {tuple(valid_mask.shape)}")
+    rows = _selected(log_probabilities, valid_mask)
+    probabilities = rows.exp()
+    terms = torch.where(probabilities > 0, probabilities * rows, torch.zeros_like(rows))
+    return _mean(-terms.sum(dim=1), log_probabilities)
+
+
+def disparity_distribution_loss(
+    log_probabilities: torch.Tensor,
+    disparity: torch.Tensor,
+    valid_mask: torch.Tensor,
+    *,
+    kind: str = "pl",
+    entropy_weight: float = 0.1,
+) -> torch.Tensor:
+    """The paper's training loss: ``CE`` or ``PL`` plus ``entropy_weight * H(Q)``.
+
+    Args:
+        kind: ``"ce"`` or ``"pl"``.
+        entropy_weight: alpha of the entropy penalty (paper: 0.1).
+    """
+    losses = {"ce": cross_entropy_loss, "pl": piecewise_linear_loss}
+    if kind not in losses:
+        raise InputError(f"unknown loss kind {kind!r}; valid kinds: {', '.join(sorted(losses))}")
+    loss = losses[kind](log_probabilities, disparity, valid_mask)
+    if entropy_weight:
+        mask = training_mask(disparity, valid_mask, log_probabilities.shape[1])
+        loss = loss + entropy_weight * entropy_penalty(log_probabilities, mask)
+    return loss
+
+
+class DisparityDistributionLoss(nn.Module):
+    """Module form of :func:`disparity_distribution_loss`; ``forward(logits, disparity,
+    valid_mask)`` takes **logits** and applies ``log_softmax`` over the label axis."""
+
+    def __init__(self, *, kind: str = "pl", entropy_weight: float = 0.1) -> None:
+        super().__init__()
+        self.kind = kind
+        self.entropy_weight = entropy_weight
+
+    def forward(
+        self, logits: torch.Tensor, disparity: torch.Tensor, valid_mask: torch.Tensor
+    ) -> torch.Tensor:
+        return disparity_distribution_loss(
+            F.log_softmax(logits, dim=1),
+            disparity,
+            valid_mask,
+            kind=self.kind,
+            entropy_weight=self.entropy_weight,
+        )

@@ -1,0 +1,97 @@
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from crfstereo.errors import InputError
+from crfstereo.losses import (
+    DisparityDistributionLoss,
+    cross_entropy_loss,
+    disparity_distribution_loss,
+    entropy_penalty,
+    piecewise_linear_loss,
+)
+
+
+def _inputs(seed: int = 0, labels: int = 6):
+    generator = torch.Generator().manual_seed(seed)
+    logits = torch.randn(2, labels, 3, 4, generator=generator, dtype=torch.float64)
+    disparity = torch.rand(2, 1, 3, 4, generator=generator, dtype=torch.float64) * (labels - 1)
+    valid = torch.rand(2, 1, 3, 4, generator=generator) > 0.3
+    return logits, disparity, valid
+
+
+def test_cross_entropy_by_hand():
+    logits, disparity, valid = _inputs()
+    log_q = F.log_softmax(logits, 1)
+    expected = []
+    for b, _, y, x in valid.nonzero().tolist():
+        expected.append(-log_q[b, round(disparity[b, 0, y, x].item()), y, x].item())
+    assert cross_entropy_loss(log_q, disparity, valid).item() == pytest.approx(
+        sum(expected) / len(expected)
+    )
+
+
+def test_piecewise_linear_by_hand():
+    log_q = F.log_softmax(torch.zeros(1, 4, 1, 1, dtype=torch.float64), 1)
+    log_q = log_q.clone()
+    log_q[0, :, 0, 0] = torch.log(torch.tensor([0.1, 0.2, 0.3, 0.4], dtype=torch.float64))
+    disparity = torch.full((1, 1, 1, 1), 1.25, dtype=torch.float64)
+    valid = torch.ones(1, 1, 1, 1, dtype=torch.bool)
+    expected = -(0.75 * math.log(0.2) + 0.25 * math.log(0.3))
+    assert piecewise_linear_loss(log_q, disparity, valid).item() == pytest.approx(expected)
+
+
+def test_entropy_of_uniform_is_log_labels():
+    log_q = F.log_softmax(torch.zeros(1, 8, 2, 2), 1)
+    valid = torch.ones(1, 1, 2, 2, dtype=torch.bool)
+    assert entropy_penalty(log_q, valid).item() == pytest.approx(math.log(8), rel=1e-6)
+
+
+@pytest.mark.parametrize("kind", ["ce", "pl"])
+def test_masked_pixels_get_exactly_zero_gradient(kind):
+    logits, disparity, valid = _inputs(1)
+    disparity[0, 0, 0, 0] = 100.0  # outside the label range: excluded as well
+    logits.requires_grad_(True)
+    loss = disparity_distribution_loss(
+        F.log_softmax(logits, 1), disparity, valid, kind=kind, entropy_weight=0.1
+    )
+    loss.backward()
+    excluded = ~valid | (disparity > 5)
+    gradient_norm = logits.grad.abs().sum(dim=1, keepdim=True)
+    assert (gradient_norm[excluded] == 0).all()
+    assert (gradient_norm[~excluded] > 0).all()
+
+
+def test_no_supervised_pixel_gives_zero_loss_and_finite_gradients():
+    logits, disparity, _ = _inputs()
+    logits.requires_grad_(True)
+    valid = torch.zeros(2, 1, 3, 4, dtype=torch.bool)
+    loss = DisparityDistributionLoss()(logits, disparity, valid)
+    loss.backward()
+    assert loss.item() == 0 and torch.equal(logits.grad, torch.zeros_like(logits))
+
+
+def test_loss_gradcheck():
+    logits, disparity, valid = _inputs(2)
+    logits.requires_grad_(True)
+    assert torch.autograd.gradcheck(
+        lambda value: DisparityDistributionLoss(kind="pl")(value, disparity, valid), (logits,)
+    )
+
+
+def test_module_equals_function():
+    logits, disparity, valid = _inputs(3)
+    expected = disparity_distribution_loss(F.log_softmax(logits, 1), disparity, valid, kind="ce")
+    assert DisparityDistributionLoss(kind="ce")(logits, disparity, valid) == expected
+
+
+def test_bad_input():
+    logits, disparity, valid = _inputs()
+    with pytest.raises(InputError, match="unknown loss kind"):
+        disparity_distribution_loss(logits, disparity, valid, kind="mse")
+    with pytest.raises(InputError, match="shape"):
+        cross_entropy_loss(logits, disparity[..., :2], valid)
+    with pytest.raises(InputError, match="bool valid_mask"):
+        cross_entropy_loss(logits, disparity, valid.float())
