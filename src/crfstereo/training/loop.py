@@ -1,0 +1,663 @@
+"""A small, explicit, resumable training loop (not a framework).
+
+``train(model, loss_fn, dataset, config=TrainConfig(...))`` runs epochs of random crops in a
+seeded order, steps an optimiser on ``loss_fn(model, batch)``, validates with a user
+``evaluate_fn``, logs to CSV (and TensorBoard if installed), and writes atomic checkpoints that
+let a killed run continue exactly where it stopped. Under ``torchrun`` the same call trains with
+DDP (see :mod:`crfstereo.training.distributed`).
+
+Determinism: the sample order of epoch ``e`` is ``randperm`` from a generator seeded with
+``seed + e``; the crop window of sample ``i`` in epoch ``e`` comes from a generator seeded with a
+hash of ``(seed, epoch, i)``. Neither depends on the global RNG or on how many batches were
+already drawn, so a resumed run skips the batches it has applied and draws the same crops.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import random
+import warnings
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+from torch.utils.data import DataLoader, Dataset
+from tqdm.auto import tqdm
+
+from crfstereo.data.sample import StereoSample, collate_samples
+from crfstereo.errors import InputError
+from crfstereo.training.checkpoint import (
+    capture_rng_state,
+    load_checkpoint,
+    restore_rng_state,
+    save_checkpoint,
+    unwrap_model,
+)
+from crfstereo.training.distributed import (
+    DistributedContext,
+    ResumableDistributedSampler,
+    all_gather_objects,
+    all_reduce_mean,
+    barrier,
+    broadcast_object,
+    cleanup_distributed,
+    init_distributed,
+    wrap_model,
+)
+from crfstereo.training.logging import TrainingLogger
+
+__all__ = ["OPTIMIZERS", "StepInfo", "TrainConfig", "TrainResult", "build_optimizer", "train"]
+
+OPTIMIZERS = ("adagrad", "sgd", "adam")
+
+# Fields that may change between a run and its resumption; all others must match the checkpoint.
+_RESUMABLE_CHANGES = frozenset(
+    {
+        "epochs",
+        "max_steps",
+        "checkpoint_every",
+        "validate_every",
+        "log_every",
+        "output_dir",
+        "num_workers",
+        "device",
+        "tensorboard",
+    }
+)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything the loop needs; saved inside every checkpoint.
+
+    Attributes:
+        epochs: number of passes over the training set.
+        batch_size: samples per optimiser step **per process** (the effective batch under DDP is
+            ``batch_size * world_size``).
+        crop: ``(height, width)`` of the random training crops, or ``None`` for whole samples.
+        learning_rate: base learning rate (parameter groups may set their own ``lr``).
+        optimizer: ``"adagrad"``, ``"sgd"`` or ``"adam"``.
+        momentum: SGD momentum (ignored by the others).
+        weight_decay: L2 penalty passed to the optimiser.
+        betas: Adam's ``(beta1, beta2)``.
+        lr_milestones: global steps at which the learning rate is multiplied by ``lr_gamma``.
+        lr_gamma: factor applied at each milestone.
+        gradient_clip: clip the global gradient norm to this value, or ``None``.
+        seed: seeds the model-side RNGs at the start, the data order and the crops.
+        checkpoint_every: write ``checkpoint.pt`` every this many optimiser steps (and always at
+            the end of an epoch).
+        validate_every: run ``evaluate_fn`` every this many epochs (and after the last).
+        log_every: log a training row every this many steps.
+        output_dir: folder of ``checkpoint.pt``, ``last.pt``, ``best.pt`` and ``log.csv``.
+        num_workers: DataLoader worker processes.
+        device: ``"cpu"``, ``"cuda"`` or ``None`` (CUDA when available).
+        max_steps: stop (with a checkpoint) after this many optimiser steps in total; ``None``
+            trains all epochs.
+        monitor: validation metric that selects ``best.pt`` (lower is better); ``None`` takes the
+            first metric ``evaluate_fn`` returns.
+        tensorboard: also write TensorBoard events when ``tensorboard`` is installed.
+    """
+
+    epochs: int = 10
+    batch_size: int = 4
+    crop: tuple[int, int] | None = (256, 512)
+    learning_rate: float = 1e-3
+    optimizer: str = "adam"
+    momentum: float = 0.9
+    weight_decay: float = 0.0
+    betas: tuple[float, float] = (0.9, 0.999)
+    lr_milestones: tuple[int, ...] = ()
+    lr_gamma: float = 0.5
+    gradient_clip: float | None = None
+    seed: int = 0
+    checkpoint_every: int = 1000
+    validate_every: int = 1
+    log_every: int = 10
+    output_dir: str = "runs/train"
+    num_workers: int = 0
+    device: str | None = None
+    max_steps: int | None = None
+    monitor: str | None = None
+    tensorboard: bool = True
+
+    def __post_init__(self) -> None:
+        if self.optimizer not in OPTIMIZERS:
+            raise InputError(
+                f"expected optimizer one of {', '.join(OPTIMIZERS)}, got {self.optimizer!r}; fix "
+                "by choosing one of those"
+            )
+        for name in ("epochs", "batch_size", "checkpoint_every", "validate_every", "log_every"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise InputError(f"expected {name} to be a positive integer, got {value!r}")
+        if self.crop is not None and (
+            len(self.crop) != 2 or any(not isinstance(size, int) or size < 1 for size in self.crop)
+        ):
+            raise InputError(
+                f"expected crop as (height, width) positive integers or None, got {self.crop!r}"
+            )
+        if not self.learning_rate > 0:
+            raise InputError(f"expected a positive learning_rate, got {self.learning_rate!r}")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise InputError(f"expected max_steps >= 1 or None, got {self.max_steps!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> TrainConfig:
+        """Inverse of :meth:`to_dict` (lists become tuples); unknown keys are an error."""
+        known = {item.name for item in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise InputError(
+                f"expected TrainConfig fields, got unknown {unknown}; fix by removing them "
+                f"(valid: {', '.join(sorted(known))})"
+            )
+        converted = {
+            key: tuple(value) if isinstance(value, list) else value for key, value in values.items()
+        }
+        return cls(**converted)
+
+
+@dataclass(frozen=True)
+class StepInfo:
+    """What a ``callback`` sees after each optimiser step."""
+
+    epoch: int
+    step_in_epoch: int
+    global_step: int
+    loss: torch.Tensor
+    values: dict[str, Any]
+
+
+@dataclass
+class TrainResult:
+    """The trained (unwrapped) model and what happened."""
+
+    model: nn.Module
+    log: list[dict[str, Any]]
+    global_step: int
+    epochs_completed: int
+    best_metric: float | None
+    best_epoch: int | None
+    output_dir: Path
+    stopped_early: bool = False
+    validation: dict[str, float] = field(default_factory=dict)
+
+
+LossFunction = Callable[[nn.Module, dict[str, Any]], "torch.Tensor | tuple[torch.Tensor, dict]"]
+EvaluateFunction = Callable[[nn.Module, Any], dict[str, float]]
+
+
+def build_optimizer(parameters: Iterable[Any], config: TrainConfig) -> torch.optim.Optimizer:
+    """The optimiser named by ``config.optimizer`` over ``parameters`` (tensors or groups)."""
+    if config.optimizer == "adagrad":
+        return torch.optim.Adagrad(
+            parameters, lr=config.learning_rate, weight_decay=config.weight_decay
+        )
+    if config.optimizer == "sgd":
+        return torch.optim.SGD(
+            parameters,
+            lr=config.learning_rate,
+            momentum=config.momentum,
+            weight_decay=config.weight_decay,
+        )
+    return torch.optim.Adam(
+        parameters, lr=config.learning_rate, betas=config.betas, weight_decay=config.weight_decay
+    )
+
+
+def train(
+    model: nn.Module,
+    loss_fn: LossFunction,
+    train_dataset: Dataset,
+    *,
+    config: TrainConfig,
+    val_dataset: Any = None,
+    evaluate_fn: EvaluateFunction | None = None,
+    resume: bool | str | os.PathLike[str] = False,
+    progress: bool = True,
+    parameter_groups: Sequence[dict[str, Any]] | None = None,
+    callback: Callable[[StepInfo], None] | None = None,
+    metadata: dict[str, Any] | None = None,
+) -> TrainResult:
+    """Train ``model`` on random crops of ``train_dataset``.
+
+    Args:
+        model: the network; moved to the training device. Its parameters are optimised (only those
+            with ``requires_grad``) unless ``parameter_groups`` is given.
+        loss_fn: ``loss_fn(model, batch) -> loss`` or ``-> (loss, {name: value})``, where ``batch``
+            is :func:`crfstereo.data.collate_samples` of the crops with tensors on the device
+            (``left``, ``right``: ``(B, 3, h, w)``, ``disparity``: ``(B, 1, h, w)``,
+            ``valid_mask``...). ``model`` may be the DDP wrapper: call it, and reach inner
+            attributes through :func:`crfstereo.training.unwrap_model`. The loss should be a mean
+            over the batch so that DDP's gradient averaging equals a bigger batch.
+        train_dataset: a map-style dataset of :class:`~crfstereo.data.StereoSample`.
+        config: the :class:`TrainConfig`.
+        val_dataset: passed to ``evaluate_fn``.
+        evaluate_fn: ``evaluate_fn(model, val_dataset) -> {metric: value}`` (lower is better for
+            ``config.monitor``), run on rank 0 under ``torch.no_grad()`` and ``model.eval()``.
+        resume: ``True`` continues from ``output_dir/checkpoint.pt`` when it exists (else starts
+            afresh); a path resumes from that file. ``False`` refuses an ``output_dir`` that
+            already holds a checkpoint.
+        progress: show tqdm progress bars (rank 0 only).
+        parameter_groups: optimiser parameter groups (e.g. a different ``lr`` for the CRF).
+        callback: called after every optimiser step with a :class:`StepInfo` (raise to stop).
+        metadata: extra checkpoint entries, e.g. ``{"model_config": asdict(model_config)}``.
+
+    Returns:
+        A :class:`TrainResult`; files in ``config.output_dir``.
+    """
+    output_dir = Path(config.output_dir)
+    checkpoint_path = output_dir / "checkpoint.pt"
+    context = init_distributed(device=config.device)
+    try:
+        return _train(
+            model,
+            loss_fn,
+            train_dataset,
+            config=config,
+            val_dataset=val_dataset,
+            evaluate_fn=evaluate_fn,
+            resume=resume,
+            progress=progress,
+            parameter_groups=parameter_groups,
+            callback=callback,
+            metadata=metadata or {},
+            context=context,
+            output_dir=output_dir,
+            checkpoint_path=checkpoint_path,
+        )
+    finally:
+        cleanup_distributed(context)
+
+
+def _train(
+    model: nn.Module,
+    loss_fn: LossFunction,
+    train_dataset: Dataset,
+    *,
+    config: TrainConfig,
+    val_dataset: Any,
+    evaluate_fn: EvaluateFunction | None,
+    resume: bool | str | os.PathLike[str],
+    progress: bool,
+    parameter_groups: Sequence[dict[str, Any]] | None,
+    callback: Callable[[StepInfo], None] | None,
+    metadata: dict[str, Any],
+    context: DistributedContext,
+    output_dir: Path,
+    checkpoint_path: Path,
+) -> TrainResult:
+    model = unwrap_model(model).to(context.device)
+    model.train()
+    if parameter_groups is None:
+        parameters: Any = [parameter for parameter in model.parameters() if parameter.requires_grad]
+        if not parameters:
+            raise InputError(
+                "expected a model with trainable parameters, got none with requires_grad; fix by "
+                "unfreezing some or passing parameter_groups"
+            )
+    else:
+        parameters = [dict(group) for group in parameter_groups]
+    optimizer = build_optimizer(parameters, config)
+    for group in optimizer.param_groups:
+        group.setdefault("initial_lr", group["lr"])
+
+    state = _initial_state(config, context, resume, checkpoint_path)
+    if state["checkpoint"] is not None:
+        checkpoint = state["checkpoint"]
+        model.load_state_dict(checkpoint["model"])
+        optimizer.load_state_dict(checkpoint["optimizer"])
+    else:
+        _seed_everything(config.seed + context.rank)
+
+    wrapped = wrap_model(model, context)
+    cropped = _CroppedDataset(train_dataset, crop=config.crop, seed=config.seed)
+    sampler = ResumableDistributedSampler(
+        cropped, num_replicas=context.world_size, rank=context.rank, seed=config.seed
+    )
+    steps_per_epoch = sampler.num_samples // config.batch_size
+    if steps_per_epoch == 0:
+        raise InputError(
+            f"expected at least batch_size * world_size = "
+            f"{config.batch_size * context.world_size} training samples, got "
+            f"{len(train_dataset)}; fix by lowering batch_size or adding data"
+        )
+    loader = DataLoader(
+        cropped,
+        batch_size=config.batch_size,
+        sampler=sampler,
+        collate_fn=collate_samples,
+        drop_last=True,
+        num_workers=config.num_workers,
+        # A private generator: creating a loader iterator must not consume the global torch RNG,
+        # or a resumed run (which creates one more iterator) would diverge.
+        generator=torch.Generator().manual_seed(config.seed),
+        pin_memory=context.device.type == "cuda",
+    )
+    logger = TrainingLogger(
+        output_dir, rows=state["log"], tensorboard=config.tensorboard, enabled=context.is_main
+    )
+
+    epoch, step_in_epoch, global_step = state["epoch"], state["step_in_epoch"], state["global_step"]
+    loss_sum, loss_count = state["loss_sum"], state["loss_count"]
+    best_metric, best_epoch = state["best_metric"], state["best_epoch"]
+    validation: dict[str, float] = {}
+    stopped_early = False
+
+    def snapshot() -> dict[str, Any]:
+        # Every rank contributes its RNG state and loss accumulator; rank 0 writes them all.
+        per_rank = all_gather_objects(
+            {"rng": capture_rng_state(), "loss_sum": loss_sum, "loss_count": loss_count}, context
+        )
+        return {
+            **metadata,
+            "model": model.state_dict(),
+            "optimizer": optimizer.state_dict(),
+            "config": config.to_dict(),
+            "epoch": epoch,
+            "step_in_epoch": step_in_epoch,
+            "global_step": global_step,
+            "world_size": context.world_size,
+            "ranks": per_rank,
+            "log": logger.rows,
+            "best_metric": best_metric,
+            "best_epoch": best_epoch,
+        }
+
+    def write(names: Sequence[str]) -> None:
+        checkpoint = snapshot()
+        if context.is_main:
+            for name in names:
+                save_checkpoint(output_dir / name, checkpoint)
+        barrier(context)
+
+    try:
+        while epoch < config.epochs and not stopped_early:
+            sampler.set_epoch(epoch)
+            cropped.set_epoch(epoch)
+            sampler.set_start(step_in_epoch * config.batch_size)
+            bar = tqdm(
+                total=steps_per_epoch,
+                initial=step_in_epoch,
+                desc=f"epoch {epoch + 1}/{config.epochs}",
+                disable=not (progress and context.is_main),
+                leave=False,
+            )
+            for batch in loader:
+                if step_in_epoch >= steps_per_epoch:
+                    break
+                batch = _to_device(batch, context.device)
+                factor = config.lr_gamma ** sum(m <= global_step for m in config.lr_milestones)
+                for group in optimizer.param_groups:
+                    group["lr"] = group["initial_lr"] * factor
+                optimizer.zero_grad(set_to_none=True)
+                loss, values = _split_loss(loss_fn(wrapped, batch))
+                if not torch.isfinite(loss):
+                    raise FloatingPointError(
+                        f"loss is {loss.item()} at epoch {epoch}, step {step_in_epoch}; lower "
+                        "learning_rate or set gradient_clip"
+                    )
+                loss.backward()
+                if config.gradient_clip is not None:
+                    torch.nn.utils.clip_grad_norm_(model.parameters(), config.gradient_clip)
+                optimizer.step()
+                step_in_epoch += 1
+                global_step += 1
+                loss_sum += float(loss.detach())
+                loss_count += 1
+                bar.update(1)
+                if global_step % config.log_every == 0:
+                    mean_loss = float(all_reduce_mean(loss, context))
+                    row = {"epoch": epoch, "step": global_step, "split": "train", "loss": mean_loss}
+                    row["learning_rate"] = optimizer.param_groups[0]["lr"]
+                    row.update({key: _as_float(value) for key, value in values.items()})
+                    logger.log(row)
+                    bar.set_postfix(loss=f"{mean_loss:.4g}")
+                if global_step % config.checkpoint_every == 0:
+                    write(["checkpoint.pt"])
+                if callback is not None:
+                    callback(StepInfo(epoch, step_in_epoch, global_step, loss.detach(), values))
+                if config.max_steps is not None and global_step >= config.max_steps:
+                    stopped_early = True
+                    break
+            bar.close()
+            if stopped_early and step_in_epoch < steps_per_epoch:
+                write(["checkpoint.pt"])
+                break
+
+            epoch_loss = float(
+                all_reduce_mean(torch.tensor(loss_sum / max(loss_count, 1)), context)
+            )
+            row = {"epoch": epoch, "step": global_step, "split": "train", "epoch_loss": epoch_loss}
+            logger.log(row)
+            names = ["checkpoint.pt", "last.pt"]
+            if evaluate_fn is not None and (
+                (epoch + 1) % config.validate_every == 0 or epoch + 1 == config.epochs
+            ):
+                validation = broadcast_object(
+                    _evaluate(model, evaluate_fn, val_dataset) if context.is_main else None,
+                    context,
+                )
+                logger.log({"epoch": epoch, "step": global_step, "split": "val", **validation})
+                monitored = _monitored(validation, config.monitor)
+                if monitored is not None and (best_metric is None or monitored < best_metric):
+                    best_metric, best_epoch = monitored, epoch
+                    names.append("best.pt")
+            epoch += 1
+            step_in_epoch = 0
+            loss_sum, loss_count = 0.0, 0
+            write(names)
+    finally:
+        logger.close()
+
+    return TrainResult(
+        model=model,
+        log=list(logger.rows),
+        global_step=global_step,
+        epochs_completed=epoch,
+        best_metric=best_metric,
+        best_epoch=best_epoch,
+        output_dir=output_dir,
+        stopped_early=stopped_early,
+        validation=validation,
+    )
+
+
+def _initial_state(
+    config: TrainConfig,
+    context: DistributedContext,
+    resume: bool | str | os.PathLike[str],
+    checkpoint_path: Path,
+) -> dict[str, Any]:
+    fresh = {
+        "checkpoint": None,
+        "epoch": 0,
+        "step_in_epoch": 0,
+        "global_step": 0,
+        "loss_sum": 0.0,
+        "loss_count": 0,
+        "log": [],
+        "best_metric": None,
+        "best_epoch": None,
+    }
+    if resume is False:
+        if checkpoint_path.exists():
+            raise InputError(
+                f"expected an empty output_dir, got an existing checkpoint '{checkpoint_path}'; "
+                "fix by passing resume=True to continue it or choosing another output_dir"
+            )
+        return fresh
+    path = checkpoint_path if resume is True else Path(resume)
+    if resume is True and not path.exists():
+        return fresh
+    checkpoint = load_checkpoint(path, map_location=context.device)
+    saved = TrainConfig.from_dict(checkpoint["config"]).to_dict()
+    current = config.to_dict()
+    changed = sorted(
+        key for key in current if current[key] != saved[key] and key not in _RESUMABLE_CHANGES
+    )
+    if changed:
+        details = ", ".join(f"{key}: {saved[key]!r} -> {current[key]!r}" for key in changed)
+        raise InputError(
+            f"expected the same training config as checkpoint '{path}', got changes ({details}); "
+            "fix by restoring those values or starting a new output_dir"
+        )
+    ranks = checkpoint["ranks"]
+    if checkpoint["world_size"] != context.world_size:
+        warnings.warn(
+            f"resuming a {checkpoint['world_size']}-process run on {context.world_size} "
+            "processes: the data split and RNG streams differ from the original run",
+            stacklevel=3,
+        )
+    own = ranks[context.rank % len(ranks)]
+    restore_rng_state(own["rng"])
+    return {
+        "checkpoint": checkpoint,
+        "epoch": checkpoint["epoch"],
+        "step_in_epoch": checkpoint["step_in_epoch"],
+        "global_step": checkpoint["global_step"],
+        "loss_sum": own["loss_sum"],
+        "loss_count": own["loss_count"],
+        "log": checkpoint["log"],
+        "best_metric": checkpoint["best_metric"],
+        "best_epoch": checkpoint["best_epoch"],
+    }
+
+
+def _evaluate(model: nn.Module, evaluate_fn: EvaluateFunction, dataset: Any) -> dict[str, float]:
+    model.eval()
+    try:
+        with torch.no_grad():
+            metrics = evaluate_fn(model, dataset)
+    finally:
+        model.train()
+    if not isinstance(metrics, dict):
+        raise InputError(
+            f"expected evaluate_fn to return a dict of metrics, got {type(metrics).__name__}"
+        )
+    return {key: _as_float(value) for key, value in metrics.items()}
+
+
+def _monitored(metrics: dict[str, float], name: str | None) -> float | None:
+    if not metrics:
+        return None
+    if name is None:
+        name = next(iter(metrics))
+    if name not in metrics:
+        raise InputError(
+            f"expected the monitored metric {name!r} among the validation metrics, got "
+            f"{sorted(metrics)}; fix by setting TrainConfig.monitor to one of them"
+        )
+    value = metrics[name]
+    return value if math.isfinite(value) else None
+
+
+def _split_loss(output: Any) -> tuple[torch.Tensor, dict[str, Any]]:
+    if isinstance(output, tuple):
+        loss, values = output
+    else:
+        loss, values = output, {}
+    if not isinstance(loss, torch.Tensor) or loss.numel() != 1:
+        raise InputError(
+            f"expected loss_fn to return a scalar tensor (or (scalar, dict)), got {type(loss)}"
+        )
+    return loss.reshape(()), dict(values)
+
+
+def _as_float(value: Any) -> float:
+    return float(value.detach()) if isinstance(value, torch.Tensor) else float(value)
+
+
+def _to_device(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
+    non_blocking = device.type == "cuda"
+    return {
+        key: value.to(device, non_blocking=non_blocking)
+        if isinstance(value, torch.Tensor)
+        else value
+        for key, value in batch.items()
+    }
+
+
+def _seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)  # noqa: NPY002 (user code may draw from the global RNG)
+    torch.manual_seed(seed)
+
+
+def _mix_seed(*values: int) -> int:
+    """A deterministic 63-bit seed from integers (splitmix64-style mixing)."""
+    state = 0x9E3779B97F4A7C15
+    for value in values:
+        state = (state ^ (value & 0xFFFFFFFFFFFFFFFF)) * 0xBF58476D1CE4E5B9 & 0xFFFFFFFFFFFFFFFF
+        state ^= state >> 31
+    return state & 0x7FFFFFFFFFFFFFFF
+
+
+class _CroppedDataset(Dataset):
+    """``dataset[i]`` cropped at a window drawn from a generator seeded by ``(seed, epoch, i)``."""
+
+    def __init__(self, dataset: Dataset, *, crop: tuple[int, int] | None, seed: int) -> None:
+        self.dataset = dataset
+        self.crop = crop
+        self.seed = seed
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, index: int) -> StereoSample:
+        sample = self.dataset[index]
+        if self.crop is None:
+            return sample
+        generator = torch.Generator().manual_seed(_mix_seed(self.seed, self.epoch, index))
+        height, width = self.crop
+        return _random_crop(sample, height, width, generator)
+
+
+def _random_crop(
+    sample: StereoSample, height: int, width: int, generator: torch.Generator
+) -> StereoSample:
+    try:
+        from crfstereo.data.transforms import random_crop
+    except ImportError:
+        return _private_random_crop(sample, height, width, generator)
+    return random_crop(sample, height, width, generator=generator)
+
+
+def _private_random_crop(
+    sample: StereoSample, height: int, width: int, generator: torch.Generator
+) -> StereoSample:
+    """Fallback used while ``crfstereo.data.transforms`` does not exist."""
+    _, full_height, full_width = sample.left.shape
+    if full_height < height or full_width < width:
+        raise InputError(
+            f"expected samples of at least the crop size {height}x{width}, got "
+            f"{full_height}x{full_width} for '{sample.name}'; fix by lowering TrainConfig.crop"
+        )
+    top = int(torch.randint(0, full_height - height + 1, (1,), generator=generator))
+    left = int(torch.randint(0, full_width - width + 1, (1,), generator=generator))
+    window = (..., slice(top, top + height), slice(left, left + width))
+
+    def cut(tensor: torch.Tensor | None) -> torch.Tensor | None:
+        return None if tensor is None else tensor[window].contiguous()
+
+    return dataclasses.replace(
+        sample,
+        left=cut(sample.left),
+        right=cut(sample.right),
+        disparity=cut(sample.disparity),
+        valid_mask=cut(sample.valid_mask),
+        nonoccluded_mask=cut(sample.nonoccluded_mask),
+    )
