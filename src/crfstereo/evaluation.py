@@ -47,6 +47,7 @@ def score_files(
 
     predicted = read_prediction(prediction, scale=gt_scale)
     truth, valid = read_disparity(ground_truth, scale=gt_scale)
+    valid = valid & (truth > 0)  # zero ground truth is "unknown" in every supported format
     if predicted.shape != truth.shape:
         raise InputError(
             f"prediction '{prediction}' is {predicted.shape} (H, W) but ground truth "

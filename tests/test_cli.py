@@ -1,0 +1,166 @@
+"""The CLI contract: option names, JSON keys, one-line errors with exit status 2."""
+
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from crfstereo.cli import main
+from crfstereo.io import write_kitti_disparity, write_pfm
+
+SCORE_KEYS = ["bad1", "bad2", "bad3", "d1", "epe", "density"]
+
+
+def _pair_files(tmp_path, disparity=3, height=30, width=48, right_width=None):
+    generator = np.random.default_rng(0)
+    scene = (generator.random((height, width + disparity, 3)) * 255).astype(np.uint8)
+    left, right = scene[:, :width], scene[:, disparity:]
+    if right_width is not None:
+        right = right[:, :right_width]
+    Image.fromarray(left).save(tmp_path / "left.png")
+    Image.fromarray(np.ascontiguousarray(right)).save(tmp_path / "right.png")
+    return tmp_path / "left.png", tmp_path / "right.png"
+
+
+def test_score_json_matches_a_hand_computation(tmp_path, capsys):
+    truth = np.full((4, 5), 10.0, dtype=np.float32)
+    truth[0, 0] = 0.0  # invalid
+    prediction = truth.copy()
+    prediction[1, :] = [10.5, 11.5, 12.5, 13.5, 20.0]  # errors 0.5, 1.5, 2.5, 3.5, 10
+    prediction[2, 0] = np.inf  # no estimate: bad, left out of EPE
+    write_kitti_disparity(tmp_path / "gt.png", truth, truth > 0)
+    write_pfm(tmp_path / "pred.pfm", prediction)
+    code = main(
+        [
+            "score",
+            "--prediction",
+            str(tmp_path / "pred.pfm"),
+            "--ground-truth",
+            str(tmp_path / "gt.png"),
+            "--json",
+        ]
+    )
+    scores = json.loads(capsys.readouterr().out)
+    assert code == 0 and list(scores) == SCORE_KEYS
+    evaluated = 19
+    assert scores["bad1"] == pytest.approx(100 * 5 / evaluated)  # 1.5, 2.5, 3.5, 10, inf
+    assert scores["bad2"] == pytest.approx(100 * 4 / evaluated)
+    assert scores["bad3"] == pytest.approx(100 * 3 / evaluated)
+    assert scores["d1"] == pytest.approx(100 * 3 / evaluated)  # 5 % of 10 px is below 3 px
+    assert scores["epe"] == pytest.approx((0.5 + 1.5 + 2.5 + 3.5 + 10) / 18, rel=1e-5)
+    assert scores["density"] == pytest.approx(100 * 18 / evaluated)
+
+
+def test_predict_writes_a_left_referenced_map(tmp_path, capsys):
+    left, right = _pair_files(tmp_path, disparity=3)
+    output = tmp_path / "out" / "disparity.pfm"
+    code = main(
+        [
+            "predict",
+            str(left),
+            str(right),
+            "--output",
+            str(output),
+            "--max-disparity",
+            "8",
+            "--pipeline",
+            "census",
+            "--color",
+            str(tmp_path / "color.png"),
+        ]
+    )
+    assert code == 0 and "wrote" in capsys.readouterr().out
+    from crfstereo.io import read_pfm
+
+    disparity = read_pfm(output)
+    assert disparity.shape == (30, 48)
+    assert (np.abs(disparity[6:-6, 10:-6] - 3) < 0.5).mean() > 0.95
+    assert np.asarray(Image.open(tmp_path / "color.png")).shape == (30, 48, 3)
+
+
+@pytest.mark.parametrize(
+    ("arguments", "message"),
+    [(["--max-disparity", "48"], "max-disparity"), (["--pipeline", "nope"], "valid pipelines")],
+)
+def test_predict_bad_options_give_one_line_errors(tmp_path, capsys, arguments, message):
+    left, right = _pair_files(tmp_path)
+    output = str(tmp_path / "o.pfm")
+    code = main(["predict", str(left), str(right), "--output", output, "--pipeline", "census",
+                 *arguments])  # fmt: skip
+    error = capsys.readouterr().err
+    assert code == 2 and message in error and len(error.strip().splitlines()) == 1
+
+
+def test_predict_rejects_a_non_positive_max_disparity(tmp_path, capsys):
+    left, right = _pair_files(tmp_path)
+    with pytest.raises(SystemExit) as exit_info:
+        main(["predict", str(left), str(right), "--output", "o.pfm", "--max-disparity", "0"])
+    assert exit_info.value.code == 2 and "positive integer" in capsys.readouterr().err
+
+
+def test_predict_mismatched_sizes(tmp_path, capsys):
+    left, right = _pair_files(tmp_path, right_width=40)
+    code = main(
+        [
+            "predict",
+            str(left),
+            str(right),
+            "--output",
+            str(tmp_path / "o.pfm"),
+            "--pipeline",
+            "census",
+            "--max-disparity",
+            "8",
+        ]
+    )
+    error = capsys.readouterr().err
+    assert code == 2 and "one size" in error and len(error.strip().splitlines()) == 1
+
+
+def test_predict_unreadable_image(tmp_path, capsys):
+    (tmp_path / "left.png").write_text("not an image")
+    code = main(
+        [
+            "predict",
+            str(tmp_path / "left.png"),
+            str(tmp_path / "left.png"),
+            "--output",
+            str(tmp_path / "o.pfm"),
+            "--pipeline",
+            "census",
+        ]
+    )
+    error = capsys.readouterr().err
+    assert code == 2 and "left.png" in error and "Traceback" not in error
+
+
+def test_score_all_invalid_ground_truth(tmp_path, capsys):
+    write_kitti_disparity(tmp_path / "gt.png", np.zeros((3, 3), np.float32), np.zeros((3, 3), bool))
+    write_pfm(tmp_path / "pred.pfm", np.ones((3, 3), np.float32))
+    code = main(
+        [
+            "score",
+            "--prediction",
+            str(tmp_path / "pred.pfm"),
+            "--ground-truth",
+            str(tmp_path / "gt.png"),
+        ]
+    )
+    assert code == 2 and "valid" in capsys.readouterr().err
+
+
+def test_evaluate_wrong_root_says_what_was_expected(tmp_path, capsys):
+    code = main(
+        [
+            "evaluate",
+            "--dataset",
+            "kitti2015",
+            "--root",
+            str(tmp_path),
+            "--predictions",
+            str(tmp_path),
+        ]
+    )
+    error = capsys.readouterr().err
+    assert code == 2 and "image_2" in error
