@@ -76,4 +76,4 @@ def test_mismatched_sizes_are_rejected():
 
 def test_every_registered_pipeline_builds():
     for name in PIPELINES:
-        assert isinstance(build_pipeline(name), StereoPipeline)
+        assert isinstance(build_pipeline(name), nn.Module)

@@ -150,9 +150,11 @@ class StereoPipeline(nn.Module):
 
 @dataclass(frozen=True)
 class PipelineSpec:
-    """A named builder: ``build(weights=..., preset=..., post=...) -> StereoPipeline``."""
+    """A named builder: ``build(weights=..., preset=..., post=...)`` returns an ``nn.Module``
+    whose ``forward(left, right, max_disparity)`` gives ``(B, 1, H, W)`` disparity (a
+    :class:`StereoPipeline` for every pipeline built from a cost volume)."""
 
-    build: Callable[..., StereoPipeline]
+    build: Callable[..., nn.Module]
     summary: str
 
 
@@ -161,9 +163,19 @@ def _build_census(*, weights: str | None = None, preset: str | None = None, post
     return StereoPipeline(cost=CensusCostStage(), readout=WinnerTakeAll(), name="census")
 
 
+def _build_opencv_sgbm(*, weights: str | None = None, preset: str | None = None, post: bool = True):
+    del weights, preset, post  # OpenCV's own cost, aggregation and filtering
+    from crfstereo.opencv_sgbm import OpenCVSGBM
+
+    return OpenCVSGBM()
+
+
 PIPELINES: dict[str, PipelineSpec] = {
     "census": PipelineSpec(
         _build_census, "census cost + winner-take-all + subpixel (classical, no weights)"
+    ),
+    "opencv-sgbm": PipelineSpec(
+        _build_opencv_sgbm, "OpenCV StereoSGBM, its own cost (classical baseline; dev extra)"
     ),
 }
 
@@ -174,7 +186,7 @@ def pipeline_names() -> list[str]:
 
 def build_pipeline(
     name: str, *, weights: str | None = None, preset: str | None = None, post: bool = True
-) -> StereoPipeline:
+) -> nn.Module:
     """Build a named pipeline (see :data:`PIPELINES`).
 
     Args:
