@@ -144,6 +144,28 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_table(args: argparse.Namespace) -> int:
+    from crfstereo.data import build_dataset
+    from crfstereo.table import run_table
+
+    options = {"split": args.split} if args.split else {}
+    dataset = build_dataset(args.dataset, args.root, **options)
+    pipelines = args.pipelines.split(",") if args.pipelines else None
+    result = run_table(
+        dataset,
+        output=args.output,
+        pipelines=pipelines,
+        max_disparity=args.max_disparity,
+        device=args.device,
+    )
+    print((Path(args.output) / "table.md").read_text(), end="")
+    print(
+        f"wrote table.md, table.csv, table.json, report.html to {args.output}/ "
+        f"({len(result.pairs)} pairs)"
+    )
+    return 0
+
+
 # --- parser ----------------------------------------------------------------------------------
 
 
@@ -220,6 +242,26 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--output", default="demo-output", help="output folder")
     demo.add_argument("--pipeline", help="main pipeline (default: the best available)")
     demo.set_defaults(handler=_cmd_demo)
+
+    table = commands.add_parser(
+        "table",
+        help="the paper's Table 1 on a dataset: every pipeline, with and without post-processing",
+        description="Runs MC-CNN-SGM, MC-CNN-CRF, MC-CNN-CRF-SGM (with and without "
+        "post-processing), DispNetCorr1D, OpenCV StereoSGBM and the census baseline (those "
+        "installed) on the same pairs; writes table.md, table.csv, table.json, report.html.",
+    )
+    table.add_argument("--dataset", required=True, help="dataset name, e.g. kitti2015, folder")
+    table.add_argument("--root", help="dataset root folder (not needed for synthetic)")
+    table.add_argument("--split", help="split name (train, val, all) or a split file")
+    table.add_argument(
+        "--max-disparity", type=_positive_int, help="labels per pair (default: the dataset's)"
+    )
+    table.add_argument("--output", default="table-output", help="output folder")
+    table.add_argument(
+        "--pipelines", help="comma-separated subset of pipeline names, e.g. sgm,crf,opencv-sgbm"
+    )
+    table.add_argument("--device", help="torch device (default: cuda if available, else cpu)")
+    table.set_defaults(handler=_cmd_table)
 
     bench = commands.add_parser("bench", help="time the CRF or SGM and print JSON")
     bench_targets = bench.add_subparsers(dest="target", required=True, metavar="TARGET")
