@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import struct
+import zlib
+
 import numpy as np
 import pytest
 import torch
@@ -73,3 +76,63 @@ def test_image_to_tensor_layout_and_grey_repeat():
             torch.testing.assert_close(tensor[channel], torch.from_numpy(grey[:, :, 0]))
     with pytest.raises(InputError, match=r"got shape \(4, 5, 4\)"):
         image_to_tensor(np.zeros((4, 5, 4)))
+
+
+def _png_16_bit(samples: np.ndarray, color_type: int) -> bytes:
+    """Encode (H, W, C) uint16 as a PNG, row y filtered with filter type y % 5."""
+    height, width, channels = samples.shape
+    raw = samples.astype(">u2").view(np.uint8).reshape(height, -1).astype(np.int64)
+    bpp = 2 * channels
+    rows = []
+    for y in range(height):
+        row = raw[y]
+        up = raw[y - 1] if y else np.zeros_like(row)
+        left = np.concatenate([np.zeros(bpp, np.int64), row[:-bpp]])
+        upper_left = np.concatenate([np.zeros(bpp, np.int64), up[:-bpp]])
+        estimate = left + up - upper_left
+        paeth = np.where(
+            (np.abs(estimate - left) <= np.abs(estimate - up))
+            & (np.abs(estimate - left) <= np.abs(estimate - upper_left)),
+            left,
+            np.where(np.abs(estimate - up) <= np.abs(estimate - upper_left), up, upper_left),
+        )
+        predictor = [0 * row, left, up, (left + up) // 2, paeth][y % 5]
+        rows.append(bytes([y % 5]) + ((row - predictor) % 256).astype(np.uint8).tobytes())
+
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        crc = zlib.crc32(kind + body) & 0xFFFFFFFF
+        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", crc)
+
+    header = struct.pack(">IIBBBBB", width, height, 16, color_type, 0, 0, 0)
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", header)
+        + chunk(b"IDAT", zlib.compress(b"".join(rows)))
+        + chunk(b"IEND", b"")
+    )
+
+
+@pytest.mark.parametrize(("color_type", "channels", "kept"), [(2, 3, 3), (6, 4, 3), (4, 2, 1)])
+def test_16_bit_colour_png_is_read_at_full_precision(tmp_path, color_type, channels, kept):
+    samples = np.random.default_rng(3).integers(0, 65536, (10, 7, channels)).astype(np.uint16)
+    samples[5:, :4] = 40000  # smooth block: predictors matter
+    (tmp_path / "c16.png").write_bytes(_png_16_bit(samples, color_type))
+    result = read_image(tmp_path / "c16.png")
+    assert result.shape == (10, 7, kept) and result.dtype == np.float32
+    np.testing.assert_array_equal(np.round(result * 65535).astype(np.uint16), samples[..., :kept])
+
+
+def test_16_bit_colour_png_matches_opencv(tmp_path):
+    cv2 = pytest.importorskip("cv2")
+    samples = np.random.default_rng(4).integers(0, 65536, (20, 30, 3)).astype(np.uint16)
+    samples[:, :15] = np.linspace(0, 60000, 15).astype(np.uint16)[None, :, None]
+    cv2.imwrite(str(tmp_path / "cv.png"), samples[:, :, ::-1])  # OpenCV stores BGR
+    result = read_image(tmp_path / "cv.png")
+    np.testing.assert_array_equal(np.round(result * 65535).astype(np.uint16), samples)
+
+
+def test_corrupt_16_bit_png(tmp_path):
+    data = _png_16_bit(np.zeros((2, 2, 3), np.uint16), 2)
+    (tmp_path / "bad.png").write_bytes(data[:60])
+    with pytest.raises(InputError, match="cannot read '.*bad.png' as an image"):
+        read_image(tmp_path / "bad.png")
