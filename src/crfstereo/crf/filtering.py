@@ -1,0 +1,69 @@
+"""Registry of dense Gaussian filter implementations sharing one signature.
+
+Every implementation is built from features ``(B, F, H, W)`` already divided by their widths and
+offers ``filter(values (B, C, H, W)) -> (B, C, H, W)``, ``filter_pixels(values (B, N, C)) ->
+(B, N, C)`` (the layout mean field uses) and ``self_weight`` (the kernel's weight of a pixel on
+itself, ``(B, N, 1)`` or a scalar) so that mean field can exclude the self-connection. All compute
+``out_i = sum_j exp(-|f_i - f_j|^2 / 2) v_j`` with the self term ``j = i`` included:
+
+- ``"brute-force"``: the exact ``N x N`` kernel, chunked; ``O(N^2)``, for tests and tiny images;
+- ``"separable"``: exact spatial Gaussian (features must be ``(x / theta, y / theta)``), as two
+  1-D convolutions truncated at 4 widths;
+- ``"permutohedral"``: the permutohedral lattice (approximate; any features).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Protocol
+
+from torch import Tensor
+
+from crfstereo.crf.brute_force import BruteForceGaussian
+from crfstereo.crf.permutohedral import PermutohedralLattice
+from crfstereo.crf.separable import SeparableGaussian
+from crfstereo.errors import InputError
+
+__all__ = ["FILTERS", "GaussianFilter", "build_gaussian_filter", "gaussian_filter"]
+
+
+class GaussianFilter(Protocol):
+    """What every registered implementation provides."""
+
+    self_weight: Tensor
+
+    def filter(self, values: Tensor) -> Tensor: ...
+
+    def filter_pixels(self, values: Tensor) -> Tensor: ...
+
+
+FILTERS: dict[str, Callable[[Tensor], GaussianFilter]] = {
+    "brute-force": BruteForceGaussian,
+    "separable": SeparableGaussian,
+    "permutohedral": PermutohedralLattice,
+}
+
+
+def build_gaussian_filter(name: str, features: Tensor) -> GaussianFilter:
+    """Build the filter ``name`` (see :data:`FILTERS`) from ``features`` ``(B, F, H, W)``."""
+    if name not in FILTERS:
+        raise InputError(
+            f"expected a Gaussian filter name in {sorted(FILTERS)}, got {name!r}; fix by "
+            "choosing one of them"
+        )
+    return FILTERS[name](features)
+
+
+def gaussian_filter(values: Tensor, features: Tensor, *, method: str = "permutohedral") -> Tensor:
+    """Dense Gaussian filter ``(B, C, H, W) -> (B, C, H, W)`` with the implementation ``method``.
+
+    Example:
+        >>> import torch
+        >>> ys, xs = torch.meshgrid(torch.arange(6.0), torch.arange(5.0), indexing="ij")
+        >>> features = torch.stack([xs, ys])[None] / 2.0
+        >>> values = torch.rand(1, 4, 6, 5)
+        >>> exact = gaussian_filter(values, features, method="brute-force")
+        >>> torch.allclose(gaussian_filter(values, features, method="separable"), exact, atol=1e-3)
+        True
+    """
+    return build_gaussian_filter(method, features).filter(values)

@@ -1,0 +1,397 @@
+"""Dense-CRF mean field unrolled as a network (CRF-as-RNN), written in **energy space**.
+
+Model (DESIGN.md section 3, ``docs/conventions.md`` "Mean-field sign", ``docs/crf.md``):
+
+- unary energy ``U (B, D, H, W)``: lower = more likely; :class:`MeanFieldCRF` maps MC-CNN's
+  similarity to it as ``U = -s * similarity`` with a learnable scale ``s``;
+- ``Q0 = softmax(-U)`` over the labels;
+- each iteration (paper eq. 4), with ``k_1`` the appearance kernel over
+  ``(x / theta_alpha, y / theta_alpha, 255 r / theta_beta, 255 g / theta_beta, 255 b / theta_beta)``
+  (image in ``[0, 1]``, so ``theta_beta`` is in 8-bit units) and ``k_2`` the smoothness kernel
+  over ``(x / theta_gamma, y / theta_gamma)``:
+
+  1. message passing ``m_k(l) = sum_{j != i} k(f_i, f_j) Q_j(l)`` (self excluded), normalised
+     (default ``"symmetric"``: ``n^-1/2 K n^-1/2 Q`` with ``n_i = sum_{j != i} k_ij``);
+  2. per-label weighting ``message(l) = w_1(l) m_1(l) + w_2(l) m_2(l)`` (the paper's 1x1
+     convolution over the label channels);
+  3. compatibility transform ``pairwise(l) = sum_l' mu(l, l') message(l')``;
+  4. ``logits = -U - pairwise``; labels without a match get a large negative finite logit;
+  5. ``Q = softmax(logits)`` over the labels.
+
+A negative ``mu(l, l')`` therefore attracts (lowers the energy of ``l`` next to ``l'``), which
+is what the paper's ``mu(i, j) = -1 + 0.2 |i - j|`` needs to smooth.
+
+Internally everything runs pixel-major ``(B, N, D)`` (labels contiguous) so that the filters,
+the compatibility matmul and the softmax stream through memory; the returned ``q`` and ``logits``
+are ``(B, D, H, W)`` views of that storage (call ``.contiguous()`` if you need NCHW memory).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from typing import NamedTuple
+
+import torch
+from torch import Tensor, nn
+
+from crfstereo.crf.compatibility import (
+    FullCompatibility,
+    ToeplitzCompatibility,
+    apply_compatibility,
+    paper_compatibility,
+)
+from crfstereo.crf.filtering import FILTERS, build_gaussian_filter
+from crfstereo.errors import InputError
+
+__all__ = [
+    "NORMALIZATIONS",
+    "MeanFieldCRF",
+    "MeanFieldConfig",
+    "MeanFieldResult",
+    "appearance_features",
+    "mean_field",
+    "smoothness_features",
+]
+
+NORMALIZATIONS = ("symmetric", "row", "none")
+_DEGREE_FLOOR = 1e-2
+
+
+class MeanFieldResult(NamedTuple):
+    """Marginals ``q`` (similarity: higher = more likely) and energy-space ``logits``, both
+    ``(B, D, H, W)``; ``q = softmax(logits, dim=1)``."""
+
+    q: Tensor
+    logits: Tensor
+
+
+def _pixel_grid(batch_size: int, height: int, width: int, like: Tensor) -> tuple[Tensor, Tensor]:
+    ys, xs = torch.meshgrid(
+        torch.arange(height, dtype=like.dtype, device=like.device),
+        torch.arange(width, dtype=like.dtype, device=like.device),
+        indexing="ij",
+    )
+    return xs.expand(batch_size, 1, height, width), ys.expand(batch_size, 1, height, width)
+
+
+def appearance_features(image: Tensor, *, theta_alpha: float, theta_beta: float) -> Tensor:
+    """``(B, 3, H, W)`` image in ``[0, 1]`` -> ``(B, 5, H, W)`` bilateral features
+    ``(x / theta_alpha, y / theta_alpha, 255 rgb / theta_beta)``."""
+    B, _, H, W = image.shape
+    xs, ys = _pixel_grid(B, H, W, image)
+    return torch.cat([xs / theta_alpha, ys / theta_alpha, image * (255.0 / theta_beta)], 1)
+
+
+def smoothness_features(image: Tensor, *, theta_gamma: float) -> Tensor:
+    """``(B, C, H, W)`` -> ``(B, 2, H, W)`` spatial features ``(x / theta_gamma, y / theta_gamma)``."""
+    B, _, H, W = image.shape
+    xs, ys = _pixel_grid(B, H, W, image)
+    return torch.cat([xs / theta_gamma, ys / theta_gamma], 1)
+
+
+def _masked_logit(dtype: torch.dtype) -> float:
+    # large, negative and finite, with room so that subtracting a logit cannot overflow
+    return max(torch.finfo(dtype).min / 4, -1e9)
+
+
+class _Kernel:
+    """One pairwise kernel: filter, self weight and normalisation, in pixel-major layout."""
+
+    def __init__(self, gaussian, normalization: str, self_connection: bool, like: Tensor):
+        self.gaussian = gaussian
+        self.normalization = normalization
+        self.self_weight = 0.0 if self_connection else gaussian.self_weight
+        B, N = like.shape[:2]
+        if normalization == "none":
+            self.scale = None
+            return
+        ones = torch.ones(B, N, 1, dtype=like.dtype, device=like.device)
+        with torch.no_grad():
+            degree = gaussian.filter_pixels(ones) - self.self_weight * ones  # (B, N, 1)
+        # Floor: a pixel whose neighbours weigh less than 1/100 of itself in total is normalised
+        # as if they weighed 1/100 (keeps the lattice's self-weight error from being amplified).
+        degree = degree.clamp_min(_DEGREE_FLOOR)
+        self.scale = degree.rsqrt() if normalization == "symmetric" else degree.reciprocal()
+
+    def __call__(self, q: Tensor) -> Tensor:
+        # q: (B, N, D) -> message (B, N, D), self excluded
+        if self.normalization == "symmetric":
+            scaled = q * self.scale
+            return (self.gaussian.filter_pixels(scaled) - self.self_weight * scaled) * self.scale
+        message = self.gaussian.filter_pixels(q) - self.self_weight * q
+        return message if self.scale is None else message * self.scale
+
+
+def _label_weight(weight, D: int, like: Tensor, name: str) -> Tensor | None:
+    if weight is None:
+        return None
+    weight = torch.as_tensor(weight, dtype=like.dtype, device=like.device)
+    if weight.ndim == 0:
+        return None if float(weight) == 0.0 else weight
+    if weight.shape != (D,):
+        raise InputError(
+            f"expected {name} to be a scalar or a ({D},) tensor (one weight per label), got "
+            f"shape {tuple(weight.shape)}"
+        )
+    return weight
+
+
+def _check_inputs(unary: Tensor, image: Tensor, match_mask: Tensor | None) -> None:
+    if not isinstance(unary, Tensor) or unary.ndim != 4 or not unary.is_floating_point():
+        raise InputError(
+            "expected a floating-point unary energy (B, D, H, W), got "
+            f"{getattr(unary, 'shape', type(unary).__name__)}; fix by passing a cost volume"
+        )
+    B, D, H, W = unary.shape
+    if (
+        not isinstance(image, Tensor)
+        or image.ndim != 4
+        or image.shape[0] != B
+        or (image.shape[2:] != (H, W))
+    ):
+        raise InputError(
+            f"expected an image (B, 3, H, W) = ({B}, 3, {H}, {W}) matching the unary, got "
+            f"{getattr(image, 'shape', type(image).__name__)}"
+        )
+    if image.shape[1] != 3:
+        raise InputError(
+            f"expected an RGB image with 3 channels, got {image.shape[1]}; fix by repeating a "
+            "grey image to 3 channels"
+        )
+    if match_mask is not None:
+        if not isinstance(match_mask, Tensor) or match_mask.dtype != torch.bool:
+            raise InputError(
+                "expected a boolean match_mask (True = a match exists), got "
+                f"{getattr(match_mask, 'dtype', type(match_mask).__name__)}"
+            )
+        try:
+            torch.broadcast_shapes(match_mask.shape, unary.shape)
+        except RuntimeError:
+            raise InputError(
+                f"expected a match_mask broadcastable to {tuple(unary.shape)}, got "
+                f"{tuple(match_mask.shape)}"
+            ) from None
+
+
+def mean_field(
+    unary: Tensor,
+    image: Tensor,
+    *,
+    num_iterations: int = 5,
+    theta_alpha: float = 18.65,
+    theta_beta: float = 4.39,
+    theta_gamma: float = 2.13,
+    kernel_weights: tuple = (18.68, 68.68),
+    compatibility: Tensor | Callable[[Tensor], Tensor] | None = None,
+    match_mask: Tensor | None = None,
+    bilateral_filter: str = "permutohedral",
+    spatial_filter: str = "separable",
+    normalization: str = "symmetric",
+    self_connection: bool = False,
+) -> MeanFieldResult:
+    """Mean-field inference of the dense CRF, in energy space (see the module docstring).
+
+    Args:
+        unary: ``(B, D, H, W)`` unary **energy** (lower = better), e.g. a cost volume.
+        image: ``(B, 3, H, W)`` RGB in ``[0, 1]`` driving the appearance kernel.
+        num_iterations: ``T`` unrolled iterations (0 returns ``softmax(-unary)``).
+        theta_alpha, theta_beta: appearance widths (pixels, 8-bit colour units).
+        theta_gamma: smoothness width (pixels).
+        kernel_weights: ``(w1, w2)``: appearance and smoothness weights, each a scalar or a
+            ``(D,)`` tensor of per-label weights; a scalar 0 or ``None`` skips that kernel.
+        compatibility: ``mu`` as a ``(D, D)`` tensor, or a callable ``(..., D) -> (..., D)``
+            applying it (e.g. :class:`~crfstereo.crf.compatibility.ToeplitzCompatibility`);
+            default :func:`~crfstereo.crf.compatibility.paper_compatibility`.
+        match_mask: bool, broadcastable to ``(B, D, H, W)``, True = a match exists (see
+            ``docs/conventions.md``); masked labels get probability 0.
+        bilateral_filter, spatial_filter: names in :data:`crfstereo.crf.filtering.FILTERS`.
+        normalization: ``"symmetric"`` (default, Krähenbühl's ``NORMALIZE_SYMMETRIC``),
+            ``"row"`` (weighted mean of the neighbours) or ``"none"`` (raw sums).
+        self_connection: include ``j = i`` in the messages (pydensecrf does; the paper's eq. 4
+            does not, hence the default False).
+
+    Returns:
+        :class:`MeanFieldResult` ``(q, logits)``, both ``(B, D, H, W)``.
+    """
+    _check_inputs(unary, image, match_mask)
+    if num_iterations < 0:
+        raise InputError(f"expected num_iterations >= 0, got {num_iterations}")
+    if normalization not in NORMALIZATIONS:
+        raise InputError(f"expected normalization in {NORMALIZATIONS}, got {normalization!r}")
+    for name in (bilateral_filter, spatial_filter):
+        if name not in FILTERS:
+            raise InputError(
+                f"expected a filter name in {sorted(FILTERS)}, got {name!r}; fix by choosing one"
+            )
+    B, D, H, W = unary.shape
+    N = H * W
+    image = image.to(unary.dtype)
+    energy = unary.permute(0, 2, 3, 1).reshape(B, N, D)  # (B, D, H, W) -> (B, N, D)
+    mask = None
+    if match_mask is not None:
+        # (.., D?, H, W) -> (B, N, D)
+        mask = match_mask.expand(B, D, H, W).permute(0, 2, 3, 1).reshape(B, N, D)
+    if compatibility is None:
+        compatibility = paper_compatibility(D, dtype=unary.dtype, device=unary.device)
+    if isinstance(compatibility, Tensor):
+        matrix = compatibility.to(unary.dtype)
+        if matrix.shape != (D, D):
+            raise InputError(
+                f"expected a ({D}, {D}) compatibility for {D} labels, got {tuple(matrix.shape)}"
+            )
+
+        def transform(message: Tensor) -> Tensor:
+            return apply_compatibility(message, matrix)
+    else:
+        transform = compatibility
+
+    weight_appearance = _label_weight(kernel_weights[0], D, unary, "w1 (appearance weight)")
+    weight_smoothness = _label_weight(kernel_weights[1], D, unary, "w2 (smoothness weight)")
+    kernels = []
+    with torch.no_grad():
+        if weight_appearance is not None and num_iterations > 0:
+            features = appearance_features(
+                image.detach(), theta_alpha=theta_alpha, theta_beta=theta_beta
+            )
+            gaussian = build_gaussian_filter(bilateral_filter, features)
+            kernels.append((gaussian, weight_appearance))
+        if weight_smoothness is not None and num_iterations > 0:
+            features = smoothness_features(image.detach(), theta_gamma=theta_gamma)
+            gaussian = build_gaussian_filter(spatial_filter, features)
+            kernels.append((gaussian, weight_smoothness))
+        kernels = [
+            (_Kernel(gaussian, normalization, self_connection, energy), weight)
+            for gaussian, weight in kernels
+        ]
+
+    fill = _masked_logit(unary.dtype)
+
+    def normalise(logits: Tensor) -> tuple[Tensor, Tensor]:
+        if mask is not None:
+            logits = logits.masked_fill(~mask, fill)
+        return logits, torch.softmax(logits, dim=-1)
+
+    logits, q = normalise(-energy)
+    for _ in range(num_iterations):
+        message = None
+        for kernel, weight in kernels:
+            term = kernel(q) * weight
+            message = term if message is None else message + term
+        if message is None:
+            break
+        logits, q = normalise(-energy - transform(message))
+    # (B, N, D) -> (B, H, W, D) -> (B, D, H, W) views
+    q = q.reshape(B, H, W, D).permute(0, 3, 1, 2)
+    logits = logits.reshape(B, H, W, D).permute(0, 3, 1, 2)
+    return MeanFieldResult(q, logits)
+
+
+@dataclass(frozen=True)
+class MeanFieldConfig:
+    """Settings of :class:`MeanFieldCRF` (saved inside checkpoints).
+
+    ``unary_scale`` is the initial ``s`` of ``U = -s * similarity``; ``appearance_weight`` and
+    ``smoothness_weight`` initialise every entry of ``w1``, ``w2``; ``compatibility`` is
+    ``"full"`` (a ``(D, D)`` matrix) or ``"toeplitz"`` (one prior over ``|i - j| <= max_offset``).
+    Both start from the paper's ``mu``. The widths are fixed (not learned), as in the paper.
+    """
+
+    num_iterations: int = 5
+    theta_alpha: float = 18.65
+    theta_beta: float = 4.39
+    theta_gamma: float = 2.13
+    appearance_weight: float = 18.68
+    smoothness_weight: float = 68.68
+    unary_scale: float = 1.0
+    compatibility: str = "full"
+    max_offset: int = 4
+    bilateral_filter: str = "permutohedral"
+    spatial_filter: str = "separable"
+    normalization: str = "symmetric"
+
+    def __post_init__(self) -> None:
+        if self.compatibility not in ("full", "toeplitz"):
+            raise InputError(
+                f"expected compatibility 'full' or 'toeplitz', got {self.compatibility!r}"
+            )
+        if self.normalization not in NORMALIZATIONS:
+            raise InputError(
+                f"expected normalization in {NORMALIZATIONS}, got {self.normalization!r}"
+            )
+        for name in (self.bilateral_filter, self.spatial_filter):
+            if name not in FILTERS:
+                raise InputError(f"expected a filter name in {sorted(FILTERS)}, got {name!r}")
+        if self.num_iterations < 0:
+            raise InputError(f"expected num_iterations >= 0, got {self.num_iterations}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class MeanFieldCRF(nn.Module):
+    """Learnable dense CRF (thin module over :func:`mean_field`).
+
+    Parameters: ``unary_scale`` ``s`` (scalar, ``U = -s * similarity``), ``appearance_weight``
+    ``w1`` and ``smoothness_weight`` ``w2`` (``(D,)`` each), and ``compatibility`` (a
+    :class:`FullCompatibility` or :class:`ToeplitzCompatibility`).
+
+    Example:
+        >>> import torch
+        >>> crf = MeanFieldCRF(MeanFieldConfig(num_iterations=2), num_labels=8)
+        >>> result = crf(torch.rand(1, 8, 12, 16), torch.rand(1, 3, 12, 16))
+        >>> result.q.shape
+        torch.Size([1, 8, 12, 16])
+    """
+
+    def __init__(self, config: MeanFieldConfig | None = None, num_labels: int = 228) -> None:
+        super().__init__()
+        config = MeanFieldConfig() if config is None else config
+        if num_labels < 1:
+            raise InputError(f"expected num_labels >= 1, got {num_labels}")
+        self.config = config
+        self.num_labels = num_labels
+        self.unary_scale = nn.Parameter(torch.tensor(float(config.unary_scale)))
+        self.appearance_weight = nn.Parameter(torch.full((num_labels,), config.appearance_weight))
+        self.smoothness_weight = nn.Parameter(torch.full((num_labels,), config.smoothness_weight))
+        if config.compatibility == "full":
+            self.compatibility = FullCompatibility(num_labels)
+        else:
+            self.compatibility = ToeplitzCompatibility(config.max_offset)
+
+    def forward(
+        self, similarity: Tensor, image: Tensor, match_mask: Tensor | None = None
+    ) -> MeanFieldResult:
+        """``similarity`` ``(B, D, H, W)`` (higher = better), ``image`` ``(B, 3, H, W)`` in
+        ``[0, 1]`` -> :class:`MeanFieldResult` ``(q, logits)``, each ``(B, D, H, W)``."""
+        if not isinstance(similarity, Tensor) or similarity.ndim != 4:
+            raise InputError(
+                "expected a similarity volume (B, D, H, W), got "
+                f"{getattr(similarity, 'shape', type(similarity).__name__)}"
+            )
+        if similarity.shape[1] != self.num_labels:
+            raise InputError(
+                f"expected {self.num_labels} labels (dim 1 of the similarity volume), got "
+                f"{similarity.shape[1]}; fix by building MeanFieldCRF(num_labels="
+                f"{similarity.shape[1]})"
+            )
+        config = self.config
+        dtype = similarity.dtype
+
+        def compatibility(message: Tensor) -> Tensor:
+            return self.compatibility(message.to(dtype))
+
+        return mean_field(
+            -self.unary_scale.to(dtype) * similarity,
+            image,
+            num_iterations=config.num_iterations,
+            theta_alpha=config.theta_alpha,
+            theta_beta=config.theta_beta,
+            theta_gamma=config.theta_gamma,
+            kernel_weights=(self.appearance_weight.to(dtype), self.smoothness_weight.to(dtype)),
+            compatibility=compatibility,
+            match_mask=match_mask,
+            bilateral_filter=config.bilateral_filter,
+            spatial_filter=config.spatial_filter,
+            normalization=config.normalization,
+        )

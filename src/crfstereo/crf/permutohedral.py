@@ -1,0 +1,310 @@
+"""Permutohedral-lattice Gaussian filtering (Adams, Baek & Davis 2010), in pure PyTorch.
+
+The lattice approximates the dense Gaussian filter
+
+    out_i = sum_j exp(-|f_i - f_j|^2 / 2) * v_j          (self term j = i included)
+
+for features ``f`` already divided by their widths. Building the lattice (embedding, hashing,
+neighbour search) happens once per image; :meth:`PermutohedralLattice.filter` then applies
+``slice o blur o splat`` to any number of value channels:
+
+- *splat*: every pixel spreads its value over the ``d + 1`` vertices of its enclosing simplex
+  with barycentric weights (a sparse ``(V, N)`` matrix ``S`` with ``d + 1`` entries per column);
+- *blur*: one ``[1/2, 1, 1/2]`` pass along each of the ``d + 1`` lattice directions, neighbours
+  found by ``searchsorted`` on the sorted vertex keys (missing neighbours contribute 0);
+- *slice*: ``S^T`` reads the blurred vertices back with the same weights, times
+  ``1 / (1 + 2^-d)`` so that a pixel sitting on a vertex receives weight 1 from itself.
+
+The blur passes do not commute where lattice vertices are missing (``B_d ... B_0`` differs from
+its transpose by up to ~25 % of the largest entry on real images), so the blur is symmetrised:
+``B = (B_d ... B_0 + B_0 ... B_d) / 2``. The filter ``S^T B S`` is then an exactly symmetric
+linear operator; the custom autograd function's backward applies the same filter to the
+gradient, which is the exact adjoint.
+
+Sparse products use ``torch.sparse.mm`` on CSR matrices (MKL on CPU, cuSPARSE on CUDA); values
+are processed in chunks of channels to bound memory. Device and dtype follow the features.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from crfstereo.errors import InputError
+
+__all__ = ["PermutohedralLattice", "permutohedral_filter"]
+
+_MAX_CODE = 2**62
+
+
+class _LatticeFilterFunction(torch.autograd.Function):
+    """``values (M, C) -> lattice filter (M, C)``; backward applies the exact adjoint."""
+
+    @staticmethod
+    def forward(ctx, values: Tensor, lattice: PermutohedralLattice) -> Tensor:  # type: ignore[override]
+        ctx.lattice = lattice
+        return lattice._apply(values)
+
+    @staticmethod
+    def backward(ctx, grad_output: Tensor):  # type: ignore[override]
+        return ctx.lattice._apply(grad_output.contiguous()), None
+
+
+class PermutohedralLattice:
+    """A permutohedral lattice built from per-pixel features, reusable for many filterings.
+
+    Args:
+        features: ``(B, F, H, W)`` float features already divided by their kernel widths (e.g.
+            ``(x / theta_alpha, y / theta_alpha, 255 r / theta_beta, ...)``). ``F >= 1``.
+        max_chunk_elements: upper bound on ``V * channels`` for one pass of the blur; channels
+            are processed in chunks so that the lattice buffers stay below it.
+
+    Example:
+        >>> import torch
+        >>> ys, xs = torch.meshgrid(torch.arange(8.0), torch.arange(8.0), indexing="ij")
+        >>> features = torch.stack([xs, ys])[None] / 2.0
+        >>> lattice = PermutohedralLattice(features)
+        >>> lattice.filter(torch.ones(1, 3, 8, 8)).shape
+        torch.Size([1, 3, 8, 8])
+    """
+
+    def __init__(self, features: Tensor, *, max_chunk_elements: int = 2**25) -> None:
+        if not isinstance(features, Tensor) or features.ndim != 4:
+            raise InputError(
+                "expected features of shape (B, F, H, W), got "
+                f"{getattr(features, 'shape', type(features).__name__)}; fix by stacking the "
+                "scaled feature maps along dim 1"
+            )
+        if not features.is_floating_point():
+            raise InputError(f"expected floating-point features, got {features.dtype}")
+        if not bool(torch.isfinite(features).all()):
+            raise InputError("expected finite features, got NaN or inf; fix by cleaning the input")
+        B, F, H, W = features.shape
+        self.batch_size, self.height, self.width = B, H, W
+        self.dimension = F
+        self.dtype = features.dtype
+        self.device = features.device
+        self.max_chunk_elements = int(max_chunk_elements)
+        self._build(features)
+
+    # ------------------------------------------------------------------ construction
+    def _build(self, features: Tensor) -> None:
+        B, F, H, W = features.shape
+        d = F
+        N = H * W
+        device = features.device
+        # (B, F, H, W) -> (B*N, F); the embedding is done in float64 so the integer keys are
+        # reproducible whatever the value dtype.
+        positions = features.permute(0, 2, 3, 1).reshape(B * N, F).to(torch.float64)
+        M = positions.shape[0]
+
+        # Elevate onto the hyperplane sum(x) = 0 of R^(d+1), scaled so that the lattice blur
+        # approximates a unit-variance Gaussian in feature units (Adams et al., sec. 3.1).
+        inverse_std = math.sqrt(2.0 / 3.0) * (d + 1)
+        index = torch.arange(d, device=device, dtype=torch.float64)
+        scale = inverse_std / torch.sqrt((index + 1) * (index + 2))
+        scaled = positions * scale  # (M, d)
+        # elevated[i] = sum_{k >= i} c_k - i * c_{i-1}
+        tail_sums = torch.flip(torch.cumsum(torch.flip(scaled, [1]), 1), [1])  # (M, d)
+        elevated = torch.zeros(M, d + 1, device=device, dtype=torch.float64)
+        elevated[:, :d] = tail_sums
+        elevated[:, 1:] -= torch.arange(1, d + 1, device=device, dtype=torch.float64) * scaled
+
+        # Nearest remainder-0 lattice point and the permutation (rank) of the residuals.
+        down = torch.floor(elevated / (d + 1)) * (d + 1)
+        up = down + (d + 1)
+        rem0 = torch.where(up - elevated < elevated - down, up, down)
+        coordinate_sum = torch.round(rem0.sum(1) / (d + 1)).to(torch.int64)  # (M,)
+        residual = elevated - rem0
+        # rank[i] = number of coordinates with a larger residual (ties broken by index)
+        greater = residual[:, None, :] > residual[:, :, None]  # (M, i, j): r_j > r_i
+        ties = (residual[:, None, :] == residual[:, :, None]) & (
+            torch.arange(d + 1, device=device)[None, :]
+            < torch.arange(d + 1, device=device)[:, None]
+        )[None]
+        rank = (greater | ties).sum(2).to(torch.int64)  # (M, d+1)
+        del greater, ties
+        rem0_int = torch.round(rem0).to(torch.int64)
+        s = coordinate_sum[:, None]
+        positive = s > 0
+        negative = s < 0
+        wrap_down = positive & (rank >= d + 1 - s)
+        wrap_up = negative & (rank < -s)
+        rem0_int = (
+            rem0_int - (d + 1) * wrap_down.to(torch.int64) + (d + 1) * wrap_up.to(torch.int64)
+        )
+        rank = rank + s
+        rank = rank - (d + 1) * wrap_down.to(torch.int64) + (d + 1) * wrap_up.to(torch.int64)
+        residual = (elevated - rem0_int.to(torch.float64)) / (d + 1)
+
+        # Barycentric weights of the d+1 simplex vertices.
+        barycentric = torch.zeros(M, d + 2, device=device, dtype=torch.float64)
+        barycentric.scatter_add_(1, d - rank, residual)
+        barycentric.scatter_add_(1, d - rank + 1, -residual)
+        barycentric[:, 0] += 1.0 + barycentric[:, d + 1]
+        weights = barycentric[:, : d + 1]  # (M, d+1), vertex k has remainder k
+
+        # Vertex keys: rem0 + canonical simplex offset of remainder k; only d coordinates are
+        # stored since they sum to zero.
+        remainders = torch.arange(d + 1, device=device)
+        # (M, k, i): key_i = rem0_i + k - (d+1) * [rank_i > d - k]
+        keys = (
+            rem0_int[:, None, :d]
+            + remainders[None, :, None]
+            - (d + 1) * (rank[:, None, :d] > (d - remainders)[None, :, None]).to(torch.int64)
+        )
+        # Mixed-radix integer code, with a margin of d+1 so that neighbours stay in range and
+        # the batch index in the most significant place.
+        low = keys.amin(dim=(0, 1)) - (d + 1)
+        high = keys.amax(dim=(0, 1)) + (d + 1)
+        radix = (high - low + 1).tolist()
+        strides = []
+        total = 1
+        for value in radix:
+            strides.append(total)
+            total *= int(value)
+        if total * B >= _MAX_CODE:
+            raise InputError(
+                f"expected features spanning a lattice of fewer than 2^62 cells, got {total * B}; "
+                "fix by using wider kernel widths or cropping the image"
+            )
+        stride_tensor = torch.tensor(strides, device=device, dtype=torch.int64)
+        batch_index = torch.arange(B, device=device).repeat_interleave(N)  # (M,)
+        codes = ((keys - low) * stride_tensor).sum(2) + (batch_index * total)[:, None]  # (M, d+1)
+        unique_codes, inverse = torch.unique(codes.reshape(-1), sorted=True, return_inverse=True)
+        V = unique_codes.shape[0]
+        self.num_vertices = V
+
+        # Neighbours along the d+1 directions: n1 = key + (-1, ..., +d at j, ..., -1).
+        neighbours = []
+        for j in range(d + 1):
+            offset = torch.full((d,), -1, device=device, dtype=torch.int64)
+            if j < d:
+                offset[j] = d
+            delta = int((offset * stride_tensor).sum())
+            pair = []
+            for sign in (1, -1):
+                target = unique_codes + sign * delta
+                position = torch.searchsorted(unique_codes, target).clamp_(max=V - 1)
+                found = unique_codes[position] == target
+                pair.append(torch.where(found, position, torch.full_like(position, V)))
+            neighbours.append(pair)
+        self._neighbours = neighbours
+
+        # Sparse splat (V, M) and slice (M, V) matrices in CSR.
+        dtype = features.dtype
+        rows = inverse.reshape(M, d + 1)  # vertex of (pixel, k)
+        pixel = torch.arange(M, device=device).repeat_interleave(d + 1)
+        weight_values = weights.reshape(-1).to(dtype)
+        self._splat = (
+            torch.sparse_coo_tensor(torch.stack([rows.reshape(-1), pixel]), weight_values, (V, M))
+            .coalesce()
+            .to_sparse_csr()
+        )
+        alpha = 1.0 / (1.0 + 2.0 ** (-d))
+        self._slice = (
+            torch.sparse_coo_tensor(
+                torch.stack([pixel, rows.reshape(-1)]), weight_values * alpha, (M, V)
+            )
+            .coalesce()
+            .to_sparse_csr()
+        )
+
+        # Self weight: s_i^T B s_i * alpha assuming every intermediate vertex of the blur paths
+        # exists; B between simplex vertices k, k' (|k - k'| = m) is 2^-m + 2^-(d+1-m), and
+        # 1 + 2^-d on the diagonal (see docs/crf.md).
+        m = (remainders[:, None] - remainders[None, :]).abs().to(torch.float64)
+        blur_between = torch.where(
+            m == 0, torch.full_like(m, 1.0 + 2.0 ** (-d)), 2.0 ** (-m) + 2.0 ** (-(d + 1 - m))
+        )
+        self_weight = torch.einsum("mk,kl,ml->m", weights, blur_between, weights) * alpha
+        # Where intermediate vertices are missing the true self weight is smaller; never let it
+        # exceed the pixel's whole response to a constant field (its degree including self).
+        degree = self._apply(torch.ones(M, 1, dtype=dtype, device=device)).reshape(M)
+        self_weight = torch.minimum(self_weight.to(dtype), degree)
+        self.self_weight = self_weight.reshape(B, N, 1)
+
+    # ------------------------------------------------------------------ filtering
+    def _blur(self, buffer: Tensor, reverse: bool) -> Tensor:
+        # buffer: (V + 1, C) with a zero last row standing for missing neighbours
+        order = range(len(self._neighbours))
+        for j in reversed(order) if reverse else order:
+            n1, n2 = self._neighbours[j]
+            blurred = buffer[:-1] + 0.5 * (buffer.index_select(0, n1) + buffer.index_select(0, n2))
+            buffer = torch.cat([blurred, buffer[-1:]], 0)
+        return buffer
+
+    def _apply(self, values: Tensor) -> Tensor:
+        """``(B*N, C)`` -> ``(B*N, C)``; no autograd (called inside the autograd function)."""
+        M, C = values.shape
+        V = self.num_vertices
+        chunk = max(1, min(C, self.max_chunk_elements // max(V, 1)))
+        outputs = []
+        for start in range(0, C, chunk):
+            part = values[:, start : start + chunk]
+            part = part.contiguous()
+            splatted = torch.sparse.mm(self._splat, part)  # (V, c)
+            buffer = torch.cat([splatted, splatted.new_zeros(1, part.shape[1])], 0)
+            forward = self._blur(buffer, reverse=False)[:-1]
+            backward = self._blur(buffer, reverse=True)[:-1]
+            blurred = torch.add(forward, backward, out=forward).mul_(0.5)
+            del backward
+            outputs.append(torch.sparse.mm(self._slice, blurred))  # (M, c)
+        return outputs[0] if len(outputs) == 1 else torch.cat(outputs, 1)
+
+    def filter_pixels(self, values: Tensor) -> Tensor:
+        """Filter values laid out pixel-major: ``(B, N, C)`` -> ``(B, N, C)``, ``N = H * W``.
+
+        This is the layout mean field uses internally (labels contiguous); self included.
+        """
+        B, N, C = values.shape
+        self._check(B, N, values)
+        flat = values.reshape(B * N, C)  # (B, N, C) -> (B*N, C)
+        if values.requires_grad:
+            out = _LatticeFilterFunction.apply(flat, self)
+        else:
+            out = self._apply(flat)
+        return out.reshape(B, N, C)
+
+    def filter(self, values: Tensor) -> Tensor:
+        """Gaussian-filter ``values`` ``(B, C, H, W)`` -> ``(B, C, H, W)``, self included."""
+        if not isinstance(values, Tensor) or values.ndim != 4:
+            raise InputError(
+                "expected values of shape (B, C, H, W), got "
+                f"{getattr(values, 'shape', type(values).__name__)}"
+            )
+        B, C, H, W = values.shape
+        if (B, H, W) != (self.batch_size, self.height, self.width):
+            raise InputError(
+                f"expected values with batch and size {(self.batch_size, self.height, self.width)}"
+                f" (those of the lattice's features), got {(B, H, W)}; fix by building the "
+                "lattice from features of the same image"
+            )
+        pixels = values.permute(0, 2, 3, 1).reshape(B, H * W, C)  # (B, C, H, W) -> (B, N, C)
+        out = self.filter_pixels(pixels)
+        return out.reshape(B, H, W, C).permute(0, 3, 1, 2).contiguous()
+
+    def _check(self, B: int, N: int, values: Tensor) -> None:
+        if (B, N) != (self.batch_size, self.height * self.width):
+            raise InputError(
+                f"expected values for {self.batch_size} image(s) of {self.height}x{self.width} "
+                f"pixels, got batch {B} with {N} pixels; fix by building the lattice from "
+                "features of the same image"
+            )
+        if values.device != self.device or values.dtype != self.dtype:
+            raise InputError(
+                f"expected values on {self.device} with dtype {self.dtype} (those of the "
+                f"lattice's features), got {values.device} / {values.dtype}; fix by calling "
+                ".to(features) on the values"
+            )
+
+
+def permutohedral_filter(values: Tensor, features: Tensor) -> Tensor:
+    """Approximate dense Gaussian filter ``(B, C, H, W) -> (B, C, H, W)`` on a permutohedral
+    lattice built from ``features`` ``(B, F, H, W)`` (already divided by the widths).
+
+    Self included: ``out_i ~ sum_j exp(-|f_i - f_j|^2 / 2) v_j``.
+    """
+    return PermutohedralLattice(features).filter(values)
