@@ -1,0 +1,16 @@
+"""DispNetCorr1D (Mayer et al. 2016), the learned end-to-end baseline of the paper's Table 1."""
+
+from crfstereo.dispnet.correlation import Correlation1D, correlation_1d
+from crfstereo.dispnet.loss import DEFAULT_LOSS_WEIGHTS, downsample_disparity, multiscale_loss
+from crfstereo.dispnet.model import DispNetConfig, DispNetCorr1D, DispNetOutput
+
+__all__ = [
+    "DEFAULT_LOSS_WEIGHTS",
+    "Correlation1D",
+    "DispNetConfig",
+    "DispNetCorr1D",
+    "DispNetOutput",
+    "correlation_1d",
+    "downsample_disparity",
+    "multiscale_loss",
+]
