@@ -1,0 +1,224 @@
+"""Nelder–Mead calibration of the dense CRF's widths and kernel weights (``crfstereo calibrate``).
+
+The paper (DESIGN.md section 3) calibrates five values — ``theta_alpha``, ``theta_beta``,
+``theta_gamma`` and the two scalar kernel weights ``w1``, ``w2`` — by Nelder–Mead on the mean
+3-pixel error of 20 training pairs. Here the search runs in log space (every value stays
+positive) with SciPy's optimiser over precomputed MC-CNN similarity volumes. Every evaluation is
+appended to a JSON-lines log; a resumed run replays the logged evaluations (Nelder–Mead is
+deterministic given its start), so an interrupted calibration continues where it stopped at the
+cost of no CRF evaluation already made.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from crfstereo.crf.mean_field import MeanFieldConfig, MeanFieldCRF
+from crfstereo.errors import InputError
+from crfstereo.readout import argmax_disparity
+
+__all__ = [
+    "CALIBRATED_FIELDS",
+    "CalibrationPair",
+    "CalibrationResult",
+    "calibrate_crf",
+    "calibration_pairs",
+    "crf_bad3",
+]
+
+# The five values the paper calibrates, in the order of the search vector.
+CALIBRATED_FIELDS = (
+    "theta_alpha",
+    "theta_beta",
+    "theta_gamma",
+    "appearance_weight",
+    "smoothness_weight",
+)
+
+
+@dataclass(frozen=True)
+class CalibrationPair:
+    """One pair's precomputed inputs: ``similarity`` ``(1, D, H, W)`` (higher = better),
+    ``match_mask`` (broadcastable bool), ``image`` ``(1, 3, H, W)`` in ``[0, 1]``, ground truth
+    ``disparity`` and ``valid_mask`` ``(H, W)``."""
+
+    name: str
+    similarity: torch.Tensor
+    match_mask: torch.Tensor
+    image: torch.Tensor
+    disparity: torch.Tensor
+    valid_mask: torch.Tensor
+
+
+@dataclass(frozen=True)
+class CalibrationResult:
+    config: MeanFieldConfig
+    objective: float
+    initial_objective: float
+    num_evaluations: int
+    history: list[dict[str, object]]
+
+
+def calibration_pairs(
+    dataset,
+    similarity_fn: Callable[[torch.Tensor, torch.Tensor, int], tuple[torch.Tensor, torch.Tensor]],
+    *,
+    num_pairs: int = 20,
+    max_disparity: int | None = None,
+    crop: tuple[int, int] | None = None,
+) -> list[CalibrationPair]:
+    """Compute the similarity volumes of the first ``num_pairs`` pairs with ground truth.
+
+    Args:
+        dataset: a crfstereo dataset.
+        similarity_fn: ``(left, right, D) -> (similarity, match_mask)`` on ``(1, 3, H, W)``.
+        num_pairs: how many pairs (fewer if the dataset has fewer).
+        max_disparity: labels per pair; default the pair's own, else 228.
+        crop: optional ``(height, width)`` centre crop to bound memory and time.
+    """
+    from crfstereo.data.transforms import center_crop
+
+    pairs = []
+    for index in range(len(dataset)):
+        if len(pairs) == num_pairs:
+            break
+        sample = dataset[index]
+        if sample.disparity is None:
+            continue
+        if crop is not None:
+            sample = center_crop(sample, *crop)
+        labels = min(max_disparity or sample.max_disparity or 228, sample.left.shape[-1] - 1)
+        with torch.inference_mode():
+            similarity, match_mask = similarity_fn(sample.left[None], sample.right[None], labels)
+        pairs.append(
+            CalibrationPair(
+                name=sample.name,
+                similarity=similarity,
+                match_mask=match_mask,
+                image=sample.left[None],
+                disparity=sample.disparity[0],
+                valid_mask=sample.valid_mask[0],
+            )
+        )
+    if not pairs:
+        raise InputError("calibration needs pairs with ground truth; the dataset has none")
+    return pairs
+
+
+@torch.inference_mode()
+def crf_bad3(config: MeanFieldConfig, pairs: Sequence[CalibrationPair]) -> float:
+    """Mean over pairs of the 3-pixel error (percent) of the CRF's argmax."""
+    errors = []
+    for pair in pairs:
+        crf = MeanFieldCRF(config, num_labels=pair.similarity.shape[1])
+        q = crf(pair.similarity, pair.image, pair.match_mask).q
+        disparity = argmax_disparity(q, pair.match_mask)[0, 0]
+        valid = pair.valid_mask
+        bad = (disparity[valid] - pair.disparity[valid]).abs() > 3
+        errors.append(100.0 * bad.float().mean().item())
+    return float(np.mean(errors))
+
+
+def _config_from(vector: np.ndarray, base: MeanFieldConfig) -> MeanFieldConfig:
+    values = {
+        name: float(math.exp(value)) for name, value in zip(CALIBRATED_FIELDS, vector, strict=True)
+    }
+    return replace(base, **values)
+
+
+def _read_log(log_path: Path | None) -> list[dict[str, object]]:
+    if log_path is None or not log_path.is_file():
+        return []
+    lines = log_path.read_text().splitlines()
+    entries = []
+    for number, line in enumerate(lines, start=1):
+        if not line.strip():
+            continue
+        try:
+            entries.append(json.loads(line))
+        except json.JSONDecodeError as error:
+            if number == len(lines):
+                break  # the last line cut by an interruption: it is simply evaluated again
+            raise InputError(f"calibration log '{log_path}' line {number} is not JSON") from error
+    return entries
+
+
+def calibrate_crf(
+    pairs: Sequence[CalibrationPair],
+    *,
+    base_config: MeanFieldConfig | None = None,
+    max_evaluations: int = 200,
+    log_path: str | Path | None = None,
+    progress: bool = True,
+    initial_step: float = 0.5,
+) -> CalibrationResult:
+    """Nelder–Mead over the five calibrated values, minimising :func:`crf_bad3`.
+
+    Args:
+        pairs: from :func:`calibration_pairs`.
+        base_config: start point and the fixed settings (iterations, filters, unary scale).
+        max_evaluations: CRF evaluations of the objective at most.
+        log_path: JSON-lines log of every evaluation; an existing log is replayed (resume).
+        initial_step: size of the initial simplex in log space (0.5 = a factor ``e^0.5``).
+    """
+    from scipy.optimize import minimize
+    from tqdm.auto import tqdm
+
+    base = MeanFieldConfig() if base_config is None else base_config
+    log_path = None if log_path is None else Path(log_path)
+    history = _read_log(log_path)
+    cache = {tuple(np.round(entry["x"], 12)): float(entry["objective"]) for entry in history}
+    start = np.array([math.log(getattr(base, name)) for name in CALIBRATED_FIELDS])
+    bar = tqdm(total=max_evaluations, disable=not progress, desc="calibrate", unit="eval")
+    best = [math.inf]
+
+    def objective(vector: np.ndarray) -> float:
+        key = tuple(np.round(vector, 12))
+        if key in cache:
+            value = cache[key]
+        else:
+            value = crf_bad3(_config_from(vector, base), pairs)
+            cache[key] = value
+            entry = {
+                "x": [float(v) for v in vector],
+                "objective": value,
+                **_config_from(vector, base).to_dict(),
+            }
+            history.append(entry)
+            if log_path is not None:
+                with open(log_path, "a") as handle:
+                    handle.write(json.dumps(entry) + "\n")
+                    handle.flush()
+        best[0] = min(best[0], value)
+        bar.update(1)
+        bar.set_postfix_str(f"bad3 {value:.2f} (best {best[0]:.2f})")
+        return value
+
+    initial_objective = objective(start)
+    simplex = np.vstack([start] + [start + initial_step * np.eye(len(start))[i] for i in range(5)])
+    result = minimize(
+        objective,
+        start,
+        method="Nelder-Mead",
+        options={
+            "maxfev": max_evaluations,
+            "initial_simplex": simplex,
+            "xatol": 1e-3,
+            "fatol": 1e-3,
+        },
+    )
+    bar.close()
+    return CalibrationResult(
+        config=_config_from(result.x, base),
+        objective=float(result.fun),
+        initial_objective=initial_objective,
+        num_evaluations=len(history),
+        history=history,
+    )
