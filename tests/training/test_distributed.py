@@ -23,7 +23,7 @@ def _free_port() -> int:
         return probe.getsockname()[1]
 
 
-def _torchrun(output: Path, *, batch_size: int, max_steps: str = "none", resume: str = "fresh"):
+def _torchrun(output: Path) -> dict[str, list[dict]]:
     environment = dict(os.environ)
     environment["PYTHONPATH"] = os.pathsep.join(
         [str(HERE), *filter(None, [environment.get("PYTHONPATH")])]
@@ -41,15 +41,15 @@ def _torchrun(output: Path, *, batch_size: int, max_steps: str = "none", resume:
         f"--master_port={_free_port()}",
         str(HERE / "ddp_worker.py"),
         str(output),
-        str(batch_size),
-        max_steps,
-        resume,
     ]
     completed = subprocess.run(
         command, env=environment, capture_output=True, text=True, timeout=120, check=False
     )
     assert completed.returncode == 0, completed.stderr[-4000:]
-    return [torch.load(output / f"rank{rank}.pt", weights_only=True) for rank in (0, 1)]
+    return {
+        phase: [torch.load(output / f"{phase}_rank{rank}.pt", weights_only=True) for rank in (0, 1)]
+        for phase in ("full", "stopped", "resumed")
+    }
 
 
 def _single_process(output: Path, *, batch_size: int):
@@ -70,8 +70,9 @@ def _single_process(output: Path, *, batch_size: int):
 
 
 @pytest.mark.slow
-def test_two_gloo_ranks_match_single_process_with_effective_batch(tmp_path):
-    rank0, rank1 = _torchrun(tmp_path / "ddp", batch_size=2)
+def test_two_gloo_ranks_match_single_process_and_resume_exactly(tmp_path):
+    runs = _torchrun(tmp_path / "ddp")
+    rank0, rank1 = runs["full"]
     # Both ranks hold the same parameters, bit for bit.
     for key, value in rank0["model"].items():
         assert torch.equal(value, rank1["model"][key]), key
@@ -83,16 +84,16 @@ def test_two_gloo_ranks_match_single_process_with_effective_batch(tmp_path):
     single_losses = [row["loss"] for row in single.log if "loss" in row]
     assert len(ddp_losses) == 8
     assert ddp_losses == pytest.approx(single_losses, rel=1e-5, abs=1e-6)
-    # Only rank 0 wrote files.
-    names = {path.name for path in (tmp_path / "ddp").iterdir()}
-    assert {"checkpoint.pt", "last.pt", "log.csv"} <= names
+    # Only rank 0 wrote files, and nothing but the expected ones.
+    names = {path.name for path in (tmp_path / "ddp" / "full").iterdir()}
+    assert names == {"checkpoint.pt", "last.pt", "log.csv"}
 
-    # A DDP run stopped mid-epoch and resumed equals the uninterrupted DDP run.
-    _torchrun(tmp_path / "stopped", batch_size=2, max_steps="5")
-    resumed0, resumed1 = _torchrun(tmp_path / "stopped", batch_size=2, resume="resume")
-    for key, value in rank0["model"].items():
-        assert torch.equal(resumed0["model"][key], value), key
-        assert torch.equal(resumed1["model"][key], value), key
+    # The DDP run stopped after 5 steps (mid-epoch) and resumed equals the uninterrupted one.
+    assert len([row for row in runs["stopped"][0]["log"] if "loss" in row]) == 5
+    for resumed in runs["resumed"]:
+        for key, value in rank0["model"].items():
+            assert torch.equal(resumed["model"][key], value), key
+        assert resumed["log"] == rank0["log"]
 
 
 def test_single_process_context_without_torchrun(monkeypatch):

@@ -416,10 +416,20 @@ def _train(
                 loss_count += 1
                 bar.update(1)
                 if global_step % config.log_every == 0:
-                    mean_loss = float(all_reduce_mean(loss, context))
+                    # Loss and logged values are averaged over ranks, so every rank logs the same.
+                    value_names = list(values)
+                    logged = torch.stack(
+                        [loss.detach().to(torch.float64)]
+                        + [
+                            torch.as_tensor(_as_float(values[name]), dtype=torch.float64)
+                            for name in value_names
+                        ]
+                    ).to(context.device)
+                    logged = all_reduce_mean(logged, context).tolist()
+                    mean_loss = logged[0]
                     row = {"epoch": epoch, "step": global_step, "split": "train", "loss": mean_loss}
                     row["learning_rate"] = optimizer.param_groups[0]["lr"]
-                    row.update({key: _as_float(value) for key, value in values.items()})
+                    row.update(dict(zip(value_names, logged[1:], strict=True)))
                     logger.log(row)
                     bar.set_postfix(loss=f"{mean_loss:.4g}")
                 if global_step % config.checkpoint_every == 0:
