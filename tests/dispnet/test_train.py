@@ -1,0 +1,119 @@
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from crfstereo.dispnet import (
+    DatasetSpec,
+    DispNetConfig,
+    DispNetCorr1D,
+    evaluate_dispnet,
+    load_dispnet,
+    save_dispnet_weights,
+    train_dispnet,
+)
+from crfstereo.errors import InputError
+from crfstereo.training import TrainConfig
+
+TINY = DispNetConfig(max_displacement=4, width_multiplier=0.0625)
+SYNTHETIC = DatasetSpec(
+    "synthetic", None, {"num_samples": 4, "height": 48, "width": 80, "max_disparity": 12}
+)
+
+
+def _config(tmp_path, **changes):
+    options = dict(
+        epochs=2,
+        batch_size=2,
+        crop=(32, 64),
+        learning_rate=1e-3,
+        seed=0,
+        checkpoint_every=100,
+        output_dir=str(tmp_path / "run"),
+        device="cpu",
+        monitor="bad3",
+    )
+    options.update(changes)
+    return TrainConfig(**options)
+
+
+def test_train_dispnet_from_registry_names_and_reload(tmp_path):
+    validation = DatasetSpec(
+        "synthetic",
+        None,
+        {"num_samples": 2, "height": 48, "width": 80, "max_disparity": 12, "seed": 7},
+    )
+    result = train_dispnet(
+        _config(tmp_path),
+        train_datasets=[SYNTHETIC, SYNTHETIC],
+        val_datasets=validation,
+        model_config=TINY,
+        progress=False,
+    )
+    assert result.global_step == 8 and result.epochs_completed == 2  # 8 pairs, batch 2
+    rows = [row for row in result.log if row["split"] == "val"]
+    assert len(rows) == 2 and {"bad1", "bad3", "d1", "epe"} <= set(rows[0])
+    assert all(0 <= row["bad3"] <= 100 for row in rows)
+    assert "epe_pr1" in result.log[0]
+
+    model = load_dispnet(tmp_path / "run" / "best.pt")
+    assert model.config == TINY and not model.training
+    left, right = torch.rand(2, 1, 3, 40, 60)
+    with torch.no_grad():
+        torch.testing.assert_close(model(left, right), result.model.eval()(left, right))
+
+    path = save_dispnet_weights(model, tmp_path / "dispnet.safetensors")
+    again = load_dispnet(path)
+    with torch.no_grad():
+        torch.testing.assert_close(again(left, right), model(left, right))
+
+    # Resume after the end is a no-op that reproduces the same parameters.
+    resumed = train_dispnet(
+        _config(tmp_path),
+        train_datasets=[SYNTHETIC, SYNTHETIC],
+        model_config=TINY,
+        resume=True,
+        progress=False,
+    )
+    for key, value in resumed.model.state_dict().items():
+        assert torch.equal(value, result.model.state_dict()[key])
+
+
+def test_evaluate_dispnet_metrics_of_a_perfect_model():
+    from crfstereo.data.synthetic import SyntheticStereo
+
+    dataset = SyntheticStereo(num_samples=2, height=32, width=48, max_disparity=8)
+
+    class Oracle(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.anchor = torch.nn.Parameter(torch.zeros(()))
+            self.calls = 0
+
+        def forward(self, left, right):
+            sample = dataset[self.calls]
+            self.calls += 1
+            return sample.disparity[None]
+
+    metrics = evaluate_dispnet(Oracle(), dataset)
+    assert metrics["bad1"] == 0 and metrics["bad3"] == 0 and math.isclose(metrics["epe"], 0)
+
+
+def test_load_dispnet_errors(tmp_path):
+    with pytest.raises(InputError, match="missing.pt"):
+        load_dispnet(tmp_path / "missing.pt")
+    from crfstereo.training import save_checkpoint
+
+    save_checkpoint(tmp_path / "other.pt", {"model": {}})
+    with pytest.raises(InputError, match="model_config"):
+        load_dispnet(tmp_path / "other.pt")
+    with pytest.raises(InputError, match="config"):
+        train_dispnet(
+            _config(tmp_path),
+            train_datasets=SYNTHETIC,
+            model_config=DispNetConfig(),
+            initial_weights=save_dispnet_weights(DispNetCorr1D(TINY), tmp_path / "t.safetensors"),
+            progress=False,
+        )
