@@ -3,14 +3,8 @@ import torch
 from torch import nn
 
 from crfstereo.errors import InputError
-from crfstereo.pipeline import (
-    PIPELINES,
-    CostVolume,
-    StereoPipeline,
-    WinnerTakeAll,
-    build_pipeline,
-    check_pair,
-)
+from crfstereo.pipeline import PIPELINES, StereoPipeline, build_pipeline, check_pair
+from crfstereo.stages import CostVolume, WinnerTakeAll
 
 
 def _pair(disparity: int = 3, height: int = 24, width: int = 40):

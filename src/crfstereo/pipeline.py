@@ -14,51 +14,31 @@ pipelines of the CLI; :data:`PIPELINES` lists them. Layouts: ``docs/conventions.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
+from importlib import resources
 
 import torch
 from torch import nn
 
-from crfstereo.cost.classical import census_cost
 from crfstereo.errors import InputError
-from crfstereo.readout import parabola_subpixel, winner_take_all
+from crfstereo.stages import (
+    CensusCostStage,
+    CostVolume,
+    CRFRegularizer,
+    MCCNNCostStage,
+    WinnerTakeAll,
+)
 
 __all__ = [
     "CostVolume",
     "StereoPipeline",
-    "CensusCostStage",
-    "WinnerTakeAll",
     "PIPELINES",
     "build_pipeline",
     "pipeline_names",
     "check_pair",
 ]
-
-
-@dataclass(frozen=True)
-class CostVolume:
-    """A left-referenced **cost** volume (lower is better) with its match mask.
-
-    Attributes:
-        cost: ``(B, D, H, W)``.
-        match_mask: bool, broadcastable to ``cost``; True where ``x - d >= 0``.
-        right_cost: the right-referenced volume ``(B, D, H, W)`` when a stage needs it (the
-            left-right check), else ``None``.
-        right_match_mask: its mask (True where ``x + d <= W - 1``).
-    """
-
-    cost: torch.Tensor
-    match_mask: torch.Tensor
-    right_cost: torch.Tensor | None = None
-    right_match_mask: torch.Tensor | None = None
-
-    @property
-    def max_disparity(self) -> int:
-        return self.cost.shape[1]
-
-    def with_cost(self, cost: torch.Tensor, right_cost: torch.Tensor | None = None) -> CostVolume:
-        return replace(self, cost=cost, right_cost=right_cost)
 
 
 def check_pair(left: torch.Tensor, right: torch.Tensor, max_disparity: int) -> None:
@@ -80,32 +60,6 @@ def check_pair(left: torch.Tensor, right: torch.Tensor, max_disparity: int) -> N
             f"expected 0 < max-disparity < image width {width}, got {max_disparity}; pass the "
             "number of disparity labels to search (e.g. --max-disparity 128)"
         )
-
-
-class CensusCostStage(nn.Module):
-    """Census cost (``crfstereo.cost.classical``) as a pipeline cost stage."""
-
-    def __init__(self, *, window: tuple[int, int] = (7, 9)) -> None:
-        super().__init__()
-        self.window = window
-
-    def forward(self, left: torch.Tensor, right: torch.Tensor, max_disparity: int) -> CostVolume:
-        cost, match_mask = census_cost(left, right, max_disparity, window=self.window)
-        return CostVolume(cost=cost, match_mask=match_mask)
-
-
-class WinnerTakeAll(nn.Module):
-    """Read-out: winner-take-all on the cost, optionally with parabola subpixel refinement."""
-
-    def __init__(self, *, subpixel: bool = True) -> None:
-        super().__init__()
-        self.subpixel = subpixel
-
-    def forward(self, volume: CostVolume, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
-        disparity = winner_take_all(volume.cost, volume.match_mask)
-        if self.subpixel:
-            disparity = parabola_subpixel(volume.cost, disparity, volume.match_mask)
-        return disparity
 
 
 class StereoPipeline(nn.Module):
@@ -163,6 +117,78 @@ def _build_census(*, weights: str | None = None, preset: str | None = None, post
     return StereoPipeline(cost=CensusCostStage(), readout=WinnerTakeAll(), name="census")
 
 
+DEFAULT_WEIGHTS = "mccnn-fast-kitti2012"
+# The CRF settings the crf pipelines use unless told otherwise (written by `crfstereo calibrate`).
+DEFAULT_CRF_CONFIG = "crf-default.json"
+
+
+def _mccnn_cost(weights: str | None, *, both_views: bool = False) -> MCCNNCostStage:
+    from crfstereo.cost import MCCNNCost, load_mccnn
+
+    network = load_mccnn(weights or DEFAULT_WEIGHTS)
+    return MCCNNCostStage(MCCNNCost(network, border_fix=True), both_views=both_views)
+
+
+def load_crf_config(path: str | None = None):
+    """The :class:`~crfstereo.crf.MeanFieldConfig` in ``path`` (JSON, as written by
+    ``crfstereo calibrate``), else the packaged default, else the paper's values."""
+    from crfstereo.crf import MeanFieldConfig
+
+    if path is None:
+        packaged = resources.files("crfstereo") / "weights" / DEFAULT_CRF_CONFIG
+        if not packaged.is_file():
+            return MeanFieldConfig()
+        text = packaged.read_text()
+    else:
+        try:
+            text = open(path).read()
+        except OSError as error:
+            raise InputError(f"cannot read CRF config '{path}': {error.strerror}") from error
+    try:
+        values = json.loads(text)
+        values = values.get("config", values)
+        return MeanFieldConfig(**values)
+    except (json.JSONDecodeError, TypeError) as error:
+        raise InputError(f"'{path}' is not a CRF config JSON ({error})") from error
+
+
+class _LazyCRF(nn.Module):
+    """A :class:`~crfstereo.crf.MeanFieldCRF` built for the label count of the first volume it
+    sees (``--max-disparity`` is only known at run time)."""
+
+    def __init__(self, config) -> None:
+        super().__init__()
+        self.config = config
+        self.crfs = nn.ModuleDict()
+
+    def forward(self, similarity, image, match_mask):
+        from crfstereo.crf import MeanFieldCRF
+
+        key = str(similarity.shape[1])
+        if key not in self.crfs:
+            self.crfs[key] = MeanFieldCRF(self.config, num_labels=similarity.shape[1]).to(
+                similarity.device
+            )
+        return self.crfs[key](similarity, image, match_mask)
+
+
+def _build_wta(*, weights: str | None = None, preset: str | None = None, post: bool = True):
+    del preset, post  # raw cost: no SGM, no post-processing
+    return StereoPipeline(
+        cost=_mccnn_cost(weights), readout=WinnerTakeAll(subpixel=False), name="wta"
+    )
+
+
+def _build_crf(*, weights: str | None = None, preset: str | None = None, post: bool = True):
+    del preset, post  # post-processing arrives with the crf-sgm pipeline
+    return StereoPipeline(
+        cost=_mccnn_cost(weights),
+        regularizer=CRFRegularizer(_LazyCRF(load_crf_config())),
+        readout=WinnerTakeAll(subpixel=True),
+        name="crf",
+    )
+
+
 def _build_opencv_sgbm(*, weights: str | None = None, preset: str | None = None, post: bool = True):
     del weights, preset, post  # OpenCV's own cost, aggregation and filtering
     from crfstereo.opencv_sgbm import OpenCVSGBM
@@ -171,6 +197,10 @@ def _build_opencv_sgbm(*, weights: str | None = None, preset: str | None = None,
 
 
 PIPELINES: dict[str, PipelineSpec] = {
+    "wta": PipelineSpec(_build_wta, "MC-CNN cost + winner-take-all on the raw volume"),
+    "crf": PipelineSpec(
+        _build_crf, "MC-CNN cost + dense CRF (mean field) + argmax with subpixel refinement"
+    ),
     "census": PipelineSpec(
         _build_census, "census cost + winner-take-all + subpixel (classical, no weights)"
     ),

@@ -1,0 +1,133 @@
+"""Pipeline stages: thin modules adapting each operator to the ``cost -> regularizer -> readout``
+protocol of :class:`crfstereo.pipeline.StereoPipeline`.
+
+- cost stages: ``forward(left, right, max_disparity) -> CostVolume``;
+- regularizers: ``forward(volume, left, right) -> CostVolume``;
+- read-outs: ``forward(volume, left, right) -> disparity (B, 1, H, W)``.
+
+Every :class:`CostVolume` holds a **cost** (lower is better); see ``docs/conventions.md``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import torch
+from torch import nn
+
+from crfstereo.cost.classical import census_cost
+from crfstereo.readout import parabola_subpixel, winner_take_all
+
+__all__ = [
+    "CostVolume",
+    "CensusCostStage",
+    "MCCNNCostStage",
+    "CRFRegularizer",
+    "WinnerTakeAll",
+]
+
+
+@dataclass(frozen=True)
+class CostVolume:
+    """A left-referenced **cost** volume (lower is better) with its match mask.
+
+    Attributes:
+        cost: ``(B, D, H, W)``.
+        match_mask: bool, broadcastable to ``cost``; True where ``x - d >= 0``.
+        right_cost: the right-referenced volume ``(B, D, H, W)`` when a stage needs it (the
+            left-right check), else ``None``.
+        right_match_mask: its mask (True where ``x + d <= W - 1``).
+    """
+
+    cost: torch.Tensor
+    match_mask: torch.Tensor
+    right_cost: torch.Tensor | None = None
+    right_match_mask: torch.Tensor | None = None
+
+    @property
+    def max_disparity(self) -> int:
+        return self.cost.shape[1]
+
+    def with_cost(self, cost: torch.Tensor, right_cost: torch.Tensor | None = None) -> CostVolume:
+        return replace(self, cost=cost, right_cost=right_cost)
+
+
+class CensusCostStage(nn.Module):
+    """Census cost (``crfstereo.cost.classical``) as a pipeline cost stage."""
+
+    def __init__(self, *, window: tuple[int, int] = (7, 9)) -> None:
+        super().__init__()
+        self.window = window
+
+    def forward(self, left: torch.Tensor, right: torch.Tensor, max_disparity: int) -> CostVolume:
+        cost, match_mask = census_cost(left, right, max_disparity, window=self.window)
+        return CostVolume(cost=cost, match_mask=match_mask)
+
+
+class MCCNNCostStage(nn.Module):
+    """MC-CNN cost ``-<P_L(p), P_R(p - d)>`` with the original border fix.
+
+    Args:
+        cost: a :class:`crfstereo.cost.MCCNNCost`.
+        both_views: also compute the right-referenced volume (for the left-right check), from
+            the same descriptor pass.
+    """
+
+    def __init__(self, cost: nn.Module, *, both_views: bool = False) -> None:
+        super().__init__()
+        self.matching_cost = cost
+        self.both_views = both_views
+
+    def forward(self, left: torch.Tensor, right: torch.Tensor, max_disparity: int) -> CostVolume:
+        if not self.both_views:
+            result = self.matching_cost(left, right, max_disparity)
+            return CostVolume(cost=result.cost, match_mask=result.match_mask)
+        volumes = self.matching_cost.both(left, right, max_disparity)
+        return CostVolume(
+            cost=volumes.left.cost,
+            match_mask=volumes.left.match_mask,
+            right_cost=volumes.right.cost,
+            right_match_mask=volumes.right.match_mask,
+        )
+
+
+class CRFRegularizer(nn.Module):
+    """Dense CRF on the cost: similarity ``-cost`` -> marginals ``Q`` -> cost ``-log Q``.
+
+    ``-log Q`` (clamped at ``-log 1e-30`` so it stays finite) is the cost the next stage (SGM or
+    winner-take-all) sees; its argmin is the CRF's argmax. The right-referenced volume, when
+    present, is regularised with the right image as the appearance guide.
+
+    Args:
+        crf: a :class:`crfstereo.crf.MeanFieldCRF` (its ``num_labels`` must match the volume).
+    """
+
+    def __init__(self, crf: nn.Module) -> None:
+        super().__init__()
+        self.crf = crf
+
+    def _regularize(self, cost: torch.Tensor, image: torch.Tensor, mask: torch.Tensor):
+        result = self.crf(-cost, image, mask)
+        log_q = torch.log_softmax(result.logits, dim=1)
+        return (-log_q).clamp(max=69.0).contiguous()  # 69 ≈ -log(1e-30)
+
+    def forward(self, volume: CostVolume, left: torch.Tensor, right: torch.Tensor) -> CostVolume:
+        cost = self._regularize(volume.cost, left, volume.match_mask)
+        right_cost = None
+        if volume.right_cost is not None:
+            right_cost = self._regularize(volume.right_cost, right, volume.right_match_mask)
+        return volume.with_cost(cost, right_cost)
+
+
+class WinnerTakeAll(nn.Module):
+    """Read-out: winner-take-all on the cost, optionally with parabola subpixel refinement."""
+
+    def __init__(self, *, subpixel: bool = True) -> None:
+        super().__init__()
+        self.subpixel = subpixel
+
+    def forward(self, volume: CostVolume, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+        disparity = winner_take_all(volume.cost, volume.match_mask)
+        if self.subpixel:
+            disparity = parabola_subpixel(volume.cost, disparity, volume.match_mask)
+        return disparity
