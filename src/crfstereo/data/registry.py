@@ -23,11 +23,17 @@ from crfstereo.errors import InputError
 __all__ = ["DATASETS", "build_dataset"]
 
 
+# What `--dataset synthetic` gives without options: a small, fixed validation set.
+SYNTHETIC_DEFAULTS = {"num_samples": 8, "height": 256, "width": 512, "max_disparity": 64, "seed": 0}
+
+
 def _synthetic(root: str | os.PathLike | None = None, **options) -> Dataset:
-    """``crfstereo.data.synthetic.SyntheticStereo(**options)``; ``root`` is ignored."""
+    """``crfstereo.data.synthetic.SyntheticStereo`` with :data:`SYNTHETIC_DEFAULTS` for the
+    options not given; ``root`` is ignored; ``split`` is ignored (every seed is its own set)."""
     from crfstereo.data.synthetic import SyntheticStereo  # lazy: optional module
 
-    return SyntheticStereo(**options)
+    options.pop("split", None)
+    return SyntheticStereo(**{**SYNTHETIC_DEFAULTS, **options})
 
 
 DATASETS: dict[str, Callable[..., Dataset]] = {
