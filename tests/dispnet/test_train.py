@@ -31,6 +31,7 @@ def _config(tmp_path, **changes):
         learning_rate=1e-3,
         seed=0,
         checkpoint_every=100,
+        log_every=1,
         output_dir=str(tmp_path / "run"),
         device="cpu",
         monitor="bad3",
