@@ -243,14 +243,16 @@ class _AdaptivePenaltyTables:
         d2 = torch.where(inside, d2, torch.full_like(d2, self.outside))
         both_small = (d1 < self.threshold) & (d2 < self.threshold)
         both_large = (d1 > self.threshold) & (d2 > self.threshold)
-        kind = 2 - 2 * both_small.long() - both_large.long()
-        p1 = self.p1[kind]
-        p1_v = self.p1_over_v[kind]
-        p2 = self.p2[kind]
+
+        def lookup(table: torch.Tensor) -> torch.Tensor:
+            # torch.where, not table[kind]: advanced indexing is far slower on CPU here.
+            return torch.where(both_small, table[0], torch.where(both_large, table[1], table[2]))
+
+        p1, p2 = lookup(self.p1), lookup(self.p2)
         if (dy, dx) == (1, 0):  # downward pass: d-1 -> d uses P1 / V
-            return p1_v, p1, p2
+            return lookup(self.p1_over_v), p1, p2
         if (dy, dx) == (-1, 0):  # upward pass: d+1 -> d uses P1 / V
-            return p1, p1_v, p2
+            return p1, lookup(self.p1_over_v), p2
         return p1, p1, p2
 
 

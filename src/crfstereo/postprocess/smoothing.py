@@ -1,0 +1,94 @@
+"""MC-CNN's final smoothing: a 5x5 median and a thresholded Gaussian ("bilateral") filter."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+
+from crfstereo.errors import InputError
+
+__all__ = ["median_filter", "thresholded_gaussian_filter", "gaussian_window"]
+
+
+def _check(disparity: torch.Tensor) -> None:
+    if not isinstance(disparity, torch.Tensor) or disparity.dim() != 4 or disparity.shape[1] != 1:
+        shape = tuple(disparity.shape) if isinstance(disparity, torch.Tensor) else disparity
+        raise InputError(f"expected a disparity of shape (B, 1, H, W), got {shape}")
+
+
+def median_filter(disparity: torch.Tensor, *, kernel_size: int = 5) -> torch.Tensor:
+    """Median over a square window clipped at the image border (``median2d``).
+
+    The in-image values of the window are sorted and element ``n // 2`` is taken (for an even
+    count near the border: the upper of the two middle values).
+
+    Args:
+        disparity: ``(B, 1, H, W)``.
+        kernel_size: odd window size (5 in MC-CNN).
+
+    Returns:
+        ``(B, 1, H, W)``.
+    """
+    _check(disparity)
+    if kernel_size < 1 or kernel_size % 2 == 0:
+        raise InputError(f"expected an odd positive kernel_size, got {kernel_size}")
+    B, _, H, W = disparity.shape
+    radius = kernel_size // 2
+    padded = F.pad(disparity, (radius,) * 4, value=float("inf"))
+    windows = F.unfold(padded, kernel_size)  # (B, 1, H+2r, W+2r) -> (B, k*k, H*W)
+    inside = F.unfold(F.pad(torch.ones_like(disparity), (radius,) * 4), kernel_size)
+    count = inside.sum(dim=1).long()  # (B, H*W)
+    ordered = windows.sort(dim=1).values
+    median = ordered.gather(1, (count // 2).unsqueeze(1))  # (B, 1, H*W)
+    return median.view(B, 1, H, W)
+
+
+def gaussian_window(sigma: float) -> torch.Tensor:
+    """Unnormalised Gaussian weights ``exp(-(x^2 + y^2) / (2 sigma^2))`` on a
+    ``(2 ceil(3 sigma) + 1)^2`` window, float32 (the original's ``gaussian(sigma)``)."""
+    radius = math.ceil(sigma * 3)
+    offsets = torch.arange(-radius, radius + 1, dtype=torch.float64)
+    squared = offsets.view(-1, 1) ** 2 + offsets.view(1, -1) ** 2
+    return torch.exp(-squared / (2 * sigma * sigma)).to(torch.float32)
+
+
+def thresholded_gaussian_filter(
+    disparity: torch.Tensor, *, sigma: float, threshold: float
+) -> torch.Tensor:
+    """Gaussian-weighted mean over in-image neighbours whose disparity differs by < threshold.
+
+    MC-CNN's "bilateral" step (``mean2d``): weights from :func:`gaussian_window` (``sigma =
+    blur_sigma``), only pixels ``q`` inside the image with ``|d(q) - d(p)| < threshold``
+    (``blur_t``) contribute; the result is ``sum w d / sum w``.
+
+    Args:
+        disparity: ``(B, 1, H, W)``.
+        sigma: ``blur_sigma`` in pixels.
+        threshold: ``blur_t`` in pixels of disparity.
+
+    Returns:
+        ``(B, 1, H, W)``.
+    """
+    _check(disparity)
+    if sigma <= 0:
+        raise InputError(f"expected sigma > 0, got {sigma}")
+    B, _, H, W = disparity.shape
+    window = gaussian_window(sigma).to(disparity.device, disparity.dtype)
+    radius = window.shape[0] // 2
+    size = window.shape[0]
+    values = disparity[:, 0]  # (B, 1, H, W) -> (B, H, W)
+    padded = F.pad(values, (radius, radius, radius, radius))
+    inside = F.pad(torch.ones_like(values, dtype=torch.bool), (radius,) * 4)
+    total = torch.zeros_like(values)
+    weight = torch.zeros_like(values)
+    for row in range(size):
+        # (B, H, W + 2r) rows shifted by (row - r) -> windows (B, H, W, size) along x.
+        shifted = padded[:, row : row + H].unfold(2, size, 1)
+        shifted_inside = inside[:, row : row + H].unfold(2, size, 1)
+        keep = shifted_inside & ((shifted - values.unsqueeze(-1)).abs() < threshold)
+        weights = torch.where(keep, window[row], torch.zeros_like(shifted))
+        total += (weights * shifted).sum(dim=-1)
+        weight += weights.sum(dim=-1)
+    return (total / weight).unsqueeze(1)
