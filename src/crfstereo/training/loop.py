@@ -509,7 +509,8 @@ def _initial_state(
     path = checkpoint_path if resume is True else Path(resume)
     if resume is True and not path.exists():
         return fresh
-    checkpoint = load_checkpoint(path, map_location=context.device)
+    # On the CPU: RNG states must stay CPU tensors; load_state_dict moves the rest to the device.
+    checkpoint = load_checkpoint(path, map_location="cpu")
     saved = TrainConfig.from_dict(checkpoint["config"]).to_dict()
     current = config.to_dict()
     changed = sorted(

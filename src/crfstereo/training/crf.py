@@ -1,0 +1,271 @@
+"""End-to-end training of MC-CNN + dense CRF (the paper's contribution; DESIGN.md section 3).
+
+Stage 1 trains the CRF alone with MC-CNN frozen (Adagrad, learning rate 0.1, the paper's 30
+epochs); stage 2 trains both jointly (the paper's 50 more epochs), the CNN at its own, smaller
+learning rate. Both stages run :func:`crfstereo.training.train` (random crops, validation of the
+1-px and 3-px errors every epoch, atomic resumable checkpoints, CSV logs, DDP under
+``torchrun``), each in its own sub-folder of ``output_dir`` (``crf/`` and ``joint/``); stage 2
+starts from stage 1's final weights. The loss is CE or PL on the CRF's marginals plus
+``alpha * H(Q)`` (:mod:`crfstereo.losses`).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from crfstereo.crf.mean_field import MeanFieldConfig, MeanFieldCRF
+from crfstereo.errors import InputError
+from crfstereo.losses import disparity_distribution_loss
+from crfstereo.training.loop import TrainConfig, TrainResult, train
+
+__all__ = [
+    "StereoCRFNet",
+    "CRFTrainingConfig",
+    "train_stereo_crf",
+    "evaluate_stereo_crf",
+    "save_stereo_crf",
+    "load_stereo_crf",
+]
+
+FORMAT = "crfstereo.mccnn-crf/1"
+
+
+class StereoCRFNet(nn.Module):
+    """MC-CNN and the dense CRF as one network.
+
+    ``forward(left, right) -> (logits, match_mask)``: ``(B, 3, H, W)`` pair in ``[0, 1]`` ->
+    CRF logits ``(B, D, H, W)`` (a **score**: ``log_softmax`` gives ``log Q``) and the match mask.
+
+    Args:
+        network: the MC-CNN descriptor network (:class:`crfstereo.cost.MCCNNFast`).
+        crf_config: the CRF's settings.
+        num_labels: ``D``, the disparity labels the CRF is built for.
+    """
+
+    def __init__(self, network: nn.Module, crf_config: MeanFieldConfig, num_labels: int) -> None:
+        super().__init__()
+        from crfstereo.cost import MCCNNCost
+
+        self.network = network
+        self.cost = MCCNNCost(network, border_fix=True)
+        self.crf = MeanFieldCRF(crf_config, num_labels=num_labels)
+        self.num_labels = num_labels
+
+    def forward(self, left: torch.Tensor, right: torch.Tensor):
+        volume = self.cost(left, right, self.num_labels)
+        result = self.crf(volume.similarity, left, volume.match_mask)
+        return result.logits, volume.match_mask
+
+
+@dataclass(frozen=True)
+class CRFTrainingConfig:
+    """Settings of :func:`train_stereo_crf` (saved with the weights).
+
+    Attributes:
+        weights: the MC-CNN to start from (registered name or path).
+        num_labels: ``D``.
+        crf: initial CRF settings (e.g. from ``crfstereo calibrate``).
+        loss: ``"pl"`` or ``"ce"``; ``entropy_weight``: alpha of ``H(Q)`` (paper 0.1).
+        crf_epochs, joint_epochs: the two stages (paper: 30 and 50; 0 skips a stage).
+        crf_learning_rate: Adagrad learning rate of the CRF parameters (paper 0.1).
+        cnn_learning_rate: learning rate of MC-CNN in the joint stage.
+        loop: the loop settings shared by both stages (crop, batch, seed, output_dir, ...).
+    """
+
+    weights: str = "mccnn-fast-kitti2012"
+    num_labels: int = 228
+    crf: MeanFieldConfig = field(default_factory=MeanFieldConfig)
+    loss: str = "pl"
+    entropy_weight: float = 0.1
+    crf_epochs: int = 30
+    joint_epochs: int = 50
+    crf_learning_rate: float = 0.1
+    cnn_learning_rate: float = 1e-3
+    loop: TrainConfig = field(
+        default_factory=lambda: TrainConfig(
+            epochs=1,
+            batch_size=1,
+            crop=(256, 512),
+            optimizer="adagrad",
+            learning_rate=0.1,
+            checkpoint_every=50,
+            monitor="bad3",
+            output_dir="runs/crf",
+        )
+    )
+
+
+def _loss_fn(config: CRFTrainingConfig):
+    def loss_fn(model: nn.Module, batch: dict[str, Any]):
+        if batch["disparity"] is None:
+            raise InputError(
+                f"expected training pairs with ground truth, got {batch['name']}; choose a "
+                "split with disparity maps"
+            )
+        logits, _ = model(batch["left"], batch["right"])
+        mask = batch["valid_mask"]
+        if batch.get("nonoccluded_mask") is not None:
+            mask = mask & batch["nonoccluded_mask"]  # the paper excludes occluded pixels
+        loss = disparity_distribution_loss(
+            torch.log_softmax(logits, dim=1),
+            batch["disparity"],
+            mask,
+            kind=config.loss,
+            entropy_weight=config.entropy_weight,
+        )
+        return loss
+
+    return loss_fn
+
+
+@torch.no_grad()
+def evaluate_stereo_crf(model: nn.Module, dataset, *, max_pairs: int | None = None):
+    """Mean over pairs of ``bad1`` and ``bad3`` (percent) of the CRF's argmax, whole images."""
+    from crfstereo.metrics import aggregate_metrics, disparity_metrics
+    from crfstereo.readout import argmax_disparity
+
+    device = next(model.parameters()).device
+    was_training = model.training
+    model.eval()
+    scores = []
+    try:
+        count = len(dataset) if max_pairs is None else min(max_pairs, len(dataset))
+        for index in range(count):
+            sample = dataset[index]
+            if sample.disparity is None:
+                continue
+            logits, mask = model(sample.left[None].to(device), sample.right[None].to(device))
+            disparity = argmax_disparity(logits, mask)[0].cpu()
+            scores.append(disparity_metrics(disparity, sample.disparity, sample.valid_mask))
+    finally:
+        model.train(was_training)
+    if not scores:
+        raise InputError("expected validation pairs with ground truth, got none")
+    mean = aggregate_metrics(scores)["mean_over_images"]
+    return {"bad3": mean.bad3, "bad1": mean.bad1}
+
+
+def train_stereo_crf(
+    config: CRFTrainingConfig,
+    train_dataset,
+    *,
+    val_dataset=None,
+    resume: bool = False,
+    progress: bool = True,
+    max_val_pairs: int | None = None,
+) -> tuple[StereoCRFNet, list[TrainResult]]:
+    """Run stage 1 (CRF only) then stage 2 (joint); returns the model and each stage's result.
+
+    A resumed call (``resume=True``) continues the stage that was interrupted; a finished stage
+    is not trained again (its checkpoint is loaded).
+    """
+    from crfstereo.cost import load_mccnn
+
+    model = StereoCRFNet(load_mccnn(config.weights), config.crf, config.num_labels)
+    output = Path(config.loop.output_dir)
+    loss_fn = _loss_fn(config)
+    evaluate = None
+    if val_dataset is not None:
+
+        def evaluate(network, data):
+            return evaluate_stereo_crf(network, data, max_pairs=max_val_pairs)
+
+    results = []
+    stages = [("crf", config.crf_epochs, False), ("joint", config.joint_epochs, True)]
+    for name, epochs, joint in stages:
+        if epochs == 0:
+            continue
+        for parameter in model.network.parameters():
+            parameter.requires_grad_(joint)
+        groups = [{"params": list(model.crf.parameters()), "lr": config.crf_learning_rate}]
+        if joint:
+            groups.append(
+                {"params": list(model.network.parameters()), "lr": config.cnn_learning_rate}
+            )
+        loop = replace(config.loop, epochs=epochs, output_dir=str(output / name))
+        result = train(
+            model,
+            loss_fn,
+            train_dataset,
+            config=loop,
+            val_dataset=val_dataset,
+            evaluate_fn=evaluate,
+            resume=resume,
+            progress=progress,
+            parameter_groups=groups,
+            metadata={"crf_training_config": _config_dict(config)},
+        )
+        model = result.model
+        results.append(result)
+    return model, results
+
+
+def _config_dict(config: CRFTrainingConfig) -> dict[str, Any]:
+    values = asdict(config)
+    return json.loads(json.dumps(values))
+
+
+def save_stereo_crf(path: str | Path, model: StereoCRFNet, *, origin: str = "") -> Path:
+    """Write the fine-tuned MC-CNN and the CRF to one safetensors file (with both configs)."""
+    path = Path(path)
+    tensors = {
+        f"network.{key}": value.detach().cpu().contiguous()
+        for key, value in model.network.state_dict().items()
+    }
+    tensors.update(
+        {
+            f"crf.{key}": value.detach().cpu().contiguous()
+            for key, value in model.crf.state_dict().items()
+        }
+    )
+    metadata = {
+        "format": FORMAT,
+        "mccnn_config": json.dumps(asdict(model.network.config)),
+        "crf_config": json.dumps(model.crf.config.to_dict()),
+        "num_labels": str(model.num_labels),
+        "origin": origin,
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temporary = path.with_name(path.name + ".tmp")
+    save_file(tensors, str(temporary), metadata=metadata)
+    temporary.replace(path)
+    return path
+
+
+def load_stereo_crf(path: str | Path) -> StereoCRFNet:
+    """Inverse of :func:`save_stereo_crf`."""
+    from safetensors import safe_open
+
+    from crfstereo.cost import MCCNNConfig, MCCNNFast
+
+    path = Path(path)
+    try:
+        with safe_open(str(path), framework="pt") as handle:
+            metadata = handle.metadata() or {}
+        tensors = load_file(str(path))
+    except Exception as error:  # safetensors raises several types for a bad file
+        raise InputError(
+            f"cannot read '{path}' as a crfstereo MC-CNN + CRF file: {error}"
+        ) from error
+    if metadata.get("format") != FORMAT:
+        raise InputError(
+            f"'{path}' is not an MC-CNN + CRF file (format {metadata.get('format')!r}, expected "
+            f"{FORMAT!r}); MC-CNN-only weights go to --weights of the wta/sgm pipelines"
+        )
+    network = MCCNNFast(MCCNNConfig(**json.loads(metadata["mccnn_config"])))
+    crf_config = MeanFieldConfig(**json.loads(metadata["crf_config"]))
+    model = StereoCRFNet(network, crf_config, int(metadata["num_labels"]))
+    model.network.load_state_dict(
+        {k[len("network.") :]: v for k, v in tensors.items() if k.startswith("network.")}
+    )
+    model.crf.load_state_dict(
+        {k[len("crf.") :]: v for k, v in tensors.items() if k.startswith("crf.")}
+    )
+    return model

@@ -1,0 +1,79 @@
+from dataclasses import replace
+
+import pytest
+import torch
+
+from crfstereo.crf.mean_field import MeanFieldConfig
+from crfstereo.data.synthetic import SyntheticStereo
+from crfstereo.errors import InputError
+from crfstereo.training.crf import (
+    CRFTrainingConfig,
+    evaluate_stereo_crf,
+    load_stereo_crf,
+    save_stereo_crf,
+    train_stereo_crf,
+)
+from crfstereo.training.loop import TrainConfig
+
+
+def _config(tmp_path, **changes):
+    loop = TrainConfig(
+        epochs=1, batch_size=1, crop=(24, 40), optimizer="adagrad", learning_rate=0.1,
+        checkpoint_every=1, output_dir=str(tmp_path / "run"), tensorboard=False, seed=0,
+    )  # fmt: skip
+    config = CRFTrainingConfig(
+        num_labels=8,
+        crf=MeanFieldConfig(num_iterations=2, unary_scale=10.0),
+        crf_epochs=1,
+        joint_epochs=1,
+        loop=loop,
+    )
+    return replace(config, **changes)
+
+
+@pytest.fixture(scope="module")
+def data():
+    return SyntheticStereo(num_samples=2, height=28, width=44, max_disparity=8, seed=3)
+
+
+def test_stage_one_freezes_mccnn_and_stage_two_trains_it(tmp_path, data):
+    from crfstereo.cost import load_mccnn
+
+    initial = {k: v.clone() for k, v in load_mccnn("mccnn-fast-kitti2012").state_dict().items()}
+    model, results = train_stereo_crf(
+        _config(tmp_path, joint_epochs=0), data, val_dataset=data, progress=False
+    )
+    assert len(results) == 1 and "bad3" in results[0].validation
+    for key, value in model.network.state_dict().items():
+        assert torch.equal(value, initial[key]), key  # frozen in the CRF-only stage
+    assert not torch.allclose(model.crf.appearance_weight, torch.full((8,), 18.68))
+
+    model, results = train_stereo_crf(_config(tmp_path / "joint"), data, progress=False)
+    changed = [
+        key
+        for key, value in model.network.state_dict().items()
+        if not torch.equal(value, initial[key])
+    ]
+    assert len(results) == 2 and changed
+
+
+def test_save_and_load_round_trip(tmp_path, data):
+    model, _ = train_stereo_crf(_config(tmp_path, joint_epochs=0), data, progress=False)
+    path = save_stereo_crf(tmp_path / "model.safetensors", model, origin="test")
+    loaded = load_stereo_crf(path)
+    sample = data[0]
+    with torch.no_grad():
+        expected = model(sample.left[None], sample.right[None])[0]
+        actual = loaded(sample.left[None], sample.right[None])[0]
+    assert torch.allclose(expected, actual)
+    assert evaluate_stereo_crf(loaded, data).keys() == {"bad1", "bad3"}
+
+
+def test_load_rejects_other_files(tmp_path):
+    from crfstereo.cost import weights
+
+    with pytest.raises(InputError, match="not an MC-CNN \\+ CRF file"):
+        load_stereo_crf(weights.weights_path("mccnn-fast-kitti2012"))
+    (tmp_path / "junk.safetensors").write_bytes(b"junk")
+    with pytest.raises(InputError, match="cannot read"):
+        load_stereo_crf(tmp_path / "junk.safetensors")
