@@ -249,3 +249,16 @@ def test_frozen_parameters_stay_fixed(tmp_path):
         progress=False,
     )
     assert torch.equal(model.features.weight, before)
+
+
+def test_resuming_a_finished_max_steps_run_takes_no_step(tmp_path):
+    first = _run(_config(tmp_path, "stopped", max_steps=4))
+    again = _run(_config(tmp_path, "stopped", max_steps=4), resume=True)
+    assert again.global_step == first.global_step == 4
+    _assert_same_parameters(again.model, first.model)
+
+
+def test_worker_processes_give_the_same_result(tmp_path):
+    reference = _run(_config(tmp_path, "main_process", epochs=2))
+    with_workers = _run(_config(tmp_path, "workers", epochs=2, num_workers=2))
+    _assert_same_parameters(with_workers.model, reference.model)

@@ -395,6 +395,9 @@ def _train(
             for batch in loader:
                 if step_in_epoch >= steps_per_epoch:
                     break
+                if config.max_steps is not None and global_step >= config.max_steps:
+                    stopped_early = True  # resumed a run that had already reached max_steps
+                    break
                 batch = _to_device(batch, context.device)
                 factor = config.lr_gamma ** sum(m <= global_step for m in config.lr_milestones)
                 for group in optimizer.param_groups:
