@@ -31,6 +31,7 @@ __all__ = [
     "calibrate_crf",
     "calibration_pairs",
     "crf_bad3",
+    "run_calibration",
 ]
 
 # The five values the paper calibrates, in the order of the search vector.
@@ -222,3 +223,56 @@ def calibrate_crf(
         num_evaluations=len(history),
         history=history,
     )
+
+
+def run_calibration(
+    dataset,
+    *,
+    weights: str = "mccnn-fast-kitti2012",
+    base_config: MeanFieldConfig | None = None,
+    num_pairs: int = 20,
+    max_disparity: int | None = None,
+    crop: tuple[int, int] | None = None,
+    max_evaluations: int = 200,
+    log_path: str | Path | None = None,
+    output: str | Path | None = None,
+    progress: bool = True,
+) -> CalibrationResult:
+    """``crfstereo calibrate``: MC-CNN volumes of ``num_pairs`` pairs, Nelder–Mead, and the CRF
+    config written to ``output`` (JSON ``{"config": ..., "objective": ..., ...}``, which
+    ``--crf-config`` and the ``crf`` pipelines read)."""
+    from crfstereo.cost import MCCNNCost, load_mccnn
+
+    cost = MCCNNCost(load_mccnn(weights), border_fix=True)
+
+    def similarity(left, right, labels):
+        result = cost(left, right, labels)
+        return result.similarity, result.match_mask
+
+    pairs = calibration_pairs(
+        dataset, similarity, num_pairs=num_pairs, max_disparity=max_disparity, crop=crop
+    )
+    result = calibrate_crf(
+        pairs,
+        base_config=base_config,
+        max_evaluations=max_evaluations,
+        log_path=log_path,
+        progress=progress,
+    )
+    if output is not None:
+        payload = {
+            "config": result.config.to_dict(),
+            "objective": result.objective,
+            "objective_name": "mean bad3 (percent) of the CRF argmax",
+            "initial_objective": result.initial_objective,
+            "num_evaluations": result.num_evaluations,
+            "pairs": [pair.name for pair in pairs],
+            "weights": weights,
+            "crop": list(crop) if crop else None,
+        }
+        path = Path(output)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        temporary = path.with_name(path.name + ".tmp")
+        temporary.write_text(json.dumps(payload, indent=2) + "\n")
+        temporary.replace(path)
+    return result

@@ -31,6 +31,43 @@ def _positive_float(text: str) -> float:
     return value
 
 
+def _size(text: str) -> tuple[int, int]:
+    try:
+        height, width = (int(part) for part in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected HEIGHTxWIDTH, e.g. 256x512, got {text}"
+        ) from None
+    if height <= 0 or width <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive HEIGHTxWIDTH, got {text}")
+    return height, width
+
+
+def _datasets(args: argparse.Namespace, split: str | None):
+    """The ``--dataset``/``--root`` dataset (``split`` applied), plus ``--synthetic N`` pairs."""
+    from torch.utils.data import ConcatDataset
+
+    from crfstereo.data import build_dataset
+
+    parts = []
+    if args.dataset:
+        options = {"split": split} if split else {}
+        parts.append(build_dataset(args.dataset, args.root, **options))
+    if getattr(args, "synthetic", 0):
+        parts.append(
+            build_dataset(
+                "synthetic",
+                None,
+                num_samples=args.synthetic,
+                max_disparity=args.max_disparity or 64,
+                seed=args.seed,
+            )
+        )
+    if not parts:
+        raise InputError("expected --dataset NAME --root DIR and/or --synthetic N")
+    return parts[0] if len(parts) == 1 else ConcatDataset(parts)
+
+
 def _print_json(payload: object) -> None:
     print(json.dumps(payload, indent=2, sort_keys=False))
 
@@ -166,6 +203,83 @@ def _cmd_table(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_calibrate(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from crfstereo.calibration import run_calibration
+    from crfstereo.pipeline import load_crf_config
+
+    base = load_crf_config(args.crf_config)
+    if args.iterations is not None:
+        base = replace(base, num_iterations=args.iterations)
+    if args.unary_scale is not None:
+        base = replace(base, unary_scale=args.unary_scale)
+    result = run_calibration(
+        _datasets(args, args.split),
+        weights=args.weights,
+        base_config=base,
+        num_pairs=args.num_pairs,
+        max_disparity=args.max_disparity,
+        crop=args.crop,
+        max_evaluations=args.max_evaluations,
+        log_path=args.log,
+        output=args.output,
+    )
+    config = result.config
+    print(
+        f"bad3 {result.initial_objective:.2f} % -> {result.objective:.2f} % after "
+        f"{result.num_evaluations} evaluations: theta_alpha {config.theta_alpha:.3g}, "
+        f"theta_beta {config.theta_beta:.3g}, theta_gamma {config.theta_gamma:.3g}, "
+        f"w1 {config.appearance_weight:.3g}, w2 {config.smoothness_weight:.3g}"
+    )
+    print(f"wrote {args.output}")
+    return 0
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from crfstereo.pipeline import load_crf_config
+    from crfstereo.training.crf import CRFTrainingConfig, save_stereo_crf, train_stereo_crf
+
+    defaults = CRFTrainingConfig()
+    loop = replace(
+        defaults.loop,
+        crop=args.crop,
+        batch_size=args.batch_size,
+        seed=args.seed,
+        output_dir=args.output,
+        max_steps=args.max_steps,
+        checkpoint_every=args.checkpoint_every,
+    )
+    config = CRFTrainingConfig(
+        weights=args.weights,
+        num_labels=args.max_disparity or defaults.num_labels,
+        crf=load_crf_config(args.crf_config),
+        loss=args.loss,
+        entropy_weight=args.entropy_weight,
+        crf_epochs=args.crf_epochs,
+        joint_epochs=args.joint_epochs,
+        crf_learning_rate=args.crf_learning_rate,
+        cnn_learning_rate=args.cnn_learning_rate,
+        loop=loop,
+    )
+    train_data = _datasets(args, args.split)
+    val_data = None
+    if args.val_split and args.dataset:
+        from crfstereo.data import build_dataset
+
+        val_data = build_dataset(args.dataset, args.root, split=args.val_split)
+    model, results = train_stereo_crf(
+        config, train_data, val_dataset=val_data, resume=args.resume, max_val_pairs=args.val_pairs
+    )
+    path = save_stereo_crf(Path(args.output) / "model.safetensors", model, origin="crfstereo train")
+    for result in results:
+        print(f"{result.output_dir}: {result.global_step} steps, validation {result.validation}")
+    print(f"wrote {path}")
+    return 0
+
+
 # --- parser ----------------------------------------------------------------------------------
 
 
@@ -242,6 +356,62 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--output", default="demo-output", help="output folder")
     demo.add_argument("--pipeline", help="main pipeline (default: the best available)")
     demo.set_defaults(handler=_cmd_demo)
+
+    calibrate = commands.add_parser(
+        "calibrate",
+        help="Nelder-Mead calibration of the CRF widths and kernel weights on training pairs",
+        description="Minimises the mean 3-pixel error of the CRF's argmax over N training pairs "
+        "(the paper: 20) over theta_alpha, theta_beta, theta_gamma, w1, w2. Every evaluation is "
+        "logged to --log; running again with the same log resumes.",
+    )
+    calibrate.add_argument("--dataset", help="dataset name, e.g. kitti2015")
+    calibrate.add_argument("--root", help="dataset root folder")
+    calibrate.add_argument("--split", default=None, help="split (default: all; e.g. train)")
+    calibrate.add_argument("--synthetic", type=int, default=0, help="add N synthetic pairs")
+    calibrate.add_argument("--num-pairs", type=_positive_int, default=20)
+    calibrate.add_argument("--weights", default="mccnn-fast-kitti2012", help="MC-CNN weights")
+    calibrate.add_argument("--crf-config", help="start from this CRF config JSON")
+    calibrate.add_argument("--max-disparity", type=_positive_int, help="labels (default: dataset)")
+    calibrate.add_argument("--crop", type=_size, help="centre crop HEIGHTxWIDTH per pair")
+    calibrate.add_argument("--iterations", type=_positive_int, help="mean-field iterations")
+    calibrate.add_argument("--unary-scale", type=_positive_float, help="s in U = -s * similarity")
+    calibrate.add_argument("--max-evaluations", type=_positive_int, default=200)
+    calibrate.add_argument("--seed", type=int, default=0, help="seed of the synthetic pairs")
+    calibrate.add_argument("--log", default="calibration.jsonl", help="evaluation log (resume)")
+    calibrate.add_argument("--output", default="crf.json", help="calibrated CRF config JSON")
+    calibrate.set_defaults(handler=_cmd_calibrate)
+
+    train = commands.add_parser(
+        "train",
+        help="train MC-CNN + CRF end to end (CRF-only stage, then joint)",
+        description="Stage 1 trains the CRF with MC-CNN frozen (Adagrad, lr 0.1), stage 2 both "
+        "jointly; random crops, validation every epoch, atomic resumable checkpoints in "
+        "--output/{crf,joint}, CSV logs; writes --output/model.safetensors. Launch with torchrun "
+        "for DDP.",
+    )
+    train.add_argument("--dataset", help="dataset name, e.g. kitti2015")
+    train.add_argument("--root", help="dataset root folder")
+    train.add_argument("--split", default="train", help="training split (default train)")
+    train.add_argument("--val-split", default="val", help="validation split (default val)")
+    train.add_argument("--val-pairs", type=_positive_int, help="validate on at most N pairs")
+    train.add_argument("--synthetic", type=int, default=0, help="add N synthetic pairs")
+    train.add_argument("--weights", default="mccnn-fast-kitti2012", help="MC-CNN to start from")
+    train.add_argument("--crf-config", help="initial CRF config JSON (e.g. from calibrate)")
+    train.add_argument("--max-disparity", type=_positive_int, help="labels D (default 228)")
+    train.add_argument("--loss", choices=("pl", "ce"), default="pl")
+    train.add_argument("--entropy-weight", type=float, default=0.1)
+    train.add_argument("--crf-epochs", type=int, default=30)
+    train.add_argument("--joint-epochs", type=int, default=50)
+    train.add_argument("--crf-learning-rate", type=_positive_float, default=0.1)
+    train.add_argument("--cnn-learning-rate", type=_positive_float, default=1e-3)
+    train.add_argument("--crop", type=_size, default=(256, 512), help="HEIGHTxWIDTH crops")
+    train.add_argument("--batch-size", type=_positive_int, default=1)
+    train.add_argument("--max-steps", type=_positive_int, help="stop after N steps per stage")
+    train.add_argument("--checkpoint-every", type=_positive_int, default=50)
+    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--output", default="runs/crf", help="output folder")
+    train.add_argument("--resume", action="store_true", help="continue an interrupted run")
+    train.set_defaults(handler=_cmd_train)
 
     table = commands.add_parser(
         "table",
