@@ -179,13 +179,44 @@ def _build_wta(*, weights: str | None = None, preset: str | None = None, post: b
     )
 
 
+class _TrainedCRF(nn.Module):
+    """A CRF trained for a fixed number of labels; any other count is a user error."""
+
+    def __init__(self, crf: nn.Module, source: str) -> None:
+        super().__init__()
+        self.crf = crf
+        self.source = source
+
+    def forward(self, similarity, image, match_mask):
+        if similarity.shape[1] != self.crf.num_labels:
+            raise InputError(
+                f"the CRF in '{self.source}' was trained for {self.crf.num_labels} disparity "
+                f"labels, got {similarity.shape[1]}; run with --max-disparity "
+                f"{self.crf.num_labels}"
+            )
+        return self.crf(similarity, image, match_mask)
+
+
+def _crf_parts(weights: str | None, *, both_views: bool = False):
+    """``(cost stage, CRF regularizer)``: from an MC-CNN + CRF file written by
+    ``crfstereo train`` (``weights`` names one), else the MC-CNN ``weights`` with the packaged
+    calibrated CRF settings."""
+    from crfstereo.training.crf import is_stereo_crf_file, load_stereo_crf
+
+    if weights is not None and is_stereo_crf_file(weights):
+        from crfstereo.cost import MCCNNCost
+
+        model = load_stereo_crf(weights)
+        cost = MCCNNCostStage(MCCNNCost(model.network, border_fix=True), both_views=both_views)
+        return cost, CRFRegularizer(_TrainedCRF(model.crf, str(weights)))
+    return _mccnn_cost(weights, both_views=both_views), CRFRegularizer(_LazyCRF(load_crf_config()))
+
+
 def _build_crf(*, weights: str | None = None, preset: str | None = None, post: bool = True):
     del preset, post  # post-processing arrives with the crf-sgm pipeline
+    cost, regularizer = _crf_parts(weights)
     return StereoPipeline(
-        cost=_mccnn_cost(weights),
-        regularizer=CRFRegularizer(_LazyCRF(load_crf_config())),
-        readout=WinnerTakeAll(subpixel=True),
-        name="crf",
+        cost=cost, regularizer=regularizer, readout=WinnerTakeAll(subpixel=True), name="crf"
     )
 
 

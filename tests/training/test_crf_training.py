@@ -77,3 +77,17 @@ def test_load_rejects_other_files(tmp_path):
     (tmp_path / "junk.safetensors").write_bytes(b"junk")
     with pytest.raises(InputError, match="cannot read"):
         load_stereo_crf(tmp_path / "junk.safetensors")
+
+
+def test_crf_pipeline_runs_a_trained_file_and_checks_its_label_count(tmp_path, data):
+    from crfstereo.pipeline import build_pipeline
+
+    model, _ = train_stereo_crf(_config(tmp_path, joint_epochs=0), data, progress=False)
+    path = save_stereo_crf(tmp_path / "model.safetensors", model)
+    pipeline = build_pipeline("crf", weights=str(path))
+    sample = data[0]
+    with torch.no_grad():
+        disparity = pipeline(sample.left[None], sample.right[None], 8)
+    assert disparity.shape == (1, 1, 28, 44) and torch.isfinite(disparity).all()
+    with pytest.raises(InputError, match="trained for 8 disparity labels"):
+        pipeline(sample.left[None], sample.right[None], 6)

@@ -32,6 +32,7 @@ __all__ = [
     "evaluate_stereo_crf",
     "save_stereo_crf",
     "load_stereo_crf",
+    "is_stereo_crf_file",
 ]
 
 FORMAT = "crfstereo.mccnn-crf/1"
@@ -237,6 +238,20 @@ def save_stereo_crf(path: str | Path, model: StereoCRFNet, *, origin: str = "") 
     save_file(tensors, str(temporary), metadata=metadata)
     temporary.replace(path)
     return path
+
+
+def is_stereo_crf_file(path: str | Path) -> bool:
+    """True when ``path`` is a safetensors file written by :func:`save_stereo_crf`."""
+    from safetensors import safe_open
+
+    path = Path(path)
+    if path.suffix != ".safetensors" or not path.is_file():
+        return False
+    try:
+        with safe_open(str(path), framework="pt") as handle:
+            return (handle.metadata() or {}).get("format") == FORMAT
+    except Exception:  # not a readable safetensors file: not ours
+        return False
 
 
 def load_stereo_crf(path: str | Path) -> StereoCRFNet:
