@@ -9,12 +9,16 @@ itself, ``(B, N, 1)`` or a scalar) so that mean field can exclude the self-conne
 - ``"brute-force"``: the exact ``N x N`` kernel, chunked; ``O(N^2)``, for tests and tiny images;
 - ``"separable"``: exact spatial Gaussian (features must be ``(x / theta, y / theta)``), as two
   1-D convolutions truncated at 4 widths;
-- ``"permutohedral"``: the permutohedral lattice (approximate; any features).
+- ``"permutohedral"``: the permutohedral lattice (approximate; any features), blur symmetrised
+  so that the filter is an exactly symmetric operator;
+- ``"permutohedral-onepass"``: the same lattice blurred in one direction order (Krähenbühl's
+  variant): half the blur cost, slightly asymmetric, exact adjoint in the backward pass.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from functools import partial
 from typing import Protocol
 
 from torch import Tensor
@@ -41,6 +45,7 @@ FILTERS: dict[str, Callable[[Tensor], GaussianFilter]] = {
     "brute-force": BruteForceGaussian,
     "separable": SeparableGaussian,
     "permutohedral": PermutohedralLattice,
+    "permutohedral-onepass": partial(PermutohedralLattice, symmetric=False),
 }
 
 

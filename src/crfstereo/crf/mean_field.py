@@ -84,7 +84,7 @@ def appearance_features(image: Tensor, *, theta_alpha: float, theta_beta: float)
 
 
 def smoothness_features(image: Tensor, *, theta_gamma: float) -> Tensor:
-    """``(B, C, H, W)`` -> ``(B, 2, H, W)`` spatial features ``(x / theta_gamma, y / theta_gamma)``."""
+    """``(B, C, H, W)`` -> ``(B, 2, H, W)`` features ``(x / theta_gamma, y / theta_gamma)``."""
     B, _, H, W = image.shape
     xs, ys = _pixel_grid(B, H, W, image)
     return torch.cat([xs / theta_gamma, ys / theta_gamma], 1)

@@ -28,6 +28,7 @@ are processed in chunks of channels to bound memory. Device and dtype follow the
 from __future__ import annotations
 
 import math
+import warnings
 
 import torch
 from torch import Tensor
@@ -49,7 +50,7 @@ class _LatticeFilterFunction(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad_output: Tensor):  # type: ignore[override]
-        return ctx.lattice._apply(grad_output.contiguous()), None
+        return ctx.lattice._apply(grad_output.contiguous(), transpose=True), None
 
 
 class PermutohedralLattice:
@@ -58,6 +59,9 @@ class PermutohedralLattice:
     Args:
         features: ``(B, F, H, W)`` float features already divided by their kernel widths (e.g.
             ``(x / theta_alpha, y / theta_alpha, 255 r / theta_beta, ...)``). ``F >= 1``.
+        symmetric: average the blur in both direction orders (an exactly symmetric filter, twice
+            the blur cost); False blurs in one order like Krähenbühl's code (the backward pass
+            then applies the reverse order, the exact adjoint).
         max_chunk_elements: upper bound on ``V * channels`` for one pass of the blur; channels
             are processed in chunks so that the lattice buffers stay below it.
 
@@ -70,7 +74,9 @@ class PermutohedralLattice:
         torch.Size([1, 3, 8, 8])
     """
 
-    def __init__(self, features: Tensor, *, max_chunk_elements: int = 2**25) -> None:
+    def __init__(
+        self, features: Tensor, *, symmetric: bool = True, max_chunk_elements: int = 2**25
+    ) -> None:
         if not isinstance(features, Tensor) or features.ndim != 4:
             raise InputError(
                 "expected features of shape (B, F, H, W), got "
@@ -87,7 +93,11 @@ class PermutohedralLattice:
         self.dtype = features.dtype
         self.device = features.device
         self.max_chunk_elements = int(max_chunk_elements)
-        self._build(features)
+        self.symmetric = bool(symmetric)
+        with warnings.catch_warnings():
+            # torch's "sparse CSR is beta" / "invariant checks disabled" notices
+            warnings.filterwarnings("ignore", message=".*[Ss]parse.*", category=UserWarning)
+            self._build(features)
 
     # ------------------------------------------------------------------ construction
     def _build(self, features: Tensor) -> None:
@@ -227,32 +237,63 @@ class PermutohedralLattice:
         self.self_weight = self_weight.reshape(B, N, 1)
 
     # ------------------------------------------------------------------ filtering
-    def _blur(self, buffer: Tensor, reverse: bool) -> Tensor:
-        # buffer: (V + 1, C) with a zero last row standing for missing neighbours
-        order = range(len(self._neighbours))
-        for j in reversed(order) if reverse else order:
-            n1, n2 = self._neighbours[j]
-            blurred = buffer[:-1] + 0.5 * (buffer.index_select(0, n1) + buffer.index_select(0, n2))
-            buffer = torch.cat([blurred, buffer[-1:]], 0)
-        return buffer
+    def _blur(self, source: Tensor, work: Tensor, spare: Tensor, reverse: bool) -> Tensor:
+        """Blur ``source`` ``(V + 1, c)`` (zero last row) along the d + 1 directions.
 
-    def _apply(self, values: Tensor) -> Tensor:
-        """``(B*N, C)`` -> ``(B*N, C)``; no autograd (called inside the autograd function)."""
+        ``work`` and ``spare`` are preallocated ``(V + 1, c)`` buffers with zero last rows; the
+        result lands in one of them (returned). ``source`` is left untouched.
+        """
+        order = range(len(self._neighbours))
+        current = source
+        targets = (work, spare)
+        for step, j in enumerate(reversed(order) if reverse else order):
+            n1, n2 = self._neighbours[j]
+            target = targets[step % 2]
+            body = target[:-1]
+            torch.index_select(current, 0, n1, out=self._gather)
+            torch.add(current[:-1], self._gather, alpha=0.5, out=body)
+            torch.index_select(current, 0, n2, out=self._gather)
+            body.add_(self._gather, alpha=0.5)
+            current = target
+        return current
+
+    def _apply(self, values: Tensor, *, transpose: bool = False) -> Tensor:
+        """``(B*N, C)`` -> ``(B*N, C)``; no autograd (called inside the autograd function).
+
+        ``transpose`` applies the adjoint (only differs from the forward when not symmetric).
+        """
         M, C = values.shape
         V = self.num_vertices
         chunk = max(1, min(C, self.max_chunk_elements // max(V, 1)))
-        outputs = []
+        out = None if chunk >= C else values.new_empty(M, C)
+
+        def buffer(c: int) -> Tensor:
+            block = values.new_empty(V + 1, c)
+            block[-1].zero_()
+            return block
+
         for start in range(0, C, chunk):
             part = values[:, start : start + chunk]
-            part = part.contiguous()
-            splatted = torch.sparse.mm(self._splat, part)  # (V, c)
-            buffer = torch.cat([splatted, splatted.new_zeros(1, part.shape[1])], 0)
-            forward = self._blur(buffer, reverse=False)[:-1]
-            backward = self._blur(buffer, reverse=True)[:-1]
-            blurred = torch.add(forward, backward, out=forward).mul_(0.5)
-            del backward
-            outputs.append(torch.sparse.mm(self._slice, blurred))  # (M, c)
-        return outputs[0] if len(outputs) == 1 else torch.cat(outputs, 1)
+            c = part.shape[1]
+            if not part.is_contiguous():
+                part = part.contiguous()
+            source = buffer(c)
+            source[:-1].copy_(torch.sparse.mm(self._splat, part))  # (V, c)
+            work, spare = buffer(c), buffer(c)
+            self._gather = values.new_empty(V, c)
+            result = self._blur(source, work, spare, reverse=transpose and not self.symmetric)
+            if self.symmetric:
+                total = result
+                other = spare if total is work else work
+                second = self._blur(source, other, source, reverse=True)
+                total.add_(second).mul_(0.5)
+                result = total
+            del self._gather
+            sliced = torch.sparse.mm(self._slice, result[:-1])  # (M, c)
+            if out is None:
+                return sliced
+            out[:, start : start + c] = sliced
+        return out
 
     def filter_pixels(self, values: Tensor) -> Tensor:
         """Filter values laid out pixel-major: ``(B, N, C)`` -> ``(B, N, C)``, ``N = H * W``.

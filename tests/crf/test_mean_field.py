@@ -1,0 +1,220 @@
+import pytest
+import torch
+
+from crfstereo.crf import (
+    MeanFieldConfig,
+    MeanFieldCRF,
+    ToeplitzCompatibility,
+    appearance_features,
+    mean_field,
+    paper_compatibility,
+    smoothness_features,
+)
+from crfstereo.errors import InputError
+
+
+def _match_mask(num_labels, width):
+    # left-referenced: label d has a match where x - d >= 0
+    return (torch.arange(width)[None, :] - torch.arange(num_labels)[:, None] >= 0)[None, :, None]
+
+
+def _reference_mean_field(unary, image, *, iterations, weights, mu, mask, thetas):
+    """Explicit N x N kernels, zeroed diagonal, symmetric normalisation, energy space."""
+    B, D, H, W = unary.shape
+    kernels = []
+    for features in (
+        appearance_features(image, theta_alpha=thetas[0], theta_beta=thetas[1]),
+        smoothness_features(image, theta_gamma=thetas[2]),
+    ):
+        points = features[0].reshape(features.shape[1], -1).T
+        kernel = torch.exp(-0.5 * torch.cdist(points, points).square())
+        kernel.fill_diagonal_(0.0)
+        scale = kernel.sum(1).clamp_min(1e-2).rsqrt()
+        kernels.append(scale[:, None] * kernel * scale[None, :])
+    energy = unary[0].reshape(D, -1).T  # (N, D)
+    valid = mask.expand(B, D, H, W)[0].reshape(D, -1).T
+    logits = (-energy).masked_fill(~valid, -1e9)
+    q = torch.softmax(logits, 1)
+    for _ in range(iterations):
+        message = weights[0] * (kernels[0] @ q) + weights[1] * (kernels[1] @ q)
+        logits = (-energy - message @ mu.T).masked_fill(~valid, -1e9)
+        q = torch.softmax(logits, 1)
+    return q.T.reshape(1, D, H, W)
+
+
+def test_matches_explicit_reference(crop):
+    torch.manual_seed(0)
+    image = crop(150, 250, 10, 14)
+    D = 6
+    unary = torch.randn(1, D, 10, 14, dtype=torch.float64) * 2
+    mask = _match_mask(D, 14)
+    mu = paper_compatibility(D, dtype=torch.float64)
+    q = mean_field(
+        unary,
+        image,
+        num_iterations=3,
+        kernel_weights=(2.0, 1.5),
+        compatibility=mu,
+        match_mask=mask,
+        bilateral_filter="brute-force",
+        spatial_filter="brute-force",
+    ).q
+    reference = _reference_mean_field(
+        unary,
+        image,
+        iterations=3,
+        weights=(2.0, 1.5),
+        mu=mu,
+        mask=mask,
+        thetas=(18.65, 4.39, 2.13),
+    )
+    torch.testing.assert_close(q, reference)
+    separable = mean_field(
+        unary,
+        image,
+        num_iterations=3,
+        kernel_weights=(2.0, 1.5),
+        compatibility=mu,
+        match_mask=mask,
+        bilateral_filter="brute-force",
+    ).q
+    torch.testing.assert_close(separable, reference, atol=1e-3, rtol=0)
+
+
+def test_permutohedral_close_to_brute_force(crop):
+    torch.manual_seed(1)
+    image = crop(200, 300, 24, 32)
+    unary = torch.randn(1, 16, 24, 32, dtype=torch.float64) * 2
+    kwargs = dict(num_iterations=5, kernel_weights=(3.0, 3.0), match_mask=_match_mask(16, 32))
+    fast = mean_field(unary, image, **kwargs).q
+    exact = mean_field(unary, image, bilateral_filter="brute-force", **kwargs).q
+    # measured (docs/crf.md): mean |dQ| 0.0018, argmax agreement 98.3 %; single ambiguous pixels
+    # can flip (max |dQ| 0.72), so the bound is on the mean and the agreement
+    assert (fast - exact).abs().mean() < 0.005
+    assert (fast.argmax(1) == exact.argmax(1)).double().mean() > 0.97
+
+
+def test_outputs_are_normalised_masked_and_finite(crop):
+    torch.manual_seed(2)
+    image = crop(0, 0, 12, 20).float()
+    unary = torch.randn(2, 8, 12, 20) * 1e6  # huge energies must not overflow
+    mask = _match_mask(8, 20)
+    q, logits = mean_field(unary, image.expand(2, -1, -1, -1), match_mask=mask)
+    assert q.shape == logits.shape == (2, 8, 12, 20)
+    assert bool(torch.isfinite(q).all()) and bool(torch.isfinite(logits).all())
+    torch.testing.assert_close(q.sum(1), torch.ones(2, 12, 20))
+    assert q.masked_select(~mask.expand_as(q)).abs().max() == 0
+    torch.testing.assert_close(q, torch.softmax(logits, 1))
+
+
+def test_zero_iterations_is_softmax_of_negative_energy(crop):
+    unary = torch.randn(1, 5, 6, 7, dtype=torch.float64)
+    q, logits = mean_field(unary, crop(0, 0, 6, 7), num_iterations=0)
+    torch.testing.assert_close(q, torch.softmax(-unary, 1))
+    torch.testing.assert_close(logits, -unary)
+
+
+def test_paper_compatibility_sign_smooths(crop):
+    # a piecewise-constant disparity plus noisy unaries: the paper's (negative) mu must make the
+    # argmax more accurate than the unaries alone, and the flipped sign less accurate.
+    torch.manual_seed(3)
+    D, H, W = 32, 24, 32
+    truth = torch.full((H, W), 10, dtype=torch.long)
+    truth[:, 16:] = 20
+    unary = torch.randn(1, D, H, W)
+    unary -= 2.5 * torch.nn.functional.one_hot(truth, D).permute(2, 0, 1)[None]
+    image = crop(200, 300, H, W).float()
+    wta = (unary.argmin(1)[0] == truth).float().mean()
+    mu = paper_compatibility(D)
+    kwargs = dict(num_iterations=5, kernel_weights=(5.0, 5.0))
+    smoothed = mean_field(unary, image, compatibility=mu, **kwargs).q.argmax(1)[0]
+    flipped = mean_field(unary, image, compatibility=-mu, **kwargs).q.argmax(1)[0]
+    assert (smoothed == truth).float().mean() > wta + 0.2  # measured 0.67 -> 0.98
+    assert (flipped == truth).float().mean() < wta - 0.2  # measured 0.05
+
+
+def test_gradcheck(crop):
+    torch.manual_seed(4)
+    image = crop(100, 100, 4, 5)
+    unary = torch.randn(1, 3, 4, 5, dtype=torch.float64, requires_grad=True)
+    w1 = torch.rand(3, dtype=torch.float64, requires_grad=True)
+    mu = paper_compatibility(3, dtype=torch.float64).requires_grad_()
+    mask = _match_mask(3, 5)
+
+    def run(unary, w1, mu):
+        return mean_field(
+            unary,
+            image,
+            num_iterations=2,
+            theta_alpha=3.0,
+            theta_beta=40.0,
+            theta_gamma=1.5,
+            kernel_weights=(w1, 0.7),
+            compatibility=mu,
+            match_mask=mask,
+        ).q
+
+    assert torch.autograd.gradcheck(run, (unary, w1, mu))
+
+
+def test_batch_consistency(crop):
+    torch.manual_seed(5)
+    images = torch.cat([crop(100, 100, 12, 16), crop(300, 400, 12, 16)])
+    unary = torch.randn(2, 7, 12, 16, dtype=torch.float64)
+    batch = mean_field(unary, images, kernel_weights=(4.0, 3.0)).q
+    one = mean_field(unary[:1], images[:1], kernel_weights=(4.0, 3.0)).q
+    two = mean_field(unary[1:], images[1:], kernel_weights=(4.0, 3.0)).q
+    torch.testing.assert_close(batch, torch.cat([one, two]))
+
+
+def test_module_equals_function_and_toeplitz_equals_full(crop):
+    torch.manual_seed(6)
+    D = 20
+    image = crop(50, 60, 10, 12).float()
+    similarity = torch.rand(1, D, 10, 12)
+    full = MeanFieldCRF(MeanFieldConfig(num_iterations=3, unary_scale=4.0), D)
+    toeplitz = MeanFieldCRF(
+        MeanFieldConfig(num_iterations=3, unary_scale=4.0, compatibility="toeplitz"), D
+    )
+    q_full = full(similarity, image).q
+    torch.testing.assert_close(toeplitz(similarity, image).q, q_full, rtol=1e-4, atol=1e-5)
+    q_function = mean_field(
+        -4.0 * similarity,
+        image,
+        num_iterations=3,
+        kernel_weights=(18.68, 68.68),
+        compatibility=paper_compatibility(D),
+    ).q
+    torch.testing.assert_close(q_full, q_function)
+    q_callable = mean_field(
+        -4.0 * similarity, image, num_iterations=3, compatibility=ToeplitzCompatibility(4)
+    ).q
+    torch.testing.assert_close(q_callable, q_function, rtol=1e-4, atol=1e-5)
+
+
+def test_many_labels_and_learnable_parameters_get_gradients(crop):
+    D = 260
+    crf = MeanFieldCRF(MeanFieldConfig(num_iterations=2, unary_scale=10.0), D)
+    similarity = torch.rand(1, D, 8, 9)
+    result = crf(similarity, crop(0, 0, 8, 9).float(), match_mask=_match_mask(D, 9))
+    (result.q[:, :5].sum()).backward()
+    for parameter in crf.parameters():
+        assert parameter.grad is not None and bool(torch.isfinite(parameter.grad).all())
+
+
+def test_bad_input(crop):
+    image = crop(0, 0, 4, 5).float()
+    with pytest.raises(InputError, match=r"expected a floating-point unary energy"):
+        mean_field(torch.zeros(3, 4, 5), image)
+    with pytest.raises(InputError, match="RGB image with 3 channels"):
+        mean_field(torch.zeros(1, 3, 4, 5), image[:, :1])
+    with pytest.raises(InputError, match="boolean match_mask"):
+        mean_field(torch.zeros(1, 3, 4, 5), image, match_mask=torch.ones(1, 3, 4, 5))
+    with pytest.raises(InputError, match=r"\(3,\) tensor"):
+        mean_field(torch.zeros(1, 3, 4, 5), image, kernel_weights=(torch.ones(4), 1.0))
+    with pytest.raises(InputError, match="filter name"):
+        mean_field(torch.zeros(1, 3, 4, 5), image, bilateral_filter="fft")
+    with pytest.raises(InputError, match="compatibility 'full' or 'toeplitz'"):
+        MeanFieldConfig(compatibility="potts")
+    with pytest.raises(InputError, match="MeanFieldCRF\\(num_labels=3\\)"):
+        MeanFieldCRF(num_labels=4)(torch.zeros(1, 3, 4, 5), image)
