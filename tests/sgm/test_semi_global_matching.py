@@ -1,0 +1,179 @@
+"""SGM: agreement with the loop reference, autograd, input checks, invariants, libsgm."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from crfstereo.errors import InputError
+from crfstereo.sgm import (
+    EIGHT_DIRECTIONS,
+    ConstantPenalties,
+    MCCNNPenalties,
+    SemiGlobalMatching,
+    semi_global_matching,
+)
+from crfstereo.sgm.reference import semi_global_matching_reference
+
+CONSTANT = ConstantPenalties(p1=0.3, p2=1.1)
+ADAPTIVE = MCCNNPenalties(p1=0.5, p2=2.0, q1=3, q2=2, v=1.5, d_threshold=0.08)
+
+
+def _inputs(B=2, D=5, H=4, W=6, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    cost = torch.rand(B, D, H, W, generator=g, dtype=torch.float64)
+    left = torch.randn(B, 1, H, W, generator=g, dtype=torch.float64) * 0.1
+    right = torch.randn(B, 1, H, W, generator=g, dtype=torch.float64) * 0.1
+    x = torch.arange(W).view(1, 1, 1, W)
+    d = torch.arange(D).view(1, D, 1, 1)
+    masks = {"left": x - d >= 0, "right": x + d <= W - 1}
+    return cost, left, right, masks
+
+
+@pytest.mark.parametrize("penalties", [CONSTANT, ADAPTIVE], ids=["constant", "mccnn"])
+@pytest.mark.parametrize("directions", [4, 8])
+@pytest.mark.parametrize("reference", ["left", "right"])
+@pytest.mark.parametrize("masked", [False, True])
+def test_matches_loop_reference(penalties, directions, reference, masked):
+    cost, left, right, masks = _inputs()
+    mask = masks[reference] if masked else None
+    out = semi_global_matching(
+        cost,
+        penalties=penalties,
+        match_mask=mask,
+        left_grey=left,
+        right_grey=right,
+        directions=directions,
+        reference=reference,
+    )
+    expected = semi_global_matching_reference(
+        cost.numpy(),
+        penalties=penalties,
+        match_mask=None if mask is None else mask.numpy(),
+        left_grey=left.numpy(),
+        right_grey=right.numpy(),
+        directions=directions,
+        reference=reference,
+    )
+    valid = np.isfinite(expected)
+    assert valid.sum() > 0
+    np.testing.assert_allclose(out.numpy()[valid], expected[valid], rtol=0, atol=1e-9)
+    assert torch.isfinite(out).all()
+    if mask is not None:  # masked entries hold the input cost
+        assert torch.equal(out[~mask.expand_as(out)], cost[~mask.expand_as(cost)])
+
+
+def test_adaptive_penalties_use_images():
+    cost, left, right, masks = _inputs()
+    a = semi_global_matching(cost, penalties=ADAPTIVE, left_grey=left, right_grey=right)
+    b = semi_global_matching(cost, penalties=ADAPTIVE, left_grey=left * 0, right_grey=right * 0)
+    assert not torch.allclose(a, b)
+
+
+def test_right_view_image_choice_matters():
+    cost, left, right, masks = _inputs()
+    kwargs = dict(left_grey=left, right_grey=right, reference="right", match_mask=masks["right"])
+    original = semi_global_matching(cost, penalties=ADAPTIVE, **kwargs)
+    consistent = MCCNNPenalties(**{**ADAPTIVE.__dict__, "right_view_images": "consistent"})
+    other = semi_global_matching(cost, penalties=consistent, **kwargs)
+    assert not torch.allclose(original, other)
+
+
+@pytest.mark.parametrize("penalties", [CONSTANT, ADAPTIVE], ids=["constant", "mccnn"])
+def test_gradcheck(penalties):
+    cost, left, right, masks = _inputs(B=1, D=3, H=3, W=4, seed=1)
+    cost.requires_grad_(True)
+
+    def function(volume):
+        return semi_global_matching(
+            volume,
+            penalties=penalties,
+            match_mask=masks["left"],
+            left_grey=left,
+            right_grey=right,
+            directions=8,
+        )
+
+    assert torch.autograd.gradcheck(function, (cost,), eps=1e-6, atol=1e-5)
+
+
+def test_grad_and_no_grad_paths_agree():
+    cost, left, right, masks = _inputs()
+    with torch.no_grad():
+        fast = semi_global_matching(cost, penalties=ADAPTIVE, left_grey=left, right_grey=right)
+    tracked = semi_global_matching(
+        cost.clone().requires_grad_(), penalties=ADAPTIVE, left_grey=left, right_grey=right
+    )
+    torch.testing.assert_close(fast, tracked.detach(), rtol=0, atol=1e-12)
+
+
+def test_module_equals_function_and_batch_consistency():
+    cost, left, right, masks = _inputs(B=3)
+    module = SemiGlobalMatching(CONSTANT, directions=8)
+    batched = module(cost, masks["left"])
+    torch.testing.assert_close(
+        batched,
+        semi_global_matching(cost, penalties=CONSTANT, match_mask=masks["left"], directions=8),
+    )
+    for b in range(3):
+        single = module(cost[b : b + 1], masks["left"])
+        torch.testing.assert_close(single, batched[b : b + 1])
+
+
+def test_constant_shift_keeps_argmin():
+    cost, left, right, masks = _inputs(D=8, H=6, W=9)
+    base = semi_global_matching(cost, penalties=CONSTANT, directions=8)
+    shifted = semi_global_matching(cost + 3.0, penalties=CONSTANT, directions=8)
+    assert torch.equal(base.argmin(1), shifted.argmin(1))
+
+
+def test_recovers_smooth_disparity_from_noisy_cost():
+    g = torch.Generator().manual_seed(3)
+    D, H, W = 8, 12, 16
+    truth = torch.full((H, W), 3)
+    cost = (torch.arange(D).view(D, 1, 1) - truth).abs().double().unsqueeze(0) * 0.2
+    noisy = cost + torch.rand(1, D, H, W, generator=g, dtype=torch.float64)
+    wta_errors = (noisy.argmin(1) != truth).float().mean()
+    out = semi_global_matching(noisy, penalties=ConstantPenalties(0.2, 1.0), directions=8)
+    assert (out.argmin(1) != truth).float().mean() < wta_errors
+
+
+def test_bad_inputs():
+    cost, left, right, masks = _inputs()
+    with pytest.raises(InputError, match="shape \\(B, D, H, W\\)"):
+        semi_global_matching(cost[0], penalties=CONSTANT)
+    with pytest.raises(InputError, match="bool match mask"):
+        semi_global_matching(cost, penalties=CONSTANT, match_mask=masks["left"].float())
+    with pytest.raises(InputError, match="directions 4 or 8"):
+        semi_global_matching(cost, penalties=CONSTANT, directions=6)
+    with pytest.raises(InputError, match="left_grey"):
+        semi_global_matching(cost, penalties=ADAPTIVE)
+    with pytest.raises(InputError, match="reference"):
+        semi_global_matching(cost, penalties=CONSTANT, reference="up")
+    with pytest.raises(InputError, match="ConstantPenalties or MCCNNPenalties"):
+        semi_global_matching(cost, penalties=(1, 2))
+
+
+@pytest.mark.peer
+def test_agrees_with_libsgm():
+    c_libsgm = pytest.importorskip("c_libsgm")
+    g = torch.Generator().manual_seed(0)
+    D, H, W = 12, 20, 30
+    cost = torch.rand(1, D, H, W, generator=g) * 4
+    mask = (torch.arange(W).view(1, 1, 1, W) - torch.arange(D).view(1, D, 1, 1)) >= 0
+    ours = semi_global_matching(cost, penalties=CONSTANT, match_mask=mask, directions=8)
+    # libsgm propagates NaN into valid entries, so masked entries get a large finite cost there.
+    volume = torch.where(mask, cost, torch.full_like(cost, 1e6))[0].permute(1, 2, 0).numpy()
+    p1 = np.full((H, W, 8), CONSTANT.p1, np.float32)
+    p2 = np.full((H, W, 8), CONSTANT.p2, np.float32)
+    theirs = c_libsgm.sgm_api(
+        np.ascontiguousarray(volume), p1, p2, np.array(EIGHT_DIRECTIONS, np.int32), np.nan,
+        np.ones((H, W), np.float32), False, False, False,
+    )["cv"]  # fmt: skip
+    theirs = torch.from_numpy(theirs).permute(2, 0, 1).unsqueeze(0)
+    valid = mask.expand_as(ours)
+    assert (ours - theirs)[valid].abs().max() < 1e-4
+    ours_wta = torch.where(valid, ours, torch.inf).argmin(1)
+    theirs_wta = torch.where(valid, theirs, torch.inf).argmin(1)
+    assert (ours_wta == theirs_wta).float().mean() > 0.999
