@@ -1,0 +1,46 @@
+"""Benchmark SGM (ours, 4 and 8 directions) against CNES libsgm on a KITTI-sized volume.
+
+Usage:
+    .venv/bin/python benchmarks/bench_sgm.py [--height 375 --width 1242 --disparities 228]
+        [--directions 8] [--repeats 3] [--no-postprocess] [--output benchmarks/results/sgm.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from crfstereo.sgm.benchmark import benchmark_sgm
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--height", type=int, default=375)
+    parser.add_argument("--width", type=int, default=1242)
+    parser.add_argument("--disparities", type=int, default=228)
+    parser.add_argument("--directions", type=int, nargs="+", default=[8, 4])
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--no-postprocess", action="store_true")
+    parser.add_argument("--output", type=Path, default=None)
+    args = parser.parse_args()
+    results = [
+        benchmark_sgm(
+            height=args.height,
+            width=args.width,
+            num_disparities=args.disparities,
+            directions=directions,
+            repeats=args.repeats,
+            postprocess=not args.no_postprocess and directions == args.directions[0],
+        )
+        for directions in args.directions
+    ]
+    text = json.dumps(results, indent=2)
+    print(text)
+    if args.output is not None:
+        args.output.parent.mkdir(parents=True, exist_ok=True)
+        args.output.write_text(text + "\n")
+
+
+if __name__ == "__main__":
+    main()
