@@ -50,11 +50,27 @@ def test_unmatched_columns_are_zero():
         assert (similarity[0, d, :, d:] == 1).all()
 
 
-def test_gradcheck_float64():
+@pytest.mark.parametrize(("max_displacement", "stride"), [(3, 1), (4, 2), (7, 1)])
+def test_gradcheck_float64(max_displacement, stride):
     generator = torch.Generator().manual_seed(2)
-    left = torch.randn(1, 2, 3, 5, generator=generator, dtype=torch.float64, requires_grad=True)
-    right = torch.randn(1, 2, 3, 5, generator=generator, dtype=torch.float64, requires_grad=True)
-    assert torch.autograd.gradcheck(lambda a, b: correlation_1d(a, b, 3), (left, right))
+    left = torch.randn(2, 2, 3, 5, generator=generator, dtype=torch.float64, requires_grad=True)
+    right = torch.randn(2, 2, 3, 5, generator=generator, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(
+        lambda a, b: correlation_1d(a, b, max_displacement, stride=stride), (left, right)
+    )
+
+
+def test_backward_matches_autograd_of_the_naive_loop():
+    generator = torch.Generator().manual_seed(4)
+    left = torch.randn(1, 3, 2, 6, generator=generator, dtype=torch.float64, requires_grad=True)
+    right = torch.randn(1, 3, 2, 6, generator=generator, dtype=torch.float64, requires_grad=True)
+    weights = torch.randn(1, 4, 2, 6, generator=generator, dtype=torch.float64)
+    expected = torch.autograd.grad(
+        (_naive_correlation(left, right, 3) * weights).sum(), (left, right)
+    )
+    actual = torch.autograd.grad((correlation_1d(left, right, 3) * weights).sum(), (left, right))
+    for a, b in zip(actual, expected, strict=True):
+        torch.testing.assert_close(a, b)
 
 
 def test_module_equals_function_and_batch_consistency():
@@ -75,6 +91,8 @@ def test_bad_input():
     left = torch.zeros(1, 2, 3, 4)
     with pytest.raises(InputError, match="one shape"):
         correlation_1d(left, torch.zeros(1, 2, 3, 5), 2)
+    with pytest.raises(InputError, match="one dtype and device"):
+        correlation_1d(left, left.double(), 2)
     with pytest.raises(InputError, match="multiple of stride"):
         correlation_1d(left, left, 3, stride=2)
     with pytest.raises(InputError, match="integer max_displacement"):

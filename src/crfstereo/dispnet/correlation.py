@@ -25,9 +25,9 @@ def correlation_1d(
 ) -> torch.Tensor:
     """Mean over channels of ``left(y, x) * right(y, x - d)`` for ``d = 0, stride, ..., max``.
 
-    Entries whose match falls outside the right image (``x - d < 0``) are 0. Memory stays at the
-    output plus one ``(B, C, H, W)`` product at a time (one displacement per iteration), and the
-    backward pass keeps only views of the inputs.
+    Entries whose match falls outside the right image (``x - d < 0``) are 0. Memory: the output
+    plus one ``(B, C, H, W)`` product at a time, never a ``(B, C, D, H, W)`` volume; the backward
+    pass (hand-written, first order only) keeps just the two inputs.
 
     Args:
         left_features: ``(B, C, H, W)``.
@@ -50,6 +50,12 @@ def correlation_1d(
             f"{tuple(left_features.shape)} and {tuple(right_features.shape)}; fix by passing "
             "the two views' feature maps from the same network"
         )
+    if left_features.dtype != right_features.dtype or left_features.device != right_features.device:
+        raise InputError(
+            f"expected left and right features of one dtype and device, got "
+            f"{left_features.dtype}/{left_features.device} and "
+            f"{right_features.dtype}/{right_features.device}"
+        )
     if isinstance(max_displacement, bool) or not isinstance(max_displacement, int):
         raise InputError(f"expected an integer max_displacement, got {max_displacement!r}")
     if max_displacement < 0 or stride < 1 or max_displacement % stride != 0:
@@ -58,16 +64,51 @@ def correlation_1d(
             f"max_displacement={max_displacement}, stride={stride}; fix by choosing e.g. "
             "max_displacement=40, stride=1"
         )
-    B, C, H, W = left_features.shape
-    displacements = range(0, max_displacement + 1, stride)
-    output = left_features.new_zeros(B, len(displacements), H, W)
-    for index, displacement in enumerate(displacements):
-        if displacement >= W:
-            break  # no column has a match; the channel stays 0
-        # left x in [d, W) meets right x - d in [0, W - d); the first d columns have no match.
-        product = left_features[..., displacement:] * right_features[..., : W - displacement]
-        output[:, index, :, displacement:] = product.mean(dim=1)  # (B, C, H, W-d) -> (B, H, W-d)
-    return output
+    return _Correlation1D.apply(left_features, right_features, max_displacement, stride)
+
+
+class _Correlation1D(torch.autograd.Function):
+    """Forward and a hand-written backward, both one displacement at a time.
+
+    Autograd through per-displacement slices would zero-fill and add a full-size gradient for
+    every displacement; here each displacement costs two fused multiply-adds into preallocated
+    gradients: ``dL(x) += g_d(x) R(x - d) / C`` and ``dR(x - d) += g_d(x) L(x) / C``.
+    """
+
+    @staticmethod
+    def forward(ctx, left, right, max_displacement, stride):
+        B, C, H, W = left.shape
+        displacements = range(0, max_displacement + 1, stride)
+        output = left.new_zeros(B, len(displacements), H, W)
+        for index, displacement in enumerate(displacements):
+            if displacement >= W:
+                break  # no column has a match; the channel stays 0
+            # left x in [d, W) meets right x - d in [0, W - d); the first d columns: no match.
+            product = left[..., displacement:] * right[..., : W - displacement]
+            output[:, index, :, displacement:] = product.mean(
+                dim=1
+            )  # (B, C, H, W-d) -> (B, H, W-d)
+        ctx.save_for_backward(left, right)
+        ctx.displacements = displacements
+        return output
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_output):
+        left, right = ctx.saved_tensors
+        B, C, H, W = left.shape
+        grad_left = torch.zeros_like(left) if ctx.needs_input_grad[0] else None
+        grad_right = torch.zeros_like(right) if ctx.needs_input_grad[1] else None
+        for index, displacement in enumerate(ctx.displacements):
+            if displacement >= W:
+                break
+            # (B, H, W - d) -> (B, 1, H, W - d), broadcast over channels.
+            grad = grad_output[:, index : index + 1, :, displacement:] / C
+            if grad_left is not None:
+                grad_left[..., displacement:].addcmul_(grad, right[..., : W - displacement])
+            if grad_right is not None:
+                grad_right[..., : W - displacement].addcmul_(grad, left[..., displacement:])
+        return grad_left, grad_right, None, None
 
 
 class Correlation1D(nn.Module):
