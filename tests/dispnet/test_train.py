@@ -118,3 +118,25 @@ def test_load_dispnet_errors(tmp_path):
             initial_weights=save_dispnet_weights(DispNetCorr1D(TINY), tmp_path / "t.safetensors"),
             progress=False,
         )
+
+
+@pytest.mark.shared_data
+def test_train_dispnet_on_the_real_dev_readers(shared_data, tmp_path):
+    # Sparse KITTI LiDAR masks, dense FlyingThings3D and Middlebury of three sizes in one run.
+    specs = [
+        DatasetSpec("kitti2015", str(shared_data / "kitti2015")),
+        DatasetSpec("flyingthings3d", str(shared_data / "flyingthings3d")),
+        DatasetSpec("middlebury2003", str(shared_data / "middlebury2003-quarter")),
+    ]
+    config = _config(tmp_path, epochs=1, crop=(64, 128), log_every=1)
+    result = train_dispnet(
+        config,
+        train_datasets=specs,
+        val_datasets=specs[2],
+        model_config=TINY,
+        progress=False,
+        max_val_pairs=1,
+    )
+    losses = [row["loss"] for row in result.log if "loss" in row]
+    assert len(losses) == 3 and all(math.isfinite(loss) for loss in losses)
+    assert math.isfinite(result.validation["epe"])
