@@ -404,9 +404,11 @@ def _train(
                     group["lr"] = group["initial_lr"] * factor
                 optimizer.zero_grad(set_to_none=True)
                 loss, values = _split_loss(loss_fn(wrapped, batch))
-                if not torch.isfinite(loss):
+                # The mean over ranks: every rank sees the same value, so all stop together.
+                mean_loss = float(all_reduce_mean(loss.to(torch.float64), context))
+                if not math.isfinite(mean_loss):
                     raise FloatingPointError(
-                        f"loss is {loss.item()} at epoch {epoch}, step {step_in_epoch}; lower "
+                        f"loss is {mean_loss} at epoch {epoch}, step {step_in_epoch}; lower "
                         "learning_rate or set gradient_clip"
                     )
                 loss.backward()
@@ -415,24 +417,21 @@ def _train(
                 optimizer.step()
                 step_in_epoch += 1
                 global_step += 1
-                loss_sum += float(loss.detach())
+                loss_sum += mean_loss
                 loss_count += 1
                 bar.update(1)
                 if global_step % config.log_every == 0:
                     # Loss and logged values are averaged over ranks, so every rank logs the same.
                     value_names = list(values)
-                    logged = torch.stack(
-                        [loss.detach().to(torch.float64)]
-                        + [
-                            torch.as_tensor(_as_float(values[name]), dtype=torch.float64)
-                            for name in value_names
-                        ]
-                    ).to(context.device)
-                    logged = all_reduce_mean(logged, context).tolist()
-                    mean_loss = logged[0]
+                    logged = torch.tensor(
+                        [_as_float(values[name]) for name in value_names], dtype=torch.float64
+                    )
+                    if value_names:
+                        logged = all_reduce_mean(logged.to(context.device), context)
+                    logged = logged.tolist()
                     row = {"epoch": epoch, "step": global_step, "split": "train", "loss": mean_loss}
                     row["learning_rate"] = optimizer.param_groups[0]["lr"]
-                    row.update(dict(zip(value_names, logged[1:], strict=True)))
+                    row.update(dict(zip(value_names, logged, strict=True)))
                     logger.log(row)
                     bar.set_postfix(loss=f"{mean_loss:.4g}")
                 if global_step % config.checkpoint_every == 0:
@@ -447,9 +446,7 @@ def _train(
                 write(["checkpoint.pt"])
                 break
 
-            epoch_loss = float(
-                all_reduce_mean(torch.tensor(loss_sum / max(loss_count, 1)), context)
-            )
+            epoch_loss = loss_sum / max(loss_count, 1)  # already a mean over ranks
             row = {"epoch": epoch, "step": global_step, "split": "train", "epoch_loss": epoch_loss}
             logger.log(row)
             names = ["checkpoint.pt", "last.pt"]
