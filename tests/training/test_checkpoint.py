@@ -10,6 +10,7 @@ from torch import nn
 from crfstereo.errors import InputError
 from crfstereo.training import (
     capture_rng_state,
+    copy_checkpoint,
     load_checkpoint,
     restore_rng_state,
     save_checkpoint,
@@ -83,3 +84,14 @@ def test_unwrap_model_strips_wrappers():
     assert unwrap_model(nn.DataParallel(model)) is model
     assert unwrap_model(model) is model
     assert not any(key.startswith("module.") for key in unwrap_model(model).state_dict())
+
+
+def test_copy_survives_replacing_the_source(tmp_path):
+    source = save_checkpoint(tmp_path / "checkpoint.pt", {"epoch": 1})
+    copy_checkpoint(source, tmp_path / "last.pt")
+    save_checkpoint(source, {"epoch": 2})
+    assert load_checkpoint(tmp_path / "last.pt")["epoch"] == 1
+    assert load_checkpoint(source)["epoch"] == 2
+    copy_checkpoint(source, tmp_path / "last.pt")  # overwrite an existing copy
+    assert load_checkpoint(tmp_path / "last.pt")["epoch"] == 2
+    assert sorted(os.listdir(tmp_path)) == ["checkpoint.pt", "last.pt"]

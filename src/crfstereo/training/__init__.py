@@ -5,6 +5,7 @@ See ``docs/training.md``.
 
 from crfstereo.training.checkpoint import (
     capture_rng_state,
+    copy_checkpoint,
     load_checkpoint,
     restore_rng_state,
     save_checkpoint,
@@ -38,6 +39,7 @@ __all__ = [
     "build_optimizer",
     "capture_rng_state",
     "cleanup_distributed",
+    "copy_checkpoint",
     "init_distributed",
     "load_checkpoint",
     "restore_rng_state",

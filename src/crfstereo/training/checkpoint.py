@@ -21,6 +21,7 @@ from __future__ import annotations
 import os
 import pickle
 import random
+import shutil
 import tempfile
 import zipfile
 from pathlib import Path
@@ -34,6 +35,7 @@ from crfstereo.errors import InputError
 
 __all__ = [
     "capture_rng_state",
+    "copy_checkpoint",
     "load_checkpoint",
     "restore_rng_state",
     "save_checkpoint",
@@ -96,6 +98,30 @@ def save_checkpoint(path: str | os.PathLike[str], state: dict[str, Any]) -> Path
     finally:
         os.close(directory)
     return path
+
+
+def copy_checkpoint(source: str | os.PathLike[str], destination: str | os.PathLike[str]) -> Path:
+    """Make ``destination`` a copy of ``source`` atomically (a hard link when possible).
+
+    A hard link costs no space or time, and stays valid when ``source`` is later replaced by
+    :func:`save_checkpoint` (which swaps in a new file rather than rewriting the old one).
+    """
+    source, destination = Path(source), Path(destination)
+    handle, temporary = tempfile.mkstemp(
+        prefix=f".{destination.name}.", suffix=".tmp", dir=destination.parent
+    )
+    os.close(handle)
+    os.unlink(temporary)
+    try:
+        try:
+            os.link(source, temporary)
+        except OSError:  # file systems without hard links
+            shutil.copyfile(source, temporary)
+        os.replace(temporary, destination)
+    except BaseException:
+        Path(temporary).unlink(missing_ok=True)
+        raise
+    return destination
 
 
 def load_checkpoint(

@@ -34,6 +34,7 @@ from crfstereo.data.sample import StereoSample, collate_samples
 from crfstereo.errors import InputError
 from crfstereo.training.checkpoint import (
     capture_rng_state,
+    copy_checkpoint,
     load_checkpoint,
     restore_rng_state,
     save_checkpoint,
@@ -376,8 +377,9 @@ def _train(
     def write(names: Sequence[str]) -> None:
         checkpoint = snapshot()
         if context.is_main:
-            for name in names:
-                save_checkpoint(output_dir / name, checkpoint)
+            save_checkpoint(output_dir / names[0], checkpoint)
+            for name in names[1:]:  # last.pt, best.pt: the same bytes, linked
+                copy_checkpoint(output_dir / names[0], output_dir / name)
         barrier(context)
 
     try:
