@@ -28,6 +28,7 @@ from crfstereo.stages import (
     CostVolume,
     CRFRegularizer,
     MCCNNCostStage,
+    MCCNNPostProcessing,
     WinnerTakeAll,
 )
 
@@ -197,6 +198,35 @@ class _TrainedCRF(nn.Module):
         return self.crf(similarity, image, match_mask)
 
 
+# The original program pairs each network with its own parameter column (DESIGN.md section 4).
+PRESET_FOR_WEIGHTS = {
+    "mccnn-fast-kitti2012": "kitti2012-fast",
+    "mccnn-fast-middlebury": "middlebury-fast",
+}
+DEFAULT_PRESET = "kitti2015-fast"
+
+
+def default_preset(weights: str | None) -> str:
+    """The preset matching the MC-CNN ``weights`` (``kitti2015-fast`` for other files)."""
+    return PRESET_FOR_WEIGHTS.get(weights or DEFAULT_WEIGHTS, DEFAULT_PRESET)
+
+
+def _build_sgm(*, weights: str | None = None, preset: str | None = None, post: bool = True):
+    readout = MCCNNPostProcessing(preset or default_preset(weights), post=post)
+    return StereoPipeline(
+        cost=_mccnn_cost(weights, both_views=readout.needs_right_view),
+        readout=readout,
+        name="sgm",
+    )
+
+
+def _build_crf_sgm(*, weights: str | None = None, preset: str | None = None, post: bool = True):
+    readout = MCCNNPostProcessing(preset or default_preset(weights), post=post)
+    cost, regularizer = _crf_parts(weights, both_views=readout.needs_right_view)
+    regularizer.output = "negative_q"  # MC-CNN's cost range, so SGM's penalties keep their scale
+    return StereoPipeline(cost=cost, regularizer=regularizer, readout=readout, name="crf-sgm")
+
+
 def _crf_parts(weights: str | None, *, both_views: bool = False):
     """``(cost stage, CRF regularizer)``: from an MC-CNN + CRF file written by
     ``crfstereo train`` (``weights`` names one), else the MC-CNN ``weights`` with the packaged
@@ -231,6 +261,12 @@ PIPELINES: dict[str, PipelineSpec] = {
     "wta": PipelineSpec(_build_wta, "MC-CNN cost + winner-take-all on the raw volume"),
     "crf": PipelineSpec(
         _build_crf, "MC-CNN cost + dense CRF (mean field) + argmax with subpixel refinement"
+    ),
+    "sgm": PipelineSpec(
+        _build_sgm, "MC-CNN cost + SGM + MC-CNN post-processing (--no-post: SGM + WTA only)"
+    ),
+    "crf-sgm": PipelineSpec(
+        _build_crf_sgm, "MC-CNN cost + dense CRF + SGM on -Q + MC-CNN post-processing"
     ),
     "census": PipelineSpec(
         _build_census, "census cost + winner-take-all + subpixel (classical, no weights)"

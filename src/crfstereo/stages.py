@@ -24,6 +24,7 @@ __all__ = [
     "MCCNNCostStage",
     "CRFRegularizer",
     "WinnerTakeAll",
+    "MCCNNPostProcessing",
 ]
 
 
@@ -94,21 +95,31 @@ class MCCNNCostStage(nn.Module):
 class CRFRegularizer(nn.Module):
     """Dense CRF on the cost: similarity ``-cost`` -> marginals ``Q`` -> cost ``-log Q``.
 
-    ``-log Q`` (clamped at ``-log 1e-30`` so it stays finite) is the cost the next stage (SGM or
-    winner-take-all) sees; its argmin is the CRF's argmax. The right-referenced volume, when
-    present, is regularised with the right image as the appearance guide.
+    The next stage sees either ``-log Q`` (``output="negative_log_q"``, clamped at
+    ``-log 1e-30`` so it stays finite) or ``-Q`` (``output="negative_q"``, in ``[-1, 0]``, the
+    range of MC-CNN's own cost, so SGM's penalties keep their meaning). Both have the CRF's argmax
+    as their argmin. The right-referenced volume, when present, is regularised with the right
+    image as the appearance guide.
 
     Args:
         crf: a :class:`crfstereo.crf.MeanFieldCRF` (its ``num_labels`` must match the volume).
+        output: ``"negative_log_q"`` or ``"negative_q"``.
     """
 
-    def __init__(self, crf: nn.Module) -> None:
+    OUTPUTS = ("negative_log_q", "negative_q")
+
+    def __init__(self, crf: nn.Module, *, output: str = "negative_log_q") -> None:
         super().__init__()
+        if output not in self.OUTPUTS:
+            raise ValueError(f"expected output in {self.OUTPUTS}, got {output!r}")
         self.crf = crf
+        self.output = output
 
     def _regularize(self, cost: torch.Tensor, image: torch.Tensor, mask: torch.Tensor):
         result = self.crf(-cost, image, mask)
         log_q = torch.log_softmax(result.logits, dim=1)
+        if self.output == "negative_q":
+            return (-log_q.exp()).contiguous()
         return (-log_q).clamp(max=69.0).contiguous()  # 69 ≈ -log(1e-30)
 
     def forward(self, volume: CostVolume, left: torch.Tensor, right: torch.Tensor) -> CostVolume:
@@ -131,3 +142,43 @@ class WinnerTakeAll(nn.Module):
         if self.subpixel:
             disparity = parabola_subpixel(volume.cost, disparity, volume.match_mask)
         return disparity
+
+
+class MCCNNPostProcessing(nn.Module):
+    """Read-out: MC-CNN's SGM and post-processing chain (:mod:`crfstereo.postprocess.chain`).
+
+    Runs cross construction -> CBCA -> SGM -> CBCA -> WTA in both views -> left-right check ->
+    fills -> subpixel -> median -> thresholded Gaussian, as the preset says; with ``post=False``
+    only SGM and the integer WTA. SGM's penalties compare MC-CNN's normalised grey images.
+
+    Args:
+        preset: a :class:`crfstereo.postprocess.PostProcessingPreset` or its name.
+        post: MC-CNN's post-processing on or off.
+    """
+
+    def __init__(self, preset, *, post: bool = True) -> None:
+        super().__init__()
+        from crfstereo.postprocess.presets import get_preset
+
+        self.preset = get_preset(preset) if isinstance(preset, str) else preset
+        self.post = post
+
+    @property
+    def needs_right_view(self) -> bool:
+        return self.post and self.preset.left_right_check
+
+    def forward(self, volume: CostVolume, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+        from crfstereo.cost.mccnn import normalize_grey
+        from crfstereo.postprocess.chain import mccnn_stereo_method
+
+        result = mccnn_stereo_method(
+            volume.cost,
+            volume.right_cost,
+            volume.match_mask,
+            volume.right_match_mask,
+            normalize_grey(left),
+            normalize_grey(right),
+            preset=self.preset,
+            post=self.post,
+        )
+        return result.disparity
