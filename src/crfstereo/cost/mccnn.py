@@ -150,6 +150,7 @@ def mccnn_descriptors(
     *,
     normalize_input: bool = True,
     epsilon: float = 1e-5,
+    padding: int | None = None,
 ) -> torch.Tensor:
     """Functional fast tower: per-pixel L2-normalised descriptors.
 
@@ -159,9 +160,12 @@ def mccnn_descriptors(
         biases: convolution biases, each (F_out,).
         normalize_input: apply :func:`normalize_grey` first.
         epsilon: L2 normalisation constant.
+        padding: zero padding of each convolution; None: ``k // 2`` (test time, whole images);
+            0: valid convolutions, as in patch training (a 9x9 patch gives one descriptor).
 
     Returns:
-        (B, F, H, W) descriptors with ``sum_c x^2 / (sum_c x^2 + epsilon)`` = 1 up to epsilon.
+        (B, F, H', W') descriptors (H' = H with the default padding), unit L2 norm per pixel up
+        to epsilon.
     """
     _check_image(image, "image")
     features = normalize_grey(image) if normalize_input else image
@@ -174,7 +178,8 @@ def mccnn_descriptors(
     features = features.contiguous(memory_format=torch.channels_last)
     last = len(weights) - 1
     for index, (weight, bias) in enumerate(zip(weights, biases, strict=True)):
-        features = F.conv2d(features, weight, bias, padding=weight.shape[-1] // 2)
+        pad = weight.shape[-1] // 2 if padding is None else padding
+        features = F.conv2d(features, weight, bias, padding=pad)
         if index < last:
             features = F.relu(features)
     norm = torch.sqrt((features * features).sum(dim=1, keepdim=True) + epsilon)
@@ -210,12 +215,25 @@ class MCCNNFast(nn.Module):
             in_channels = self.config.num_features
         self.convolutions = nn.ModuleList(layers)
 
-    def forward(self, image: torch.Tensor) -> torch.Tensor:
-        """(B, C, H, W) image -> (B, num_features, H, W) unit-norm descriptors."""
+    def forward(
+        self,
+        image: torch.Tensor,
+        *,
+        padding: int | None = None,
+        normalize_input: bool | None = None,
+    ) -> torch.Tensor:
+        """(B, C, H, W) image -> (B, num_features, H, W) unit-norm descriptors.
+
+        ``padding`` and ``normalize_input`` override the defaults (see :func:`mccnn_descriptors`);
+        patch training uses ``padding=0, normalize_input=False`` on patches of normalised images.
+        """
         return mccnn_descriptors(
             image,
             [conv.weight for conv in self.convolutions],
             [conv.bias for conv in self.convolutions],
-            normalize_input=self.config.normalize_input,
+            normalize_input=self.config.normalize_input
+            if normalize_input is None
+            else normalize_input,
             epsilon=self.config.epsilon,
+            padding=padding,
         )
