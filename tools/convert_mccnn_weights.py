@@ -6,7 +6,8 @@ Writes ``src/crfstereo/weights/{mccnn-fast-kitti2012,mccnn-fast-middlebury}.safe
 their licence notices and ``registry.json`` (file, sha256, config, origin, metrics). With
 ``--measure`` the winner-take-all bad3 of each network on the dev pairs (KITTI 2012 000000,
 KITTI 2015 000000/000001 at D = 228, Middlebury 2014 Q Motorcycle at its calib ndisp) is
-measured and stored; otherwise metrics already in the registry are kept.
+measured and stored; otherwise metrics already in the registry are kept. ``--evaluate W...``
+only measures the given weights (registry names or .safetensors files).
 """
 
 from __future__ import annotations
@@ -98,8 +99,23 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, default=REPO.parent / "shared" / "data")
     parser.add_argument("--measure", action="store_true", help="measure WTA bad3 on dev pairs")
+    parser.add_argument(
+        "--evaluate",
+        nargs="+",
+        metavar="WEIGHTS",
+        help="only print the WTA bad3 of these weights (names or .safetensors paths) as JSON",
+    )
     args = parser.parse_args()
     data: Path = args.data
+    if args.evaluate:
+        from crfstereo.cost.weights import load_mccnn
+
+        results = {}
+        for weights in args.evaluate:
+            print(weights)
+            results[weights] = measure(load_mccnn(weights), data)
+        print(json.dumps(results, indent=2))
+        return
 
     old = json.loads(REGISTRY_FILE.read_text())["weights"] if REGISTRY_FILE.is_file() else {}
     kitti_network, options = read_torch7_mccnn(data / ORIGINAL)
