@@ -187,21 +187,22 @@ class PermutohedralLattice:
         V = unique_codes.shape[0]
         self.num_vertices = V
 
-        # Neighbours along the d+1 directions: n1 = key + (-1, ..., +d at j, ..., -1).
-        neighbours = []
+        # Lattice edges along the d+1 directions: (v, v + u_j) with u_j = (-1, ..., +d at j,
+        # ..., -1), both vertices occupied; missing neighbours simply have no edge (contribute 0).
+        edges = []
         for j in range(d + 1):
             offset = torch.full((d,), -1, device=device, dtype=torch.int64)
             if j < d:
                 offset[j] = d
             delta = int((offset * stride_tensor).sum())
-            pair = []
-            for sign in (1, -1):
-                target = unique_codes + sign * delta
-                position = torch.searchsorted(unique_codes, target).clamp_(max=V - 1)
-                found = unique_codes[position] == target
-                pair.append(torch.where(found, position, torch.full_like(position, V)))
-            neighbours.append(pair)
-        self._neighbours = neighbours
+            target = unique_codes + delta
+            position = torch.searchsorted(unique_codes, target).clamp_(max=V - 1)
+            found = unique_codes[position] == target
+            first = torch.nonzero(found).squeeze(1)
+            second = position[found]
+            # blur step: value[a] += value[b] / 2 and value[b] += value[a] / 2 for every edge
+            edges.append((torch.cat([second, first]), torch.cat([first, second])))
+        self._edges = edges
 
         # Sparse splat (V, M) and slice (M, V) matrices in CSR.
         dtype = features.dtype
@@ -237,25 +238,15 @@ class PermutohedralLattice:
         self.self_weight = self_weight.reshape(B, N, 1)
 
     # ------------------------------------------------------------------ filtering
-    def _blur(self, source: Tensor, work: Tensor, spare: Tensor, reverse: bool) -> Tensor:
-        """Blur ``source`` ``(V + 1, c)`` (zero last row) along the d + 1 directions.
-
-        ``work`` and ``spare`` are preallocated ``(V + 1, c)`` buffers with zero last rows; the
-        result lands in one of them (returned). ``source`` is left untouched.
-        """
-        order = range(len(self._neighbours))
-        current = source
-        targets = (work, spare)
-        for step, j in enumerate(reversed(order) if reverse else order):
-            n1, n2 = self._neighbours[j]
-            target = targets[step % 2]
-            body = target[:-1]
-            torch.index_select(current, 0, n1, out=self._gather)
-            torch.add(current[:-1], self._gather, alpha=0.5, out=body)
-            torch.index_select(current, 0, n2, out=self._gather)
-            body.add_(self._gather, alpha=0.5)
-            current = target
-        return current
+    def _blur(self, buffer: Tensor, reverse: bool) -> Tensor:
+        """In-place ``[1/2, 1, 1/2]`` blur of ``buffer`` ``(V, c)`` along the d + 1 directions."""
+        order = range(len(self._edges))
+        for j in reversed(order) if reverse else order:
+            source, destination = self._edges[j]
+            # gather every neighbour value before any update (each step reads the old values)
+            gathered = buffer.index_select(0, source)
+            buffer.index_add_(0, destination, gathered, alpha=0.5)
+        return buffer
 
     def _apply(self, values: Tensor, *, transpose: bool = False) -> Tensor:
         """``(B*N, C)`` -> ``(B*N, C)``; no autograd (called inside the autograd function).
@@ -266,30 +257,19 @@ class PermutohedralLattice:
         V = self.num_vertices
         chunk = max(1, min(C, self.max_chunk_elements // max(V, 1)))
         out = None if chunk >= C else values.new_empty(M, C)
-
-        def buffer(c: int) -> Tensor:
-            block = values.new_empty(V + 1, c)
-            block[-1].zero_()
-            return block
-
         for start in range(0, C, chunk):
             part = values[:, start : start + chunk]
             c = part.shape[1]
             if not part.is_contiguous():
                 part = part.contiguous()
-            source = buffer(c)
-            source[:-1].copy_(torch.sparse.mm(self._splat, part))  # (V, c)
-            work, spare = buffer(c), buffer(c)
-            self._gather = values.new_empty(V, c)
-            result = self._blur(source, work, spare, reverse=transpose and not self.symmetric)
+            splatted = torch.sparse.mm(self._splat, part)  # (V, c)
             if self.symmetric:
-                total = result
-                other = spare if total is work else work
-                second = self._blur(source, other, source, reverse=True)
-                total.add_(second).mul_(0.5)
-                result = total
-            del self._gather
-            sliced = torch.sparse.mm(self._slice, result[:-1])  # (M, c)
+                second = self._blur(splatted.clone(), reverse=True)
+                blurred = self._blur(splatted, reverse=False).add_(second).mul_(0.5)
+                del second
+            else:
+                blurred = self._blur(splatted, reverse=transpose)
+            sliced = torch.sparse.mm(self._slice, blurred)  # (M, c)
             if out is None:
                 return sliced
             out[:, start : start + c] = sliced
