@@ -71,3 +71,26 @@ def test_mismatched_sizes_are_rejected():
 def test_every_registered_pipeline_builds():
     for name in PIPELINES:
         assert isinstance(build_pipeline(name), nn.Module)
+
+
+@pytest.fixture(scope="module")
+def synthetic_sample():
+    from crfstereo.data.synthetic import SyntheticStereo
+
+    return SyntheticStereo(num_samples=1, height=64, width=96, max_disparity=16, seed=1)[0]
+
+
+@pytest.mark.parametrize("post", [True, False])
+@pytest.mark.parametrize("name", sorted(PIPELINES))
+def test_every_pipeline_recovers_a_synthetic_scene(name, post, synthetic_sample):
+    """Each pipeline, with and without post-processing, on a textured synthetic pair (the
+    pipelines score 7-12 % bad3 here when measured; 25 % leaves room without hiding a break)."""
+    from crfstereo.metrics import disparity_metrics
+
+    sample = synthetic_sample
+    with torch.no_grad():
+        disparity = build_pipeline(name, post=post)(sample.left[None], sample.right[None], 16)
+    assert disparity.shape == (1, 1, 64, 96) and torch.isfinite(disparity).all()
+    assert disparity.min() >= 0 and disparity.max() <= 15
+    metrics = disparity_metrics(disparity[0], sample.disparity, sample.valid_mask)
+    assert metrics.bad3 < 25

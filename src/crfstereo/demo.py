@@ -29,11 +29,13 @@ class DemoConfig:
     output: folder for the written files.
     pipeline: the main pipeline; ``None`` = :func:`default_pipeline`.
     compare: further pipelines scored beside it (those not installed are skipped).
+    weights: MC-CNN weights of the MC-CNN pipelines (the pair is Middlebury's).
     """
 
     output: Path = Path("demo-output")
     pipeline: str | None = None
-    compare: tuple[str, ...] = ("census", "wta", "sgm", "crf")
+    compare: tuple[str, ...] = ("wta", "sgm", "crf", "opencv-sgbm")
+    weights: str = "mccnn-fast-middlebury"
 
 
 def default_pipeline() -> str:
@@ -68,7 +70,7 @@ def run_demo(config: DemoConfig) -> list[dict[str, object]]:
     rows = []
     for name in names:
         start = time.perf_counter()
-        pipeline = build_pipeline(name)
+        pipeline = build_pipeline(name, weights=config.weights)
         disparity = predict_disparity(pipeline, left, right, DEMO_MAX_DISPARITY)[0, 0].numpy()
         seconds = time.perf_counter() - start
         metrics = disparity_metrics(disparity, truth, valid, max_disparity=DEMO_MAX_DISPARITY)
