@@ -3,7 +3,12 @@ import torch
 from torch import nn
 
 from crfstereo.errors import InputError
-from crfstereo.pipeline import PIPELINES, StereoPipeline, build_pipeline, check_pair
+from crfstereo.pipeline import (
+    StereoPipeline,
+    available_pipelines,
+    build_pipeline,
+    check_pair,
+)
 from crfstereo.stages import CostVolume, WinnerTakeAll
 
 
@@ -68,8 +73,8 @@ def test_mismatched_sizes_are_rejected():
         check_pair(left, right[..., :-2], 8)
 
 
-def test_every_registered_pipeline_builds():
-    for name in PIPELINES:
+def test_every_available_pipeline_builds():
+    for name in available_pipelines():
         assert isinstance(build_pipeline(name), nn.Module)
 
 
@@ -81,7 +86,7 @@ def synthetic_sample():
 
 
 @pytest.mark.parametrize("post", [True, False])
-@pytest.mark.parametrize("name", sorted(PIPELINES))
+@pytest.mark.parametrize("name", available_pipelines())
 def test_every_pipeline_recovers_a_synthetic_scene(name, post, synthetic_sample):
     """Each pipeline, with and without post-processing, on a textured synthetic pair (the
     pipelines score 7-12 % bad3 here when measured; 25 % leaves room without hiding a break)."""
@@ -94,3 +99,19 @@ def test_every_pipeline_recovers_a_synthetic_scene(name, post, synthetic_sample)
     assert disparity.min() >= 0 and disparity.max() <= 15
     metrics = disparity_metrics(disparity[0], sample.disparity, sample.valid_mask)
     assert metrics.bad3 < 25
+
+
+def test_dispnet_pipeline_runs_given_weights_and_says_when_none_ship(tmp_path):
+    from crfstereo import pipeline as pipeline_module
+    from crfstereo.dispnet import DispNetConfig, DispNetCorr1D
+    from crfstereo.dispnet.train import save_dispnet_weights
+
+    torch.manual_seed(0)
+    path = tmp_path / "dispnet.safetensors"
+    save_dispnet_weights(DispNetCorr1D(DispNetConfig(width_multiplier=0.125)), path)
+    left, right = _pair(height=64, width=128)
+    disparity = build_pipeline("dispnet", weights=str(path))(left, right, 16)
+    assert disparity.shape == (1, 1, 64, 128) and disparity.min() >= 0 and disparity.max() <= 15
+    if not pipeline_module.PIPELINES["dispnet"].available():
+        with pytest.raises(InputError, match="train-dispnet"):
+            build_pipeline("dispnet")

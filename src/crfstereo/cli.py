@@ -280,6 +280,49 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_train_dispnet(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from crfstereo.dispnet import DispNetConfig
+    from crfstereo.dispnet.train import (
+        DISPNET_TRAIN_CONFIG,
+        load_dispnet,
+        save_dispnet_weights,
+        train_dispnet,
+    )
+
+    config = replace(
+        DISPNET_TRAIN_CONFIG,
+        epochs=args.epochs,
+        batch_size=args.batch_size,
+        crop=args.crop,
+        learning_rate=args.learning_rate,
+        seed=args.seed,
+        output_dir=args.output,
+        max_steps=args.max_steps,
+        checkpoint_every=args.checkpoint_every,
+    )
+    val_data = None
+    if args.val_split and args.dataset:
+        from crfstereo.data import build_dataset
+
+        val_data = build_dataset(args.dataset, args.root, split=args.val_split)
+    result = train_dispnet(
+        config,
+        train_datasets=_datasets(args, args.split),
+        val_datasets=val_data,
+        model_config=DispNetConfig(width_multiplier=args.width),
+        resume=args.resume,
+        max_val_pairs=args.val_pairs,
+    )
+    best = Path(args.output) / (
+        "best.pt" if (Path(args.output) / "best.pt").is_file() else "last.pt"
+    )
+    path = save_dispnet_weights(load_dispnet(best), Path(args.output) / "dispnet.safetensors")
+    print(f"{result.global_step} steps, validation {result.validation}; wrote {path}")
+    return 0
+
+
 # --- parser ----------------------------------------------------------------------------------
 
 
@@ -412,6 +455,34 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--output", default="runs/crf", help="output folder")
     train.add_argument("--resume", action="store_true", help="continue an interrupted run")
     train.set_defaults(handler=_cmd_train)
+
+    train_dispnet = commands.add_parser(
+        "train-dispnet",
+        help="train DispNetCorr1D (multi-scale L1) on crops of a dataset",
+        description="Adam, random crops, validation every epoch, atomic resumable checkpoints in "
+        "--output; writes --output/dispnet.safetensors (the dispnet pipeline's --weights). "
+        "Launch with torchrun for DDP.",
+    )
+    train_dispnet.add_argument("--dataset", help="dataset name, e.g. flyingthings3d")
+    train_dispnet.add_argument("--root", help="dataset root folder")
+    train_dispnet.add_argument("--split", default="train", help="training split (default train)")
+    train_dispnet.add_argument("--val-split", default="val", help="validation split")
+    train_dispnet.add_argument("--val-pairs", type=_positive_int, help="validate on at most N")
+    train_dispnet.add_argument("--synthetic", type=int, default=0, help="add N synthetic pairs")
+    train_dispnet.add_argument("--max-disparity", type=_positive_int, help="of synthetic pairs")
+    train_dispnet.add_argument(
+        "--width", type=_positive_float, default=1.0, help="channel multiplier (1.0 = the paper's)"
+    )
+    train_dispnet.add_argument("--epochs", type=_positive_int, default=100)
+    train_dispnet.add_argument("--batch-size", type=_positive_int, default=4)
+    train_dispnet.add_argument("--crop", type=_size, default=(384, 768))
+    train_dispnet.add_argument("--learning-rate", type=_positive_float, default=1e-4)
+    train_dispnet.add_argument("--max-steps", type=_positive_int)
+    train_dispnet.add_argument("--checkpoint-every", type=_positive_int, default=500)
+    train_dispnet.add_argument("--seed", type=int, default=0)
+    train_dispnet.add_argument("--output", default="runs/dispnet", help="output folder")
+    train_dispnet.add_argument("--resume", action="store_true")
+    train_dispnet.set_defaults(handler=_cmd_train_dispnet)
 
     table = commands.add_parser(
         "table",

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from crfstereo.pipeline import PIPELINES, build_pipeline
+from crfstereo.pipeline import available_pipelines, build_pipeline
 from crfstereo.predict import array_to_batch, predict_disparity
 
 __all__ = ["DemoConfig", "run_demo", "embedded_pair", "DEMO_MAX_DISPARITY"]
@@ -41,7 +41,7 @@ class DemoConfig:
 def default_pipeline() -> str:
     """The best pipeline this installation has, by the measured ranking in docs/results.md."""
     for name in ("sgm", "crf-sgm", "crf", "wta", "census"):
-        if name in PIPELINES:
+        if name in available_pipelines():
             return name
     raise AssertionError("no pipeline registered")
 
@@ -64,7 +64,9 @@ def run_demo(config: DemoConfig) -> list[dict[str, object]]:
     left_array, right_array, truth, valid = embedded_pair()
     left, right = array_to_batch(left_array), array_to_batch(right_array)
     main = config.pipeline or default_pipeline()
-    names = [main] + [name for name in config.compare if name != main and name in PIPELINES]
+    names = [main] + [
+        name for name in config.compare if name != main and name in available_pipelines()
+    ]
     output = Path(config.output)
     output.mkdir(parents=True, exist_ok=True)
     rows = []

@@ -111,6 +111,8 @@ class PipelineSpec:
 
     build: Callable[..., nn.Module]
     summary: str
+    # Whether the default build works here (its optional dependency or shipped weights exist).
+    available: Callable[[], bool] = lambda: True
 
 
 def _build_census(*, weights: str | None = None, preset: str | None = None, post: bool = True):
@@ -257,6 +259,49 @@ def _build_opencv_sgbm(*, weights: str | None = None, preset: str | None = None,
     return OpenCVSGBM()
 
 
+# The DispNetCorr1D weights the dispnet pipeline uses unless --weights names a file.
+DEFAULT_DISPNET_WEIGHTS = "dispnet-corr1d.safetensors"
+
+
+def _packaged(name: str):
+    return resources.files("crfstereo") / "weights" / name
+
+
+class DispNetStage(nn.Module):
+    """DispNetCorr1D as a pipeline: ``forward(left, right, max_disparity)`` -> its disparity
+    clipped to ``[0, max_disparity - 1]`` (the network has no label range of its own)."""
+
+    def __init__(self, network: nn.Module) -> None:
+        super().__init__()
+        self.network = network
+        self.name = "dispnet"
+
+    def forward(self, left: torch.Tensor, right: torch.Tensor, max_disparity: int) -> torch.Tensor:
+        check_pair(left, right, max_disparity)
+        return self.network(left, right).clamp(0, max_disparity - 1)
+
+
+def _build_dispnet(*, weights: str | None = None, preset: str | None = None, post: bool = True):
+    del preset, post  # DispNetCorr1D has no MC-CNN post-processing
+    from crfstereo.dispnet.train import load_dispnet
+
+    if weights is None:
+        packaged = _packaged(DEFAULT_DISPNET_WEIGHTS)
+        if not packaged.is_file():
+            raise InputError(
+                "no trained DispNetCorr1D ships with this installation; train one with "
+                "`crfstereo train-dispnet` and pass --weights PATH"
+            )
+        weights = str(packaged)
+    return DispNetStage(load_dispnet(weights))
+
+
+def _opencv_available() -> bool:
+    from importlib.util import find_spec
+
+    return find_spec("cv2") is not None
+
+
 PIPELINES: dict[str, PipelineSpec] = {
     "wta": PipelineSpec(_build_wta, "MC-CNN cost + winner-take-all on the raw volume"),
     "crf": PipelineSpec(
@@ -272,13 +317,25 @@ PIPELINES: dict[str, PipelineSpec] = {
         _build_census, "census cost + winner-take-all + subpixel (classical, no weights)"
     ),
     "opencv-sgbm": PipelineSpec(
-        _build_opencv_sgbm, "OpenCV StereoSGBM, its own cost (classical baseline; dev extra)"
+        _build_opencv_sgbm,
+        "OpenCV StereoSGBM, its own cost (classical baseline; dev extra)",
+        _opencv_available,
+    ),
+    "dispnet": PipelineSpec(
+        _build_dispnet,
+        "DispNetCorr1D (Mayer et al. 2016), end-to-end disparity regression",
+        lambda: _packaged(DEFAULT_DISPNET_WEIGHTS).is_file(),
     ),
 }
 
 
 def pipeline_names() -> list[str]:
     return sorted(PIPELINES)
+
+
+def available_pipelines() -> list[str]:
+    """Pipelines whose default build works in this installation."""
+    return [name for name in pipeline_names() if PIPELINES[name].available()]
 
 
 def build_pipeline(

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from crfstereo.errors import InputError
-from crfstereo.pipeline import PIPELINES, build_pipeline
+from crfstereo.pipeline import available_pipelines, build_pipeline
 
 __all__ = ["TableRow", "TABLE_ROWS", "run_table", "TableResult", "CSV_COLUMNS"]
 
@@ -66,18 +66,18 @@ class TableResult:
 
 
 def _select_rows(pipelines: Sequence[str] | None) -> list[TableRow]:
-    available = [row for row in TABLE_ROWS if row.pipeline in PIPELINES]
+    available = [row for row in TABLE_ROWS if row.pipeline in available_pipelines()]
     if pipelines is None:
         return available
     unknown = sorted(set(pipelines) - {row.pipeline for row in TABLE_ROWS})
     if unknown:
         valid = ", ".join(dict.fromkeys(row.pipeline for row in TABLE_ROWS))
         raise InputError(f"unknown table pipeline(s) {', '.join(unknown)}; valid: {valid}")
-    missing = sorted(set(pipelines) - set(PIPELINES))
+    missing = sorted(set(pipelines) - set(available_pipelines()))
     if missing:
         raise InputError(
             f"pipeline(s) {', '.join(missing)} are not available in this installation; "
-            f"available: {', '.join(sorted(PIPELINES))}"
+            f"available: {', '.join(available_pipelines())}"
         )
     return [row for row in TABLE_ROWS if row.pipeline in pipelines]
 
