@@ -194,6 +194,8 @@ def _cmd_table(args: argparse.Namespace) -> int:
         pipelines=pipelines,
         max_disparity=args.max_disparity,
         device=args.device,
+        weights=args.weights,
+        preset=args.preset,
     )
     print((Path(args.output) / "table.md").read_text(), end="")
     print(
@@ -501,6 +503,8 @@ def build_parser() -> argparse.ArgumentParser:
     table.add_argument(
         "--pipelines", help="comma-separated subset of pipeline names, e.g. sgm,crf,opencv-sgbm"
     )
+    table.add_argument("--weights", help="MC-CNN weights of the MC-CNN pipelines")
+    table.add_argument("--preset", help="SGM / post-processing preset (default: by weights)")
     table.add_argument("--device", help="torch device (default: cuda if available, else cpu)")
     table.set_defaults(handler=_cmd_table)
 

@@ -94,6 +94,8 @@ def run_table(
     max_disparity: int | None = None,
     progress: bool = True,
     device: str | None = None,
+    weights: str | None = None,
+    preset: str | None = None,
 ) -> TableResult:
     """Run the table rows on every pair of ``dataset`` that has ground truth.
 
@@ -103,6 +105,9 @@ def run_table(
         pipelines: CLI pipeline names to include (default: every available one).
         max_disparity: labels per pair; default the pair's own (Middlebury ``ndisp``), else 228.
         progress: show a progress bar.
+        device: torch device (default: CUDA when available).
+        weights: MC-CNN weights of the MC-CNN rows (default: each pipeline's).
+        preset: SGM / post-processing preset (default: the one matching the weights).
     """
     from tqdm.auto import tqdm
 
@@ -116,7 +121,10 @@ def run_table(
     output = Path(output)
     images = output / "images"
     images.mkdir(parents=True, exist_ok=True)
-    built = {row.key: build_pipeline(row.pipeline, post=row.post) for row in rows}
+    built = {
+        row.key: build_pipeline(row.pipeline, weights=weights, preset=preset, post=row.post)
+        for row in rows
+    }
     per_row: dict[str, list[dict[str, float]]] = {row.key: [] for row in rows}
     pairs: list[dict[str, object]] = []
     indices = [i for i in range(len(dataset))]
