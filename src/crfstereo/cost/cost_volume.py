@@ -146,6 +146,20 @@ def _left_similarity(
     if chunk_size >= H:
         rows = _left_similarity_rows(left_features, right_features, D, block_width)
         return rows.permute(0, 3, 1, 2).contiguous()  # (B, H, W, D) -> (B, D, H, W)
+    if torch.is_grad_enabled() and (left_features.requires_grad or right_features.requires_grad):
+        # Under autograd, slice assignment into one buffer would make every chunk's backward copy
+        # the whole output gradient (quadratic in the number of chunks); concatenation's
+        # backward only takes views.
+        # torch.split (not slicing) so the inputs' backward is one concatenation as well.
+        pieces = [
+            _left_similarity_rows(left_rows, right_rows, D, block_width).permute(0, 3, 1, 2)
+            for left_rows, right_rows in zip(
+                left_features.split(chunk_size, dim=2),
+                right_features.split(chunk_size, dim=2),
+                strict=True,
+            )
+        ]  # each (B, h, W, D) -> (B, D, h, W)
+        return torch.cat(pieces, dim=2)
     similarity = left_features.new_empty(B, D, H, W)
     for start in range(0, H, chunk_size):
         stop = min(H, start + chunk_size)
