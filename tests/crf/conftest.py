@@ -19,3 +19,12 @@ def motorcycle_crop(top: int, left: int, height: int, width: int, dtype=torch.fl
 def crop():
     """``crop(top, left, height, width)``: a real RGB crop, see :func:`motorcycle_crop`."""
     return motorcycle_crop
+
+
+@pytest.fixture(autouse=True)
+def _single_thread():
+    """The CRF tests use tiny inputs: one thread avoids OpenMP oversubscription on busy CPUs."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)

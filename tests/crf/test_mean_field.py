@@ -218,3 +218,22 @@ def test_bad_input(crop):
         MeanFieldConfig(compatibility="potts")
     with pytest.raises(InputError, match="MeanFieldCRF\\(num_labels=3\\)"):
         MeanFieldCRF(num_labels=4)(torch.zeros(1, 3, 4, 5), image)
+
+
+@pytest.mark.parametrize("normalization", ["symmetric", "row", "none"])
+def test_inference_mode_matches_autograd_mode(crop, normalization):
+    # without autograd the iteration reuses buffers in place; the result must not change
+    torch.manual_seed(7)
+    image = crop(100, 100, 10, 12).expand(2, -1, -1, -1)
+    unary = torch.randn(2, 9, 10, 12, dtype=torch.float64)
+    kwargs = dict(
+        match_mask=_match_mask(9, 12),
+        normalization=normalization,
+        num_iterations=3,
+        kernel_weights=(torch.rand(9, dtype=torch.float64) * 3, 0.5),
+    )
+    with_grad = mean_field(unary.requires_grad_(), image, **kwargs)
+    with torch.no_grad():
+        without = mean_field(unary, image, **kwargs)
+    torch.testing.assert_close(without.q, with_grad.q.detach())
+    torch.testing.assert_close(without.logits, with_grad.logits.detach())

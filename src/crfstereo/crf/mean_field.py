@@ -114,11 +114,17 @@ class _Kernel:
         degree = degree.clamp_min(_DEGREE_FLOOR)
         self.scale = degree.rsqrt() if normalization == "symmetric" else degree.reciprocal()
 
-    def __call__(self, q: Tensor) -> Tensor:
+    def __call__(self, q: Tensor, *, inplace: bool = False) -> Tensor:
         # q: (B, N, D) -> message (B, N, D), self excluded
         if self.normalization == "symmetric":
             scaled = q * self.scale
+            if inplace:  # no autograd: reuse buffers (the full-size volumes are 100s of MB)
+                filtered = self.gaussian.filter_pixels(scaled)
+                return filtered.sub_(scaled.mul_(self.self_weight)).mul_(self.scale)
             return (self.gaussian.filter_pixels(scaled) - self.self_weight * scaled) * self.scale
+        if inplace:
+            message = self.gaussian.filter_pixels(q).sub_(q * self.self_weight)
+            return message if self.scale is None else message.mul_(self.scale)
         message = self.gaussian.filter_pixels(q) - self.self_weight * q
         return message if self.scale is None else message * self.scale
 
@@ -269,18 +275,36 @@ def mean_field(
 
     def normalise(logits: Tensor) -> tuple[Tensor, Tensor]:
         if mask is not None:
-            logits = logits.masked_fill(~mask, fill)
+            logits = (
+                logits.masked_fill_(~mask, fill)
+                if not torch.is_grad_enabled()
+                else logits.masked_fill(~mask, fill)
+            )
         return logits, torch.softmax(logits, dim=-1)
 
+    # Without autograd the iteration reuses its buffers in place (peak memory, not results).
+    inplace = not torch.is_grad_enabled()
     logits, q = normalise(-energy)
     for _ in range(num_iterations):
         message = None
         for kernel, weight in kernels:
-            term = kernel(q) * weight
-            message = term if message is None else message + term
+            if inplace:
+                term = kernel(q, inplace=True).mul_(weight)
+                message = term if message is None else message.add_(term)
+                del term
+            else:
+                term = kernel(q) * weight
+                message = term if message is None else message + term
         if message is None:
             break
-        logits, q = normalise(-energy - transform(message))
+        pairwise = transform(message)
+        del message, logits
+        if inplace:
+            logits, q = None, None
+            logits, q = normalise(pairwise.neg_().sub_(energy))
+        else:
+            logits, q = normalise(-energy - pairwise)
+        del pairwise
     # (B, N, D) -> (B, H, W, D) -> (B, D, H, W) views
     q = q.reshape(B, H, W, D).permute(0, 3, 1, 2)
     logits = logits.reshape(B, H, W, D).permute(0, 3, 1, 2)

@@ -204,23 +204,24 @@ class PermutohedralLattice:
             edges.append((torch.cat([second, first]), torch.cat([first, second])))
         self._edges = edges
 
-        # Sparse splat (V, M) and slice (M, V) matrices in CSR.
+        # Sparse splat (V, M) and slice (M, V) matrices, built directly in CSR: the slice rows
+        # are the pixels (d+1 distinct vertices each); the splat is its transpose, whose row
+        # order comes from one stable sort of the vertex indices.
         dtype = features.dtype
-        rows = inverse.reshape(M, d + 1)  # vertex of (pixel, k)
-        pixel = torch.arange(M, device=device).repeat_interleave(d + 1)
+        vertex = inverse.reshape(-1)  # (M*(d+1),) vertex of (pixel, k), pixel-major
         weight_values = weights.reshape(-1).to(dtype)
-        self._splat = (
-            torch.sparse_coo_tensor(torch.stack([rows.reshape(-1), pixel]), weight_values, (V, M))
-            .coalesce()
-            .to_sparse_csr()
-        )
         alpha = 1.0 / (1.0 + 2.0 ** (-d))
-        self._slice = (
-            torch.sparse_coo_tensor(
-                torch.stack([pixel, rows.reshape(-1)]), weight_values * alpha, (M, V)
-            )
-            .coalesce()
-            .to_sparse_csr()
+        slice_rows = torch.arange(0, M * (d + 1) + 1, d + 1, device=device)
+        self._slice = torch.sparse_csr_tensor(slice_rows, vertex, weight_values * alpha, (M, V))
+        order = torch.sort(vertex, stable=True).indices
+        counts = torch.bincount(vertex, minlength=V)
+        splat_rows = torch.zeros(V + 1, dtype=torch.int64, device=device)
+        splat_rows[1:] = torch.cumsum(counts, 0)
+        self._splat = torch.sparse_csr_tensor(
+            splat_rows,
+            torch.div(order, d + 1, rounding_mode="floor"),
+            weight_values[order],
+            (V, M),
         )
 
         # Self weight: s_i^T B s_i * alpha assuming every intermediate vertex of the blur paths
