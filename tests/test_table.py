@@ -1,0 +1,53 @@
+import csv
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from crfstereo.cli import main
+from crfstereo.data.synthetic import SyntheticStereo
+from crfstereo.errors import InputError
+from crfstereo.io import write_pfm
+from crfstereo.table import CSV_COLUMNS, run_table
+
+
+def test_table_writes_markdown_csv_json_and_html(tmp_path):
+    dataset = SyntheticStereo(num_samples=2, height=48, width=72, max_disparity=12, seed=2)
+    result = run_table(dataset, output=tmp_path, pipelines=["census", "wta"], progress=False)
+    with open(tmp_path / "table.csv") as handle:
+        rows = list(csv.DictReader(handle))
+    assert tuple(rows[0]) == CSV_COLUMNS
+    assert [row["pipeline"] for row in rows] == ["MC-CNN–WTA", "Census–WTA"]
+    assert {row["post"] for row in rows} == {"no"}
+    for row, key in zip(rows, ["wta", "census"], strict=True):
+        expected = np.mean([pair["rows"][key]["bad3"] for pair in result.pairs])
+        assert float(row["bad3"]) == pytest.approx(expected)
+    report = json.loads((tmp_path / "table.json").read_text())
+    assert len(report["pairs"]) == 2 and report["rows"][0]["pipeline"] == "MC-CNN–WTA"
+    html = (tmp_path / "report.html").read_text()
+    assert html.count("<img") == 2 * (1 + 2 * 2)  # per pair: left + two rows x (disparity, error)
+    for source in [part.split("'")[0] for part in html.split("src='")[1:]]:
+        assert (tmp_path / source).is_file(), source
+    assert "| MC-CNN–WTA | no |" in (tmp_path / "table.md").read_text()
+
+
+def test_table_cli_on_a_plain_folder(tmp_path, capsys):
+    generator = np.random.default_rng(1)
+    for folder in ("left", "right", "disparity"):
+        (tmp_path / "pairs" / folder).mkdir(parents=True)
+    scene = (generator.random((40, 70, 3)) * 255).astype(np.uint8)
+    Image.fromarray(scene[:, :64]).save(tmp_path / "pairs/left/a.png")
+    Image.fromarray(np.ascontiguousarray(scene[:, 4:68])).save(tmp_path / "pairs/right/a.png")
+    write_pfm(tmp_path / "pairs/disparity/a.pfm", np.full((40, 64), 4.0, np.float32))
+    root, output = str(tmp_path / "pairs"), str(tmp_path / "out")
+    code = main(["table", "--dataset", "folder", "--root", root, "--output", output,
+                 "--pipelines", "census", "--max-disparity", "8"])  # fmt: skip
+    assert code == 0 and "Census–WTA" in capsys.readouterr().out
+    assert (tmp_path / "out" / "report.html").is_file()
+
+
+def test_unknown_table_pipeline_is_rejected(tmp_path):
+    dataset = SyntheticStereo(num_samples=1, height=32, width=48, max_disparity=8)
+    with pytest.raises(InputError, match="unknown table pipeline"):
+        run_table(dataset, output=tmp_path, pipelines=["nope"], progress=False)
