@@ -237,3 +237,17 @@ def test_inference_mode_matches_autograd_mode(crop, normalization):
         without = mean_field(unary, image, **kwargs)
     torch.testing.assert_close(without.q, with_grad.q.detach())
     torch.testing.assert_close(without.logits, with_grad.logits.detach())
+
+
+def test_checkpointed_backward_matches(crop):
+    torch.manual_seed(8)
+    image = crop(120, 140, 8, 10)
+    unary = torch.randn(1, 6, 8, 10, dtype=torch.float64, requires_grad=True)
+    w1 = torch.rand(6, dtype=torch.float64, requires_grad=True)
+    weights = torch.rand(1, 6, 8, 10, dtype=torch.float64)
+    gradients = []
+    for checkpoint in (False, True):
+        q = mean_field(unary, image, kernel_weights=(w1, 1.0), checkpoint=checkpoint).q
+        gradients.append(torch.autograd.grad((q * weights).sum(), (unary, w1)))
+    for plain, recomputed in zip(*gradients, strict=True):
+        torch.testing.assert_close(plain, recomputed)

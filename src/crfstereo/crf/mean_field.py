@@ -33,6 +33,7 @@ from dataclasses import asdict, dataclass
 from typing import NamedTuple
 
 import torch
+import torch.utils.checkpoint
 from torch import Tensor, nn
 
 from crfstereo.crf.compatibility import (
@@ -56,6 +57,7 @@ __all__ = [
 
 NORMALIZATIONS = ("symmetric", "row", "none")
 _DEGREE_FLOOR = 1e-2
+_CHECKPOINT_ELEMENTS = 2**24
 
 
 class MeanFieldResult(NamedTuple):
@@ -195,6 +197,7 @@ def mean_field(
     spatial_filter: str = "separable",
     normalization: str = "symmetric",
     self_connection: bool = False,
+    checkpoint: bool | None = None,
 ) -> MeanFieldResult:
     """Mean-field inference of the dense CRF, in energy space (see the module docstring).
 
@@ -216,6 +219,10 @@ def mean_field(
             ``"row"`` (weighted mean of the neighbours) or ``"none"`` (raw sums).
         self_connection: include ``j = i`` in the messages (pydensecrf does; the paper's eq. 4
             does not, hence the default False).
+        checkpoint: recompute each iteration in the backward pass instead of storing its
+            intermediates (``torch.utils.checkpoint``): memory ~ one volume per iteration
+            instead of ~8, for ~1.5x the backward time. None (default): on when autograd is
+            recording and ``B * N * D > 2^24``.
 
     Returns:
         :class:`MeanFieldResult` ``(q, logits)``, both ``(B, D, H, W)``.
@@ -284,8 +291,10 @@ def mean_field(
 
     # Without autograd the iteration reuses its buffers in place (peak memory, not results).
     inplace = not torch.is_grad_enabled()
-    logits, q = normalise(-energy)
-    for _ in range(num_iterations):
+    if checkpoint is None:
+        checkpoint = torch.is_grad_enabled() and B * N * D > _CHECKPOINT_ELEMENTS
+
+    def step(q: Tensor) -> tuple[Tensor, Tensor]:
         message = None
         for kernel, weight in kernels:
             if inplace:
@@ -295,16 +304,20 @@ def mean_field(
             else:
                 term = kernel(q) * weight
                 message = term if message is None else message + term
-        if message is None:
-            break
         pairwise = transform(message)
-        del message, logits
+        del message
         if inplace:
-            logits, q = None, None
-            logits, q = normalise(pairwise.neg_().sub_(energy))
+            return normalise(pairwise.neg_().sub_(energy))
+        return normalise(-energy - pairwise)
+
+    logits, q = normalise(-energy)
+    for _ in range(num_iterations if kernels else 0):
+        del logits
+        if checkpoint and torch.is_grad_enabled():
+            # keep only each iteration's input; recompute its inside during backward
+            logits, q = torch.utils.checkpoint.checkpoint(step, q, use_reentrant=False)
         else:
-            logits, q = normalise(-energy - pairwise)
-        del pairwise
+            logits, q = step(q)
     # (B, N, D) -> (B, H, W, D) -> (B, D, H, W) views
     q = q.reshape(B, H, W, D).permute(0, 3, 1, 2)
     logits = logits.reshape(B, H, W, D).permute(0, 3, 1, 2)
