@@ -174,12 +174,14 @@ def mccnn_descriptors(
             f"expected an image with {weights[0].shape[1]} channel(s) for this network, got "
             f"{features.shape[1]}; fix by normalize_input=True or a grey image"
         )
-    # NHWC lets oneDNN / cuDNN run the 3x3 convolutions about 1.4x faster on CPU (measured here).
-    features = features.contiguous(memory_format=torch.channels_last)
     last = len(weights) - 1
     for index, (weight, bias) in enumerate(zip(weights, biases, strict=True)):
         pad = weight.shape[-1] // 2 if padding is None else padding
         features = F.conv2d(features, weight, bias, padding=pad)
+        if index == 0:
+            # NHWC lets oneDNN run the 64 -> 64 convolutions faster on CPU (about 1.4x here). A
+            # one-channel input is ambiguous (NCHW == NHWC), so convert after the first layer.
+            features = features.contiguous(memory_format=torch.channels_last)
         if index < last:
             features = F.relu(features)
     norm = torch.sqrt((features * features).sum(dim=1, keepdim=True) + epsilon)
