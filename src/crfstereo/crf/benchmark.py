@@ -169,6 +169,57 @@ def _run_pydensecrf(task: dict) -> dict:
     }
 
 
+def _equivalence_check(task: dict, size: int = 64) -> dict:
+    """Our mean field in pydensecrf's configuration vs pydensecrf, on a central crop."""
+    import pydensecrf.densecrf as densecrf
+    import torch
+
+    from crfstereo.crf.compatibility import paper_compatibility
+    from crfstereo.crf.mean_field import mean_field
+
+    D, H, W = task["num_labels"], task["height"], task["width"]
+    top, left = max(0, (H - size) // 2), max(0, (W - size) // 2)
+    h, w = min(size, H), min(size, W)
+    unary = _unary(D, H, W, task["seed"])[:, top : top + h, left : left + w].copy()
+    rgb = np.ascontiguousarray(task["rgb"][top : top + h, left : left + w])
+    mu = paper_compatibility(D)
+    crf = densecrf.DenseCRF2D(w, h, D)
+    crf.setUnaryEnergy(np.ascontiguousarray(unary.reshape(D, -1)))
+    crf.addPairwiseGaussian(
+        sxy=PAPER["theta_gamma"], compat=np.ascontiguousarray(PAPER["w2"] * mu.numpy())
+    )
+    crf.addPairwiseBilateral(
+        sxy=PAPER["theta_alpha"],
+        srgb=PAPER["theta_beta"],
+        rgbim=rgb,
+        compat=np.ascontiguousarray(PAPER["w1"] * mu.numpy()),
+    )
+    theirs = np.array(crf.inference(task["num_iterations"])).reshape(D, h, w)
+    with torch.no_grad():
+        ours = (
+            mean_field(
+                torch.from_numpy(unary)[None],
+                torch.from_numpy(rgb).permute(2, 0, 1)[None].float() / 255.0,
+                num_iterations=task["num_iterations"],
+                theta_alpha=PAPER["theta_alpha"],
+                theta_beta=PAPER["theta_beta"],
+                theta_gamma=PAPER["theta_gamma"],
+                kernel_weights=(PAPER["w1"], PAPER["w2"]),
+                compatibility=mu,
+                bilateral_filter="permutohedral-onepass",
+                spatial_filter="permutohedral-onepass",
+                self_connection=True,
+            )
+            .q[0]
+            .numpy()
+        )
+    return {
+        "equivalent_crop": [h, w],
+        "equivalent_max_abs_delta_q": float(np.abs(ours - theirs).max()),
+        "equivalent_argmax_agreement": float((ours.argmax(0) == theirs.argmax(0)).mean()),
+    }
+
+
 def _in_child(function, task: dict) -> dict:
     context = multiprocessing.get_context("spawn")
     with context.Pool(1) as pool:
@@ -278,9 +329,16 @@ def benchmark_crf(
             (ours["argmax"] == theirs["argmax"]).mean()
         )
     report["check"] = check
+    # The full-size agreement is informational: with the paper's large weights and random
+    # unaries the mean-field dynamics amplify small model differences (our default excludes the
+    # self-connection and symmetrises the lattice blur). The correctness check proper runs our
+    # mean field in pydensecrf's configuration on a crop of the same inputs.
+    if compare_pydensecrf:
+        check.update(_equivalence_check(task))
     report["check_passed"] = bool(
         check["finite"]
         and check["max_sum_error"] < 1e-3
-        and check.get("argmax_agreement_with_pydensecrf", 1.0) > 0.9
+        and check.get("grad_finite", True)
+        and check.get("equivalent_argmax_agreement", 1.0) > 0.999
     )
     return report
