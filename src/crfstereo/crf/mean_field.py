@@ -241,10 +241,10 @@ def mean_field(
     N = H * W
     image = image.to(unary.dtype)
     energy = unary.permute(0, 2, 3, 1).reshape(B, N, D)  # (B, D, H, W) -> (B, N, D)
-    mask = None
+    invalid = None  # (B, N, D) bool, True = no match
     if match_mask is not None:
         # (.., D?, H, W) -> (B, N, D)
-        mask = match_mask.expand(B, D, H, W).permute(0, 2, 3, 1).reshape(B, N, D)
+        invalid = ~match_mask.expand(B, D, H, W).permute(0, 2, 3, 1).reshape(B, N, D)
     if compatibility is None:
         compatibility = paper_compatibility(D, dtype=unary.dtype, device=unary.device)
     if isinstance(compatibility, Tensor):
@@ -281,11 +281,11 @@ def mean_field(
     fill = _masked_logit(unary.dtype)
 
     def normalise(logits: Tensor) -> tuple[Tensor, Tensor]:
-        if mask is not None:
+        if invalid is not None:
             logits = (
-                logits.masked_fill_(~mask, fill)
+                logits.masked_fill_(invalid, fill)
                 if not torch.is_grad_enabled()
-                else logits.masked_fill(~mask, fill)
+                else logits.masked_fill(invalid, fill)
             )
         return logits, torch.softmax(logits, dim=-1)
 

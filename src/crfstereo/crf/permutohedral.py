@@ -16,10 +16,12 @@ neighbour search) happens once per image; :meth:`PermutohedralLattice.filter` th
   ``1 / (1 + 2^-d)`` so that a pixel sitting on a vertex receives weight 1 from itself.
 
 The blur passes do not commute where lattice vertices are missing (``B_d ... B_0`` differs from
-its transpose by up to ~25 % of the largest entry on real images), so the blur is symmetrised:
-``B = (B_d ... B_0 + B_0 ... B_d) / 2``. The filter ``S^T B S`` is then an exactly symmetric
-linear operator; the custom autograd function's backward applies the same filter to the
-gradient, which is the exact adjoint.
+its transpose by up to ~25 % of the largest entry on real images), so by default the blur is
+symmetrised: ``B = (B_d ... B_0 + B_0 ... B_d) / 2``. The filter ``S^T B S`` is then an exactly
+symmetric linear operator and the custom autograd function's backward applies the same filter
+to the gradient (the exact adjoint). ``symmetric=False`` blurs in one order only, like
+Krähenbühl's code (and reproduces pydensecrf's kernels to float precision); its backward
+applies the reverse order, again the exact adjoint.
 
 Sparse products use ``torch.sparse.mm`` on CSR matrices (MKL on CPU, cuSPARSE on CUDA); values
 are processed in chunks of channels to bound memory. Device and dtype follow the features.
