@@ -2,7 +2,8 @@
 
 Usage:
     .venv/bin/python benchmarks/bench_sgm.py [--height 375 --width 1242 --disparities 228]
-        [--directions 8] [--repeats 3] [--no-postprocess] [--output benchmarks/results/sgm.json]
+        [--directions 8 4] [--threads 1 0] [--repeats 3] [--no-postprocess]
+        [--output benchmarks/results/sgm.json]
 """
 
 from __future__ import annotations
@@ -22,24 +23,29 @@ def main() -> None:
     parser.add_argument("--directions", type=int, nargs="+", default=[8, 4])
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--no-postprocess", action="store_true")
+    parser.add_argument("--threads", type=int, nargs="+", default=[1, 0], help="0: torch's")
     parser.add_argument("--output", type=Path, default=None)
     args = parser.parse_args()
-    results = [
-        benchmark_sgm(
-            height=args.height,
-            width=args.width,
-            num_disparities=args.disparities,
-            directions=directions,
-            repeats=args.repeats,
-            postprocess=not args.no_postprocess and directions == args.directions[0],
-        )
-        for directions in args.directions
-    ]
-    text = json.dumps(results, indent=2)
-    print(text)
-    if args.output is not None:
-        args.output.parent.mkdir(parents=True, exist_ok=True)
-        args.output.write_text(text + "\n")
+    results = []
+    for threads in args.threads:
+        for directions in args.directions:
+            results.append(
+                benchmark_sgm(
+                    height=args.height,
+                    width=args.width,
+                    num_disparities=args.disparities,
+                    directions=directions,
+                    repeats=args.repeats,
+                    num_threads=threads or None,
+                    compare_libsgm=directions == 8,
+                    postprocess=not args.no_postprocess and directions == 4 and threads == 1,
+                )
+            )
+            text = json.dumps(results, indent=2)
+            print(json.dumps(results[-1]), flush=True)  # progress, one JSON line per run
+            if args.output is not None:  # rewritten after every run: partial results survive
+                args.output.parent.mkdir(parents=True, exist_ok=True)
+                args.output.write_text(text + "\n")
 
 
 if __name__ == "__main__":

@@ -63,6 +63,7 @@ def _regularize(
     preset: PostProcessingPreset,
     reference: str,
     arms: tuple[torch.Tensor, torch.Tensor] | None,
+    num_threads: int | None,
 ) -> torch.Tensor:
     for _ in range(preset.cbca_iterations_before):
         assert arms is not None
@@ -75,6 +76,7 @@ def _regularize(
         right_grey=right_grey,
         directions=4,
         reference=reference,
+        num_threads=num_threads,
     )
     for _ in range(preset.cbca_iterations_after):
         assert arms is not None
@@ -92,6 +94,7 @@ def mccnn_stereo_method(
     *,
     preset: PostProcessingPreset | str,
     post: bool = True,
+    num_threads: int | None = None,
 ) -> MCCNNStereoResult:
     """MC-CNN's regularisation and post-processing on given cost volumes.
 
@@ -141,7 +144,7 @@ def mccnn_stereo_method(
     if preset.left_right_check:
         assert cost_right is not None
         final_right = _regularize(
-            cost_right, match_mask_right, left_grey, right_grey, preset, "right", arms
+            cost_right, match_mask_right, left_grey, right_grey, preset, "right", arms, num_threads
         )
         wta_right = winner_take_all_masked(final_right, match_mask_right)
         labels = left_right_check(wta_left, wta_right, max_disparity=D)

@@ -37,23 +37,42 @@ def _volume(height: int, width: int, num_disparities: int, seed: int) -> torch.T
     return torch.rand(1, num_disparities, height, width, generator=generator)
 
 
-def _run(cost: torch.Tensor, directions: int, grey: tuple[torch.Tensor, torch.Tensor]):
+def _run(
+    cost: torch.Tensor,
+    directions: int,
+    grey: tuple[torch.Tensor, torch.Tensor],
+    num_threads: int | None = None,
+):
     with torch.inference_mode():
         if directions == 8:
-            return semi_global_matching(cost, penalties=_PENALTIES, directions=8)
+            return semi_global_matching(
+                cost, penalties=_PENALTIES, directions=8, num_threads=num_threads
+            )
         penalties = MCCNNPenalties(p1=4, p2=55.72, q1=3, q2=2.5, v=1.5, d_threshold=0.02)
         return semi_global_matching(
-            cost, penalties=penalties, left_grey=grey[0], right_grey=grey[1], directions=4
+            cost,
+            penalties=penalties,
+            left_grey=grey[0],
+            right_grey=grey[1],
+            directions=4,
+            num_threads=num_threads,
         )
 
 
-def _peak_mb(height: int, width: int, num_disparities: int, directions: int, seed: int) -> float:
+def _peak_mb(
+    height: int,
+    width: int,
+    num_disparities: int,
+    directions: int,
+    seed: int,
+    num_threads: int | None,
+) -> float:
     code = (
         "import torch\n"
         "from crfstereo.sgm.benchmark import _volume, _run\n"
         f"cost = _volume({height}, {width}, {num_disparities}, {seed})\n"
         f"grey = (torch.randn(1, 1, {height}, {width}), torch.randn(1, 1, {height}, {width}))\n"
-        f"_run(cost, {directions}, grey)\n"
+        f"_run(cost, {directions}, grey, {num_threads})\n"
         "print([l for l in open('/proc/self/status') if l.startswith('VmHWM')][0].split()[1])\n"
     )
     output = subprocess.run(
@@ -91,6 +110,7 @@ def benchmark_sgm(
     compare_libsgm: bool = True,
     postprocess: bool = True,
     measure_memory: bool = True,
+    num_threads: int | None = 1,
     seed: int = 0,
 ) -> dict[str, Any]:
     """Times SGM (median of ``repeats``) on a random ``(1, D, H, W)`` float32 cost volume.
@@ -103,6 +123,7 @@ def benchmark_sgm(
             check agreement after timing.
         postprocess: time the MC-CNN post-processing after SGM (kitti2012-fast, both views).
         measure_memory: peak resident memory of one SGM run in a subprocess (``peak_mb``).
+        num_threads: passed to :func:`semi_global_matching` (``None``: torch's setting).
         seed: volume seed.
 
     Returns:
@@ -114,7 +135,7 @@ def benchmark_sgm(
     times, ours = [], None
     for _ in range(repeats):
         start = time.perf_counter()
-        ours = _run(cost, directions, grey)
+        ours = _run(cost, directions, grey, num_threads)
         times.append(time.perf_counter() - start)
     result: dict[str, Any] = {
         "what": f"semi_global_matching, {directions} directions, float32 CPU",
@@ -125,7 +146,8 @@ def benchmark_sgm(
         "repeats": repeats,
         "seconds": statistics.median(times),
         "seconds_min": min(times),
-        "threads": torch.get_num_threads(),
+        "threads": num_threads if num_threads is not None else torch.get_num_threads(),
+        "torch_threads": torch.get_num_threads(),
         "cpu_count": os.cpu_count(),
         "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
         "device": "cpu",
@@ -136,7 +158,7 @@ def benchmark_sgm(
         },
     }
     if measure_memory:
-        result["peak_mb"] = _peak_mb(height, width, num_disparities, directions, seed)
+        result["peak_mb"] = _peak_mb(height, width, num_disparities, directions, seed, num_threads)
         result["peak_mb_method"] = "VmHWM of a fresh subprocess running one SGM"
     if compare_libsgm and directions == 8:
         seconds, theirs = _libsgm(cost, repeats)
@@ -163,12 +185,26 @@ def benchmark_sgm(
         with torch.inference_mode():
             start = time.perf_counter()
             mccnn_stereo_method(
-                cost, cost, mask_left, mask_right, *grey, preset="kitti2012-fast", post=True
+                cost,
+                cost,
+                mask_left,
+                mask_right,
+                *grey,
+                preset="kitti2012-fast",
+                post=True,
+                num_threads=num_threads,
             )
             whole = time.perf_counter() - start
             start = time.perf_counter()
             mccnn_stereo_method(
-                cost, cost, mask_left, mask_right, *grey, preset="kitti2012-fast", post=False
+                cost,
+                cost,
+                mask_left,
+                mask_right,
+                *grey,
+                preset="kitti2012-fast",
+                post=False,
+                num_threads=num_threads,
             )
             sgm_only = time.perf_counter() - start
         result["postprocess"] = {

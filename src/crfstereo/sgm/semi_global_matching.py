@@ -405,6 +405,7 @@ def semi_global_matching(
     directions: int | Sequence[tuple[int, int]] = 4,
     reference: str = "left",
     reduction: str | None = None,
+    num_threads: int | None = None,
 ) -> torch.Tensor:
     """Aggregates a matching-cost volume along scanlines (Semi-Global Matching).
 
@@ -422,6 +423,9 @@ def semi_global_matching(
         reduction: ``"sum"`` or ``"mean"`` over directions. Default: ``"mean"`` for
             :class:`MCCNNPenalties` (the original divides the four passes by 4), ``"sum"`` for
             :class:`ConstantPenalties` (Hirschmüller and CNES libsgm).
+        num_threads: CPU intra-op threads for the scan (restored afterwards); ``None`` keeps
+            ``torch.get_num_threads()``. Each step works on one small slice, so on a loaded or
+            oversubscribed machine ``1`` is often much faster (see ``docs/sgm.md``).
 
     Returns:
         ``(B, D, H, W)`` aggregated **cost**, same dtype and device; at masked entries it holds
@@ -461,7 +465,32 @@ def semi_global_matching(
                 penalties, first, shifted, inside, direction
             )
 
-    needs_grad = torch.is_grad_enabled() and cost.requires_grad
+    previous_threads = torch.get_num_threads()
+    if num_threads is not None and cost.device.type == "cpu":
+        if num_threads < 1:
+            raise InputError(f"expected num_threads >= 1 or None, got {num_threads}")
+        torch.set_num_threads(num_threads)
+    try:
+        aggregated = _aggregate(work, steps, adaptive, penalties, cost.requires_grad)
+    finally:
+        torch.set_num_threads(previous_threads)
+    if reduction == "mean":
+        aggregated = aggregated / len(steps)
+    result = aggregated.permute(0, 3, 1, 2)  # (B, H, W, D) -> (B, D, H, W)
+    if match_mask is not None:
+        result = torch.where(match_mask, result, cost)
+    return result
+
+
+def _aggregate(
+    work: torch.Tensor,
+    steps: tuple[tuple[int, int], ...],
+    adaptive: dict[tuple[int, int], _AdaptivePenaltyTables],
+    penalties: ConstantPenalties | MCCNNPenalties,
+    requires_grad: bool,
+) -> torch.Tensor:
+    """Sum over directions of the path costs, (B, H, W, D)."""
+    needs_grad = torch.is_grad_enabled() and requires_grad
     if needs_grad:
         total: torch.Tensor | None = None
         for direction in steps:
@@ -475,12 +504,7 @@ def semi_global_matching(
             aggregated = torch.zeros_like(work)
             for direction in steps:
                 _scan_direction(work, direction, adaptive.get(direction, penalties), aggregated)
-    if reduction == "mean":
-        aggregated = aggregated / len(steps)
-    result = aggregated.permute(0, 3, 1, 2)  # (B, H, W, D) -> (B, D, H, W)
-    if match_mask is not None:
-        result = torch.where(match_mask, result, cost)
-    return result
+    return aggregated
 
 
 class SemiGlobalMatching(nn.Module):
@@ -499,8 +523,10 @@ class SemiGlobalMatching(nn.Module):
         directions: int | Sequence[tuple[int, int]] = 4,
         reference: str = "left",
         reduction: str | None = None,
+        num_threads: int | None = None,
     ) -> None:
         super().__init__()
+        self.num_threads = num_threads
         self.penalties = penalties
         self.directions = directions
         self.reference = reference
@@ -522,4 +548,5 @@ class SemiGlobalMatching(nn.Module):
             directions=self.directions,
             reference=self.reference,
             reduction=self.reduction,
+            num_threads=self.num_threads,
         )
