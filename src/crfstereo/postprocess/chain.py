@@ -135,7 +135,9 @@ def mccnn_stereo_method(
             for g in (left_grey, right_grey)
         )
     run = preset if post else _without_cbca(preset)
-    final_left = _regularize(cost_left, match_mask_left, left_grey, right_grey, run, "left", arms)
+    final_left = _regularize(
+        cost_left, match_mask_left, left_grey, right_grey, run, "left", arms, num_threads
+    )
     wta_left = winner_take_all_masked(final_left, match_mask_left)
     if not post:
         return MCCNNStereoResult(wta_left, wta_left, None, None, None, None, None, final_left)
