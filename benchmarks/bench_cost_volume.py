@@ -1,7 +1,8 @@
 """Benchmark: MC-CNN fast descriptors + cost volume for one stereo pair.
 
     python benchmarks/bench_cost_volume.py [--height 375 --width 1242 --max-disparity 228]
-        [--repeats 5] [--views left|both] [--device cpu|cuda] [--output result.json]
+        [--repeats 5] [--views left|both] [--device cpu|cuda] [--threads N]
+        [--output result.json]
 
 The measurement runs in a fresh subprocess so that its peak resident memory (``VmHWM`` of
 ``/proc/self/status``, Linux) belongs to this work alone; the JSON reports it and the increase
@@ -40,6 +41,8 @@ def _worker(args: argparse.Namespace) -> dict:
 
     from crfstereo.cost import cost_volume, load_mccnn
 
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     generator = torch.Generator().manual_seed(0)
     left = torch.rand(1, 3, args.height, args.width, generator=generator).to(device)
@@ -143,6 +146,9 @@ def main() -> None:
     parser.add_argument("--views", choices=["left", "both"], default="left")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--weights", default="mccnn-fast-kitti2012")
+    parser.add_argument(
+        "--threads", type=int, help="torch.set_num_threads (default: torch's choice)"
+    )
     parser.add_argument("--output", type=Path)
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
