@@ -164,3 +164,20 @@ def test_evaluate_wrong_root_says_what_was_expected(tmp_path, capsys):
     )
     error = capsys.readouterr().err
     assert code == 2 and "image_2" in error
+
+
+def test_training_commands_write_files_the_pipelines_read(tmp_path, capsys):
+    """train-mccnn -> --weights of wta; calibrate -> a CRF config JSON (smoke scale)."""
+    weights = tmp_path / "mccnn.safetensors"
+    assert main(["train-mccnn", "--synthetic", "2", "--max-disparity", "12", "--epochs", "1",
+                 "--steps-per-epoch", "2", "--output", str(weights)]) == 0  # fmt: skip
+    left, right = _pair_files(tmp_path)
+    output = tmp_path / "out.png"
+    assert main(["predict", str(left), str(right), "--output", str(output), "--max-disparity",
+                 "8", "--weights", str(weights)]) == 0  # fmt: skip
+    config = tmp_path / "crf.json"
+    assert main(["calibrate", "--synthetic", "1", "--max-disparity", "8", "--crop", "32x48",
+                 "--iterations", "1", "--max-evaluations", "2", "--log",
+                 str(tmp_path / "log.jsonl"), "--output", str(config)]) == 0  # fmt: skip
+    assert json.loads(config.read_text())["config"]["num_iterations"] == 1
+    assert "bad3" in capsys.readouterr().out

@@ -325,6 +325,32 @@ def _cmd_train_dispnet(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_train_mccnn(args: argparse.Namespace) -> int:
+    from crfstereo.cost.mccnn import MCCNNConfig
+    from crfstereo.cost.patch_training import PatchTrainingConfig, train_mccnn
+
+    config = PatchTrainingConfig(
+        network=MCCNNConfig(num_layers=args.layers),
+        dataset_kind=args.kind,
+        augment=not args.no_augment,
+        epochs=args.epochs,
+        steps_per_epoch=args.steps_per_epoch,
+        lr_drop_epoch=min(11, args.epochs - 1),
+        seed=args.seed,
+        checkpoint_every=args.checkpoint_every,
+    )
+    network, sha256 = train_mccnn(
+        [_datasets(args, args.split)],
+        config=config,
+        output=args.output,
+        resume=args.resume,
+        device=args.device or "cpu",
+        max_steps=args.max_steps,
+    )
+    print(f"wrote {args.output} (sha256 {sha256}); use it with --weights {args.output}")
+    return 0
+
+
 # --- parser ----------------------------------------------------------------------------------
 
 
@@ -457,6 +483,34 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--output", default="runs/crf", help="output folder")
     train.add_argument("--resume", action="store_true", help="continue an interrupted run")
     train.set_defaults(handler=_cmd_train)
+
+    train_mccnn = commands.add_parser(
+        "train-mccnn",
+        help="train the MC-CNN fast network on patches (hinge loss, the original recipe)",
+        description="Hinge loss (margin 0.2) on cosine similarities of positive/negative patch "
+        "pairs, the original offsets and augmentation per dataset kind, SGD 0.002 momentum 0.9, "
+        "lr / 10 from epoch 12; atomic checkpoints beside --output, --resume. Writes a "
+        "safetensors file for --weights.",
+    )
+    train_mccnn.add_argument("--dataset", help="dataset name, e.g. kitti2012")
+    train_mccnn.add_argument("--root", help="dataset root folder")
+    train_mccnn.add_argument("--split", default=None, help="split (default: all)")
+    train_mccnn.add_argument("--synthetic", type=int, default=0, help="add N synthetic pairs")
+    train_mccnn.add_argument("--max-disparity", type=_positive_int, help="of synthetic pairs")
+    train_mccnn.add_argument(
+        "--kind", choices=("kitti", "middlebury"), default="kitti", help="offsets/augmentation"
+    )
+    train_mccnn.add_argument("--layers", type=_positive_int, default=4, help="4 KITTI, 5 Mb")
+    train_mccnn.add_argument("--no-augment", action="store_true")
+    train_mccnn.add_argument("--epochs", type=_positive_int, default=14)
+    train_mccnn.add_argument("--steps-per-epoch", type=_positive_int, default=1000)
+    train_mccnn.add_argument("--checkpoint-every", type=_positive_int, default=500)
+    train_mccnn.add_argument("--max-steps", type=_positive_int)
+    train_mccnn.add_argument("--seed", type=int, default=0)
+    train_mccnn.add_argument("--device", help="torch device (default cpu)")
+    train_mccnn.add_argument("--output", default="mccnn-trained.safetensors")
+    train_mccnn.add_argument("--resume", action="store_true")
+    train_mccnn.set_defaults(handler=_cmd_train_mccnn)
 
     train_dispnet = commands.add_parser(
         "train-dispnet",
