@@ -55,3 +55,10 @@ def test_interrupted_last_line_is_evaluated_again(pairs, tmp_path):
     result = calibrate_crf(pairs, base_config=BASE, max_evaluations=4, log_path=log,
                            progress=False)  # fmt: skip
     assert result.num_evaluations >= 4
+
+
+def test_unary_scale_can_be_searched_as_a_sixth_value(pairs):
+    result = calibrate_crf(pairs, base_config=BASE, max_evaluations=8, progress=False,
+                           calibrate_unary_scale=True)  # fmt: skip
+    assert len(result.history[0]["x"]) == 6
+    assert result.objective <= result.initial_objective

@@ -127,10 +127,13 @@ def crf_bad3(config: MeanFieldConfig, pairs: Sequence[CalibrationPair]) -> float
     return float(np.mean(errors))
 
 
+def _fields(vector_length: int) -> tuple[str, ...]:
+    return CALIBRATED_FIELDS + (("unary_scale",) if vector_length == 6 else ())
+
+
 def _config_from(vector: np.ndarray, base: MeanFieldConfig) -> MeanFieldConfig:
-    values = {
-        name: float(math.exp(value)) for name, value in zip(CALIBRATED_FIELDS, vector, strict=True)
-    }
+    names = _fields(len(vector))
+    values = {name: float(math.exp(value)) for name, value in zip(names, vector, strict=True)}
     return replace(base, **values)
 
 
@@ -159,6 +162,7 @@ def calibrate_crf(
     log_path: str | Path | None = None,
     progress: bool = True,
     initial_step: float = 0.5,
+    calibrate_unary_scale: bool = False,
 ) -> CalibrationResult:
     """Nelder–Mead over the five calibrated values, minimising :func:`crf_bad3`.
 
@@ -168,6 +172,8 @@ def calibrate_crf(
         max_evaluations: CRF evaluations of the objective at most.
         log_path: JSON-lines log of every evaluation; an existing log is replayed (resume).
         initial_step: size of the initial simplex in log space (0.5 = a factor ``e^0.5``).
+        calibrate_unary_scale: also search the unary scale ``s`` (a sixth value; the paper's
+            five assume a unary scale it does not state).
     """
     from scipy.optimize import minimize
     from tqdm.auto import tqdm
@@ -176,7 +182,8 @@ def calibrate_crf(
     log_path = None if log_path is None else Path(log_path)
     history = _read_log(log_path)
     cache = {tuple(np.round(entry["x"], 12)): float(entry["objective"]) for entry in history}
-    start = np.array([math.log(getattr(base, name)) for name in CALIBRATED_FIELDS])
+    names = CALIBRATED_FIELDS + (("unary_scale",) if calibrate_unary_scale else ())
+    start = np.array([math.log(getattr(base, name)) for name in names])
     bar = tqdm(total=max_evaluations, disable=not progress, desc="calibrate", unit="eval")
     best = [math.inf]
 
@@ -203,7 +210,9 @@ def calibrate_crf(
         return value
 
     initial_objective = objective(start)
-    simplex = np.vstack([start] + [start + initial_step * np.eye(len(start))[i] for i in range(5)])
+    simplex = np.vstack(
+        [start] + [start + initial_step * np.eye(len(start))[i] for i in range(len(start))]
+    )
     result = minimize(
         objective,
         start,
@@ -237,6 +246,7 @@ def run_calibration(
     log_path: str | Path | None = None,
     output: str | Path | None = None,
     progress: bool = True,
+    calibrate_unary_scale: bool = False,
 ) -> CalibrationResult:
     """``crfstereo calibrate``: MC-CNN volumes of ``num_pairs`` pairs, Nelder–Mead, and the CRF
     config written to ``output`` (JSON ``{"config": ..., "objective": ..., ...}``, which
@@ -258,6 +268,7 @@ def run_calibration(
         max_evaluations=max_evaluations,
         log_path=log_path,
         progress=progress,
+        calibrate_unary_scale=calibrate_unary_scale,
     )
     if output is not None:
         payload = {

@@ -226,13 +226,15 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         max_evaluations=args.max_evaluations,
         log_path=args.log,
         output=args.output,
+        calibrate_unary_scale=args.calibrate_unary_scale,
     )
     config = result.config
     print(
         f"bad3 {result.initial_objective:.2f} % -> {result.objective:.2f} % after "
         f"{result.num_evaluations} evaluations: theta_alpha {config.theta_alpha:.3g}, "
         f"theta_beta {config.theta_beta:.3g}, theta_gamma {config.theta_gamma:.3g}, "
-        f"w1 {config.appearance_weight:.3g}, w2 {config.smoothness_weight:.3g}"
+        f"w1 {config.appearance_weight:.3g}, w2 {config.smoothness_weight:.3g}, "
+        f"s {config.unary_scale:.3g}"
     )
     print(f"wrote {args.output}")
     return 0
@@ -447,6 +449,9 @@ def build_parser() -> argparse.ArgumentParser:
     calibrate.add_argument("--iterations", type=_positive_int, help="mean-field iterations")
     calibrate.add_argument("--unary-scale", type=_positive_float, help="s in U = -s * similarity")
     calibrate.add_argument("--max-evaluations", type=_positive_int, default=200)
+    calibrate.add_argument(
+        "--calibrate-unary-scale", action="store_true", help="also search s (a sixth value)"
+    )
     calibrate.add_argument("--seed", type=int, default=0, help="seed of the synthetic pairs")
     calibrate.add_argument("--log", default="calibration.jsonl", help="evaluation log (resume)")
     calibrate.add_argument("--output", default="crf.json", help="calibrated CRF config JSON")
