@@ -79,16 +79,21 @@ def thresholded_gaussian_filter(
     radius = window.shape[0] // 2
     size = window.shape[0]
     values = disparity[:, 0]  # (B, 1, H, W) -> (B, H, W)
-    padded = F.pad(values, (radius, radius, radius, radius))
-    inside = F.pad(torch.ones_like(values, dtype=torch.bool), (radius,) * 4)
+    # Pixels outside the image get a value no neighbour is within ``threshold`` of, so the
+    # threshold test alone excludes them.
+    outside = values.abs().max().item() + 2 * abs(threshold) + 1 if values.numel() else 1.0
+    padded = F.pad(values, (radius, radius, radius, radius), value=outside)
     total = torch.zeros_like(values)
     weight = torch.zeros_like(values)
-    for row in range(size):
-        # (B, H, W + 2r) rows shifted by (row - r) -> windows (B, H, W, size) along x.
-        shifted = padded[:, row : row + H].unfold(2, size, 1)
-        shifted_inside = inside[:, row : row + H].unfold(2, size, 1)
-        keep = shifted_inside & ((shifted - values.unsqueeze(-1)).abs() < threshold)
-        weights = torch.where(keep, window[row], torch.zeros_like(shifted))
-        total += (weights * shifted).sum(dim=-1)
-        weight += weights.sum(dim=-1)
+    difference = torch.empty_like(values)
+    keep = torch.empty_like(values)
+    for dy in range(size):
+        for dx in range(size):
+            neighbour = padded[:, dy : dy + H, dx : dx + W]  # (B, H, W) view
+            w = float(window[dy, dx])
+            torch.sub(neighbour, values, out=difference)
+            difference.abs_()
+            torch.lt(difference, threshold, out=keep)  # 1.0 / 0.0 in the disparity dtype
+            total.addcmul_(keep, neighbour, value=w)
+            weight.add_(keep, alpha=w)
     return (total / weight).unsqueeze(1)
