@@ -245,11 +245,15 @@ def _crf_parts(weights: str | None, *, both_views: bool = False):
 
 
 def _build_crf(*, weights: str | None = None, preset: str | None = None, post: bool = True):
-    del preset, post  # post-processing arrives with the crf-sgm pipeline
-    cost, regularizer = _crf_parts(weights)
-    return StereoPipeline(
-        cost=cost, regularizer=regularizer, readout=WinnerTakeAll(subpixel=True), name="crf"
-    )
+    if not post:
+        cost, regularizer = _crf_parts(weights)
+        readout = WinnerTakeAll(subpixel=True)
+    else:
+        # MC-CNN's post-processing without SGM, on -log Q (whose parabola fit is the subpixel
+        # step): left-right check and fills (KITTI presets), subpixel, median, bilateral.
+        readout = MCCNNPostProcessing(preset or default_preset(weights), post=True, sgm=False)
+        cost, regularizer = _crf_parts(weights, both_views=readout.needs_right_view)
+    return StereoPipeline(cost=cost, regularizer=regularizer, readout=readout, name="crf")
 
 
 def _build_opencv_sgbm(*, weights: str | None = None, preset: str | None = None, post: bool = True):
@@ -305,7 +309,9 @@ def _opencv_available() -> bool:
 PIPELINES: dict[str, PipelineSpec] = {
     "wta": PipelineSpec(_build_wta, "MC-CNN cost + winner-take-all on the raw volume"),
     "crf": PipelineSpec(
-        _build_crf, "MC-CNN cost + dense CRF (mean field) + argmax with subpixel refinement"
+        _build_crf,
+        "MC-CNN cost + dense CRF (mean field) + argmax with subpixel refinement; with post: "
+        "MC-CNN's post-processing (no SGM) on -log Q",
     ),
     "sgm": PipelineSpec(
         _build_sgm, "MC-CNN cost + SGM + MC-CNN post-processing (--no-post: SGM + WTA only)"

@@ -154,14 +154,16 @@ class MCCNNPostProcessing(nn.Module):
     Args:
         preset: a :class:`crfstereo.postprocess.PostProcessingPreset` or its name.
         post: MC-CNN's post-processing on or off.
+        sgm: run SGM (False: the post-processing alone, e.g. after the dense CRF).
     """
 
-    def __init__(self, preset, *, post: bool = True) -> None:
+    def __init__(self, preset, *, post: bool = True, sgm: bool = True) -> None:
         super().__init__()
         from crfstereo.postprocess.presets import get_preset
 
         self.preset = get_preset(preset) if isinstance(preset, str) else preset
         self.post = post
+        self.sgm = sgm
 
     @property
     def needs_right_view(self) -> bool:
@@ -180,5 +182,6 @@ class MCCNNPostProcessing(nn.Module):
             normalize_grey(right),
             preset=self.preset,
             post=self.post,
+            sgm=self.sgm,
         )
         return result.disparity

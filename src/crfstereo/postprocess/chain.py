@@ -64,10 +64,13 @@ def _regularize(
     reference: str,
     arms: tuple[torch.Tensor, torch.Tensor] | None,
     num_threads: int | None,
+    sgm: bool = True,
 ) -> torch.Tensor:
     for _ in range(preset.cbca_iterations_before):
         assert arms is not None
         cost = cross_based_cost_aggregation(cost, *arms, reference=reference)
+    if not sgm:
+        return cost
     cost = semi_global_matching(
         cost,
         penalties=preset.sgm_penalties(),
@@ -95,6 +98,7 @@ def mccnn_stereo_method(
     preset: PostProcessingPreset | str,
     post: bool = True,
     num_threads: int | None = None,
+    sgm: bool = True,
 ) -> MCCNNStereoResult:
     """MC-CNN's regularisation and post-processing on given cost volumes.
 
@@ -108,6 +112,9 @@ def mccnn_stereo_method(
         preset: a :class:`PostProcessingPreset` or its name (``"kitti2012-fast"``, ...).
         post: False -> SGM and WTA only (no CBCA, no check, fills, subpixel or filters); the
             disparity is then the integer WTA map.
+        num_threads: torch threads for SGM (``None``: torch's setting).
+        sgm: False skips SGM (e.g. after a dense CRF: MC-CNN–CRF with post-processing), keeping
+            every other stage.
 
     Returns:
         :class:`MCCNNStereoResult`.
@@ -136,7 +143,7 @@ def mccnn_stereo_method(
         )
     run = preset if post else _without_cbca(preset)
     final_left = _regularize(
-        cost_left, match_mask_left, left_grey, right_grey, run, "left", arms, num_threads
+        cost_left, match_mask_left, left_grey, right_grey, run, "left", arms, num_threads, sgm
     )
     wta_left = winner_take_all_masked(final_left, match_mask_left)
     if not post:
@@ -146,7 +153,15 @@ def mccnn_stereo_method(
     if preset.left_right_check:
         assert cost_right is not None
         final_right = _regularize(
-            cost_right, match_mask_right, left_grey, right_grey, preset, "right", arms, num_threads
+            cost_right,
+            match_mask_right,
+            left_grey,
+            right_grey,
+            preset,
+            "right",
+            arms,
+            num_threads,
+            sgm,
         )
         wta_right = winner_take_all_masked(final_right, match_mask_right)
         labels = left_right_check(wta_left, wta_right, max_disparity=D)
