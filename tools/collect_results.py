@@ -1,0 +1,46 @@
+"""Collect docs/results/*.json (written by tools/dev_results.sh) into one Markdown summary.
+
+    python tools/collect_results.py > docs/results/summary.md
+
+One row per pipeline and post setting, one bad3 / bad1 column pair per dev dataset (means over
+the dataset's pairs, percent).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
+
+
+def main() -> None:
+    tables = {}
+    for path in sorted(RESULTS.glob("*.json")):
+        payload = json.loads(path.read_text())
+        name = path.stem
+        for suffix in ("-baselines", "-crf"):
+            name = name.removesuffix(suffix)
+        tables.setdefault(name, {})
+        for row in payload["rows"]:
+            tables[name][(row["pipeline"], row["post"])] = row
+    datasets = list(tables)
+    rows = []
+    for table in tables.values():
+        for key in table:
+            if key not in rows:
+                rows.append(key)
+    out = sys.stdout
+    out.write("| pipeline | post | " + " | ".join(f"{d} bad3 / bad1" for d in datasets) + " |\n")
+    out.write("|---|---|" + "---|" * len(datasets) + "\n")
+    for pipeline, post in rows:
+        cells = []
+        for dataset in datasets:
+            row = tables[dataset].get((pipeline, post))
+            cells.append("–" if row is None else f"{row['bad3']:.2f} / {row['bad1']:.2f}")
+        out.write(f"| {pipeline} | {post} | " + " | ".join(cells) + " |\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,33 @@
+#!/usr/bin/env bash
+# Regenerate docs/results/*.md: `crfstereo table` on every dev dataset of ../shared/data.
+# Usage: tools/dev_results.sh [PIPELINES [SUFFIX]] (default: every available pipeline; SUFFIX
+# names the output, e.g. tools/dev_results.sh wta,sgm,opencv-sgbm,census baselines).
+# The full outputs (HTML report, images) go to runs/results/<dataset>/; only table.md and
+# table.json are copied into docs/results/.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+DATA=${CRFSTEREO_SHARED_DATA:-../shared/data}
+PIPELINES=${1:-}
+SUFFIX=${2:+-$2}
+CLI=${CLI:-.venv/bin/crfstereo}
+run() {  # name dataset root split weights [extra...]
+  local name=$1$SUFFIX dataset=$2 root=$3 split=$4 weights=$5
+  shift 5
+  local args=(table --dataset "$dataset" --root "$DATA/$root" --output "runs/results/$name"
+              --weights "$weights" "$@")
+  [ "$split" != "-" ] && args+=(--split "$split")
+  [ -n "$PIPELINES" ] && args+=(--pipelines "$PIPELINES")
+  echo "== $name: crfstereo ${args[*]}"
+  "$CLI" "${args[@]}"
+  mkdir -p docs/results
+  { echo "# $name"; echo; echo "Command: \`crfstereo ${args[*]}\`"; echo;
+    cat "runs/results/$name/table.md"; } > "docs/results/$name.md"
+  cp "runs/results/$name/table.json" "docs/results/$name.json"
+}
+run kitti2015-val kitti2015 kitti2015 val mccnn-fast-kitti2012 --preset kitti2015-fast
+run kitti2012-val kitti2012 kitti2012 val mccnn-fast-kitti2012
+run flyingthings3d-val flyingthings3d flyingthings3d val mccnn-fast-kitti2012
+run middlebury2014 middlebury2014 middlebury2014 - mccnn-fast-middlebury
+run middlebury2003 middlebury2003 middlebury2003-quarter - mccnn-fast-middlebury
+run middlebury2005 middlebury2005 middlebury2005-third - mccnn-fast-middlebury
+run middlebury2001 middlebury2001 middlebury2001 - mccnn-fast-middlebury
