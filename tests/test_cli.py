@@ -181,3 +181,16 @@ def test_training_commands_write_files_the_pipelines_read(tmp_path, capsys):
                  str(tmp_path / "log.jsonl"), "--output", str(config)]) == 0  # fmt: skip
     assert json.loads(config.read_text())["config"]["num_iterations"] == 1
     assert "bad3" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "arguments",
+    [
+        ["sgm", "--height", "24", "--width", "40", "--disparities", "8"],
+        ["crf", "--height", "24", "--width", "40", "--labels", "8", "--iterations", "2"],
+    ],
+)
+def test_bench_prints_json_with_seconds_and_peak_memory(arguments, capsys):
+    assert main(["bench", *arguments, "--repeats", "1", "--no-peer", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["seconds"] > 0 and result["peak_mb"] > 0
