@@ -33,6 +33,7 @@ import math
 import warnings
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 from crfstereo.errors import InputError
@@ -40,6 +41,86 @@ from crfstereo.errors import InputError
 __all__ = ["PermutohedralLattice", "permutohedral_filter"]
 
 _MAX_CODE = 2**62
+# blur steps composed into one sparse pass (3 steps: at most 27 entries per row)
+_BLUR_GROUP = 3
+
+
+class _SparseRows:
+    """A sparse ``(R, K)`` matrix in CSR form, applied to dense ``(K, c)`` blocks.
+
+    The product is one fused ``embedding_bag`` (weighted sum of gathered rows per output row),
+    2-4x faster than ``torch.sparse.mm`` on CPU; it runs on any device and dtype.
+    """
+
+    def __init__(self, rows: Tensor, columns: Tensor, weights: Tensor, num_columns: int):
+        self.rows = rows  # (R + 1,) int64 row pointers
+        self.columns = columns  # (nnz,) int64
+        self.weights = weights  # (nnz,)
+        self.num_rows = rows.numel() - 1
+        self.num_columns = int(num_columns)
+
+    @property
+    def nnz(self) -> int:
+        return self.columns.numel()
+
+    def __matmul__(self, values: Tensor) -> Tensor:
+        # values: (K, c) -> (R, c)
+        weights = self.weights
+        if weights.dtype != values.dtype:
+            weights = weights.to(values.dtype)
+        return F.embedding_bag(
+            self.columns, values, self.rows[:-1], mode="sum", per_sample_weights=weights
+        )
+
+    def to_dense(self) -> Tensor:
+        counts = self.rows[1:] - self.rows[:-1]
+        row_index = torch.repeat_interleave(
+            torch.arange(self.num_rows, device=counts.device), counts
+        )
+        dense = self.weights.new_zeros(self.num_rows, self.num_columns)
+        dense.index_put_((row_index, self.columns), self.weights, accumulate=True)
+        return dense
+
+
+def _rows_from_table(columns: Tensor, weights: Tensor, sentinel: int) -> _SparseRows:
+    """``(R, k)`` column table with ``sentinel`` for absent entries -> :class:`_SparseRows`."""
+    valid = columns != sentinel
+    rows = torch.zeros(columns.shape[0] + 1, dtype=torch.int64, device=columns.device)
+    rows[1:] = torch.cumsum(valid.sum(1), 0)
+    return _SparseRows(rows, columns[valid], weights[valid], sentinel)
+
+
+def _stack_rows(top: _SparseRows, bottom: _SparseRows, *, column_shift: int) -> _SparseRows:
+    """``[top; bottom]`` with the bottom's columns shifted by ``column_shift``."""
+    rows = torch.cat([top.rows, bottom.rows[1:] + top.nnz])
+    return _SparseRows(
+        rows,
+        torch.cat([top.columns, bottom.columns + column_shift]),
+        torch.cat([top.weights, bottom.weights]),
+        max(top.num_columns, bottom.num_columns + column_shift),
+    )
+
+
+def _merge_rows(left: _SparseRows, right: _SparseRows, *, column_shift: int, scale: float):
+    """``scale * [left, right]`` (side by side: row r holds both rows r), right shifted."""
+    device = left.rows.device
+    R = left.num_rows
+    left_counts = left.rows[1:] - left.rows[:-1]
+    rows = left.rows + right.rows
+    # entry k of row r goes to rows[r] + (k - left.rows[r]) (left), after the row's left part
+    left_row = torch.repeat_interleave(torch.arange(R, device=device), left_counts)
+    right_row = torch.repeat_interleave(
+        torch.arange(R, device=device), right.rows[1:] - right.rows[:-1]
+    )
+    left_target = torch.arange(left.nnz, device=device) + right.rows[left_row]
+    right_target = torch.arange(right.nnz, device=device) + left.rows[right_row + 1]
+    columns = torch.empty(left.nnz + right.nnz, dtype=torch.int64, device=device)
+    columns[left_target] = left.columns
+    columns[right_target] = right.columns + column_shift
+    weights = left.weights.new_empty(left.nnz + right.nnz)
+    weights[left_target] = left.weights * scale
+    weights[right_target] = right.weights * scale
+    return _SparseRows(rows, columns, weights, left.num_columns + column_shift)
 
 
 class _LatticeFilterFunction(torch.autograd.Function):
@@ -205,6 +286,7 @@ class PermutohedralLattice:
             # blur step: value[a] += value[b] / 2 and value[b] += value[a] / 2 for every edge
             edges.append((torch.cat([second, first]), torch.cat([first, second])))
         self._edges = edges
+        self._build_blur_operators(V)
 
         # Sparse splat (V, M) and slice (M, V) matrices, built directly in CSR: the slice rows
         # are the pixels (d+1 distinct vertices each); the splat is its transpose, whose row
@@ -214,16 +296,13 @@ class PermutohedralLattice:
         weight_values = weights.reshape(-1).to(dtype)
         alpha = 1.0 / (1.0 + 2.0 ** (-d))
         slice_rows = torch.arange(0, M * (d + 1) + 1, d + 1, device=device)
-        self._slice = torch.sparse_csr_tensor(slice_rows, vertex, weight_values * alpha, (M, V))
+        self._slice = _SparseRows(slice_rows, vertex, weight_values * alpha, V)  # (M, V)
         order = torch.sort(vertex, stable=True).indices
         counts = torch.bincount(vertex, minlength=V)
         splat_rows = torch.zeros(V + 1, dtype=torch.int64, device=device)
         splat_rows[1:] = torch.cumsum(counts, 0)
-        self._splat = torch.sparse_csr_tensor(
-            splat_rows,
-            torch.div(order, d + 1, rounding_mode="floor"),
-            weight_values[order],
-            (V, M),
+        self._splat = _SparseRows(  # (V, M)
+            splat_rows, torch.div(order, d + 1, rounding_mode="floor"), weight_values[order], M
         )
 
         # Self weight: s_i^T B s_i * alpha assuming every intermediate vertex of the blur paths
@@ -240,9 +319,65 @@ class PermutohedralLattice:
         self_weight = torch.minimum(self_weight.to(dtype), degree)
         self.self_weight = self_weight.reshape(B, N, 1)
 
+    def _build_blur_operators(self, V: int) -> None:
+        """Compose the ``d + 1`` blur steps into a few sparse passes (see ``docs/crf.md``).
+
+        Directions are grouped by ``_BLUR_GROUP``; the product of a group's steps is one sparse
+        matrix with at most ``3^group`` entries per row (paths through missing vertices drop
+        out exactly as in the step-by-step blur). The symmetric blur runs both orders together:
+        the first pass stacks both orders' first groups (``(2V, V)``), the last merges both
+        orders' last groups with weight 1/2 (``(V, 2V)``).
+        """
+        device = self.device
+        directions = len(self._edges)
+        sentinel = V
+        tables = []  # (V + 1, 3) = (self, +u_j, -u_j) neighbours, sentinel where missing
+        for source, destination in self._edges:
+            half = source.numel() // 2
+            first, second = destination[:half], source[:half]  # second = first + u_j
+            table = torch.full((V + 1, 3), sentinel, dtype=torch.int64, device=device)
+            table[:V, 0] = torch.arange(V, device=device)
+            table[first, 1] = second
+            table[second, 2] = first
+            tables.append(table)
+        step_weights = torch.tensor([1.0, 0.5, 0.5], dtype=self.dtype, device=device)
+
+        def compose(order: list[int]) -> _SparseRows:
+            # rows of B_{order[-1]} ... B_{order[0]}: expand from the last-applied step inward
+            columns = torch.arange(V, device=device)[:, None]
+            weights = torch.ones(V, 1, dtype=self.dtype, device=device)
+            for j in reversed(order):
+                columns = tables[j][columns].reshape(V, -1)
+                weights = (weights[:, :, None] * step_weights).reshape(V, -1)
+            return _rows_from_table(columns, weights, sentinel)
+
+        forward_order = list(range(directions))
+        groups = [
+            forward_order[start : start + _BLUR_GROUP]
+            for start in range(0, directions, _BLUR_GROUP)
+        ]
+        forward = [compose(group) for group in groups]
+        reverse = [compose(group[::-1]) for group in reversed(groups)]
+        self._passes_forward, self._passes_reverse = forward, reverse
+        if not self.symmetric:
+            return
+        if len(groups) == 1:
+            self._passes_symmetric = [
+                _merge_rows(forward[0], reverse[0], column_shift=0, scale=0.5)
+            ]
+            return
+        passes = [_stack_rows(forward[0], reverse[0], column_shift=0)]
+        for middle_forward, middle_reverse in zip(forward[1:-1], reverse[1:-1], strict=True):
+            passes.append(_stack_rows(middle_forward, middle_reverse, column_shift=V))
+        passes.append(_merge_rows(forward[-1], reverse[-1], column_shift=V, scale=0.5))
+        self._passes_symmetric = passes
+
     # ------------------------------------------------------------------ filtering
     def _blur(self, buffer: Tensor, reverse: bool) -> Tensor:
-        """In-place ``[1/2, 1, 1/2]`` blur of ``buffer`` ``(V, c)`` along the d + 1 directions."""
+        """Reference step-by-step ``[1/2, 1, 1/2]`` blur of ``buffer`` ``(V, c)``, in place.
+
+        Not used by :meth:`filter` (which applies the composed passes); kept for tests.
+        """
         order = range(len(self._edges))
         for j in reversed(order) if reverse else order:
             source, destination = self._edges[j]
@@ -265,14 +400,14 @@ class PermutohedralLattice:
             c = part.shape[1]
             if not part.is_contiguous():
                 part = part.contiguous()
-            splatted = torch.sparse.mm(self._splat, part)  # (V, c)
+            blurred = self._splat @ part  # (V, c)
             if self.symmetric:
-                second = self._blur(splatted.clone(), reverse=True)
-                blurred = self._blur(splatted, reverse=False).add_(second).mul_(0.5)
-                del second
+                passes = self._passes_symmetric
             else:
-                blurred = self._blur(splatted, reverse=transpose)
-            sliced = torch.sparse.mm(self._slice, blurred)  # (M, c)
+                passes = self._passes_reverse if transpose else self._passes_forward
+            for blur_pass in passes:
+                blurred = blur_pass @ blurred
+            sliced = self._slice @ blurred  # (M, c)
             if out is None:
                 return sliced
             out[:, start : start + c] = sliced
