@@ -2,7 +2,7 @@
 # Regenerate docs/results/*.md: `crfstereo table` on every dev dataset of ../shared/data.
 # Usage: tools/dev_results.sh [PIPELINES [SUFFIX]] (default: every available pipeline; SUFFIX
 # names the output, e.g. tools/dev_results.sh wta,sgm,opencv-sgbm,census baselines).
-# The full outputs (HTML report, images) go to runs/results/<dataset>/; only table.md and
+# THREADS=N sets torch's CPU threads. The full outputs (HTML report, images) go to runs/results/<dataset>/; only table.md and
 # table.json are copied into docs/results/.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -13,7 +13,7 @@ CLI=${CLI:-.venv/bin/crfstereo}
 run() {  # name dataset root split weights [extra...]
   local name=$1$SUFFIX dataset=$2 root=$3 split=$4 weights=$5
   shift 5
-  local args=(table --dataset "$dataset" --root "$DATA/$root" --output "runs/results/$name"
+  local args=(${THREADS:+--threads $THREADS} table --dataset "$dataset" --root "$DATA/$root" --output "runs/results/$name"
               --weights "$weights" "$@")
   [ "$split" != "-" ] && args+=(--split "$split")
   [ -n "$PIPELINES" ] && args+=(--pipelines "$PIPELINES")

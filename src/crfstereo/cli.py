@@ -364,6 +364,11 @@ def build_parser() -> argparse.ArgumentParser:
         description="Deep stereo matching with dense CRF priors: MC-CNN cost, dense CRF, SGM.",
     )
     parser.add_argument("--version", action="version", version=f"crfstereo {__version__}")
+    parser.add_argument(
+        "--threads",
+        type=_positive_int,
+        help="CPU threads for torch (default: torch's choice; 1 is faster on a busy machine)",
+    )
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     score = commands.add_parser(
@@ -591,6 +596,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
     try:
         return args.handler(args)
     except InputError as error:
