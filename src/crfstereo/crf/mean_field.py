@@ -104,6 +104,7 @@ class _Kernel:
         self.gaussian = gaussian
         self.normalization = normalization
         self.self_weight = 0.0 if self_connection else gaussian.self_weight
+        self.fused = None
         B, N = like.shape[:2]
         if normalization == "none":
             self.scale = None
@@ -115,9 +116,18 @@ class _Kernel:
         # as if they weighed 1/100 (keeps the lattice's self-weight error from being amplified).
         degree = degree.clamp_min(_DEGREE_FLOOR)
         self.scale = degree.rsqrt() if normalization == "symmetric" else degree.reciprocal()
+        if normalization == "symmetric" and hasattr(gaussian, "scaled"):
+            # n^-1/2 K n^-1/2 folded into the lattice's splat and slice weights
+            self.fused = gaussian.scaled(self.scale)
+            self.self_coefficient = self.self_weight * self.scale * self.scale  # (B, N, 1)
 
     def __call__(self, q: Tensor, *, inplace: bool = False) -> Tensor:
         # q: (B, N, D) -> message (B, N, D), self excluded
+        if self.fused is not None:
+            message = self.fused.filter_pixels(q)
+            if inplace:
+                return message.addcmul_(q, self.self_coefficient, value=-1.0)
+            return message - q * self.self_coefficient
         if self.normalization == "symmetric":
             scaled = q * self.scale
             if inplace:  # no autograd: reuse buffers (the full-size volumes are 100s of MB)
@@ -298,9 +308,10 @@ def mean_field(
         message = None
         for kernel, weight in kernels:
             if inplace:
-                term = kernel(q, inplace=True).mul_(weight)
-                message = term if message is None else message.add_(term)
-                del term
+                if message is None:
+                    message = kernel(q, inplace=True).mul_(weight)
+                else:
+                    message.addcmul_(kernel(q, inplace=True), weight)
             else:
                 term = kernel(q) * weight
                 message = term if message is None else message + term

@@ -29,6 +29,7 @@ are processed in chunks of channels to bound memory. Device and dtype follow the
 
 from __future__ import annotations
 
+import copy
 import math
 import warnings
 
@@ -286,6 +287,7 @@ class PermutohedralLattice:
             # blur step: value[a] += value[b] / 2 and value[b] += value[a] / 2 for every edge
             edges.append((torch.cat([second, first]), torch.cat([first, second])))
         self._edges = edges
+        self._passes_reverse = None
         self._build_blur_operators(V)
 
         # Sparse splat (V, M) and slice (M, V) matrices, built directly in CSR: the slice rows
@@ -340,15 +342,17 @@ class PermutohedralLattice:
             table[first, 1] = second
             table[second, 2] = first
             tables.append(table)
-        step_weights = torch.tensor([1.0, 0.5, 0.5], dtype=self.dtype, device=device)
 
         def compose(order: list[int]) -> _SparseRows:
-            # rows of B_{order[-1]} ... B_{order[0]}: expand from the last-applied step inward
+            # rows of B_{order[-1]} ... B_{order[0]}: expand from the last-applied step inward;
+            # entry p of a row took digit p_i (base 3) at step i: weight 2^-(non-self steps)
             columns = torch.arange(V, device=device)[:, None]
-            weights = torch.ones(V, 1, dtype=self.dtype, device=device)
             for j in reversed(order):
                 columns = tables[j][columns].reshape(V, -1)
-                weights = (weights[:, :, None] * step_weights).reshape(V, -1)
+            moves = torch.zeros(1, dtype=torch.int64, device=device)
+            for _ in order:
+                moves = (moves[:, None] + torch.tensor([0, 1, 1], device=device)).reshape(-1)
+            weights = torch.pow(0.5, moves.to(self.dtype)).expand(V, -1)
             return _rows_from_table(columns, weights, sentinel)
 
         forward_order = list(range(directions))
@@ -357,10 +361,12 @@ class PermutohedralLattice:
             for start in range(0, directions, _BLUR_GROUP)
         ]
         forward = [compose(group) for group in groups]
-        reverse = [compose(group[::-1]) for group in reversed(groups)]
-        self._passes_forward, self._passes_reverse = forward, reverse
         if not self.symmetric:
+            self._passes_forward = forward
+            # the adjoint (reverse order) is built on first use (backward pass only)
+            self._compose_reverse = lambda: [compose(group[::-1]) for group in reversed(groups)]
             return
+        reverse = [compose(group[::-1]) for group in reversed(groups)]
         if len(groups) == 1:
             self._passes_symmetric = [
                 _merge_rows(forward[0], reverse[0], column_shift=0, scale=0.5)
@@ -404,7 +410,11 @@ class PermutohedralLattice:
             if self.symmetric:
                 passes = self._passes_symmetric
             else:
-                passes = self._passes_reverse if transpose else self._passes_forward
+                passes = self._passes_forward
+                if transpose:
+                    if self._passes_reverse is None:
+                        self._passes_reverse = self._compose_reverse()
+                    passes = self._passes_reverse
             for blur_pass in passes:
                 blurred = blur_pass @ blurred
             sliced = self._slice @ blurred  # (M, c)
@@ -412,6 +422,35 @@ class PermutohedralLattice:
                 return sliced
             out[:, start : start + c] = sliced
         return out
+
+    def scaled(self, scale: Tensor) -> PermutohedralLattice:
+        """The filter ``diag(scale) K diag(scale)`` as a lattice sharing this one's blur.
+
+        ``scale`` ``(B, N, 1)`` (or anything with ``B * N`` elements, pixel-major) is folded into
+        the splat and slice weights, so the symmetric normalisation ``n^-1/2 K n^-1/2`` of mean
+        field costs nothing extra. The result is still exactly symmetric (``symmetric=True``)
+        or has the exact adjoint in its backward pass.
+        """
+        flat = scale.reshape(-1).to(self.dtype)
+        if flat.numel() != self.batch_size * self.height * self.width:
+            raise InputError(
+                f"expected a scale with one value per pixel ({self.batch_size} x "
+                f"{self.height * self.width}), got {tuple(scale.shape)}"
+            )
+        other = copy.copy(self)
+        splat, slice_ = self._splat, self._slice
+        other._splat = _SparseRows(
+            splat.rows, splat.columns, splat.weights * flat[splat.columns], splat.num_columns
+        )
+        counts = slice_.rows[1:] - slice_.rows[:-1]
+        other._slice = _SparseRows(
+            slice_.rows,
+            slice_.columns,
+            slice_.weights * torch.repeat_interleave(flat, counts),
+            slice_.num_columns,
+        )
+        other.self_weight = self.self_weight * flat.reshape(self.self_weight.shape) ** 2
+        return other
 
     def filter_pixels(self, values: Tensor) -> Tensor:
         """Filter values laid out pixel-major: ``(B, N, C)`` -> ``(B, N, C)``, ``N = H * W``.
