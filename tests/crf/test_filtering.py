@@ -67,8 +67,10 @@ def test_linearity_and_shapes(image, name):
     filter_ = build_gaussian_filter(name, features)
     x, y = torch.rand(2, 1, 5, 24, 32, dtype=torch.float64)
     out = filter_.filter(2.0 * x - 3.0 * y)
-    assert out.shape == (1, 5, 24, 32)
-    torch.testing.assert_close(out, 2.0 * filter_.filter(x) - 3.0 * filter_.filter(y))
+    assert out.shape == (1, 5, 24, 32) and out.dtype == torch.float64
+    # float16 lattice buffers: each filtering rounds to ~2^-11 relative to its values
+    tolerance = {"atol": 5e-3 * float(out.abs().max()), "rtol": 0} if "fp16" in name else {}
+    torch.testing.assert_close(out, 2.0 * filter_.filter(x) - 3.0 * filter_.filter(y), **tolerance)
 
 
 @pytest.mark.parametrize("name", ["permutohedral", "separable", "brute-force"])
@@ -163,3 +165,51 @@ def test_bad_input():
         SeparableGaussian(torch.rand(1, 2, 4, 4))
     with pytest.raises(InputError, match=r"spatial features \(B, 2, H, W\)"):
         SeparableGaussian(torch.rand(1, 5, 4, 4))
+
+
+@pytest.mark.parametrize("symmetric", [True, False])
+def test_float16_lattice_buffers_match_float32_within_bound(image, symmetric):
+    features = appearance_features(image.float(), theta_alpha=18.65, theta_beta=4.39)
+    exact = PermutohedralLattice(features, symmetric=symmetric)
+    half = PermutohedralLattice(features, symmetric=symmetric, value_dtype=torch.float16)
+    torch.manual_seed(3)
+    values = torch.rand(1, 40, 24, 32)
+    expected, result = exact.filter(values), half.filter(values)
+    assert result.dtype == torch.float32
+    # float16 storage: ~2^-11 relative rounding per stored buffer (splat, 2 blur passes, slice)
+    error = (result - expected).abs().max() / expected.abs().max()
+    assert 0 < error < 2e-3
+    with pytest.raises(InputError, match="floating-point value_dtype"):
+        PermutohedralLattice(features, value_dtype=torch.int32)
+
+
+@pytest.mark.parametrize("symmetric", [True, False])
+def test_composed_blur_passes_equal_step_by_step_blur(image, symmetric):
+    features = appearance_features(image, theta_alpha=6.0, theta_beta=20.0)  # float64
+    lattice = PermutohedralLattice(features, symmetric=symmetric)
+    torch.manual_seed(4)
+    buffer = torch.rand(lattice.num_vertices, 3, dtype=torch.float64)
+    if symmetric:
+        expected = 0.5 * (
+            lattice._blur(buffer.clone(), False) + lattice._blur(buffer.clone(), True)
+        )
+        passes = lattice._passes_symmetric
+    else:
+        expected = lattice._blur(buffer.clone(), False)
+        passes = lattice._passes_forward
+    result = buffer
+    for blur_pass in passes:
+        result = blur_pass @ result
+    torch.testing.assert_close(result, expected, rtol=1e-12, atol=1e-12)
+
+
+def test_scaled_lattice_is_diagonally_scaled_filter(image):
+    features = appearance_features(image, theta_alpha=6.0, theta_beta=20.0)
+    lattice = PermutohedralLattice(features)
+    torch.manual_seed(5)
+    scale = torch.rand(1, 24 * 32, 1, dtype=torch.float64) + 0.5
+    values = torch.rand(1, 24 * 32, 4, dtype=torch.float64)
+    expected = scale * lattice.filter_pixels(scale * values)
+    torch.testing.assert_close(lattice.scaled(scale).filter_pixels(values), expected)
+    with pytest.raises(InputError, match="one value per pixel"):
+        lattice.scaled(scale[:, :10])

@@ -12,7 +12,9 @@ itself, ``(B, N, 1)`` or a scalar) so that mean field can exclude the self-conne
 - ``"permutohedral"``: the permutohedral lattice (approximate; any features), blur symmetrised
   so that the filter is an exactly symmetric operator;
 - ``"permutohedral-onepass"``: the same lattice blurred in one direction order (Krähenbühl's
-  variant): half the blur cost, slightly asymmetric, exact adjoint in the backward pass.
+  variant): slightly asymmetric, exact adjoint in the backward pass;
+- ``"permutohedral-fp16"``, ``"permutohedral-onepass-fp16"``: the same with float16 lattice
+  buffers (inputs and outputs keep their dtype): ~2x faster on CPU, ~1e-3 relative error.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from collections.abc import Callable
 from functools import partial
 from typing import Protocol
 
+import torch
 from torch import Tensor
 
 from crfstereo.crf.brute_force import BruteForceGaussian
@@ -46,6 +49,10 @@ FILTERS: dict[str, Callable[[Tensor], GaussianFilter]] = {
     "separable": SeparableGaussian,
     "permutohedral": PermutohedralLattice,
     "permutohedral-onepass": partial(PermutohedralLattice, symmetric=False),
+    "permutohedral-fp16": partial(PermutohedralLattice, value_dtype=torch.float16),
+    "permutohedral-onepass-fp16": partial(
+        PermutohedralLattice, symmetric=False, value_dtype=torch.float16
+    ),
 }
 
 

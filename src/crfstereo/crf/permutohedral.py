@@ -59,6 +59,7 @@ class _SparseRows:
         self.weights = weights  # (nnz,)
         self.num_rows = rows.numel() - 1
         self.num_columns = int(num_columns)
+        self._converted = None  # weights in the dtype of the last values (lower precision)
 
     @property
     def nnz(self) -> int:
@@ -68,7 +69,9 @@ class _SparseRows:
         # values: (K, c) -> (R, c)
         weights = self.weights
         if weights.dtype != values.dtype:
-            weights = weights.to(values.dtype)
+            if self._converted is None or self._converted.dtype != values.dtype:
+                self._converted = weights.to(values.dtype)
+            weights = self._converted
         return F.embedding_bag(
             self.columns, values, self.rows[:-1], mode="sum", per_sample_weights=weights
         )
@@ -146,6 +149,10 @@ class PermutohedralLattice:
         symmetric: average the blur in both direction orders (an exactly symmetric filter, twice
             the blur cost); False blurs in one order like Krähenbühl's code (the backward pass
             then applies the reverse order, the exact adjoint).
+        value_dtype: dtype of the lattice buffers (splat, blur, slice), default the features'
+            dtype. ``torch.float16`` halves the memory traffic (~2x faster on CPU; sums still
+            accumulate in float32 inside ``embedding_bag``) at ~1e-3 relative error; inputs and
+            outputs keep the features' dtype.
         max_chunk_elements: upper bound on ``V * channels`` for one pass of the blur; channels
             are processed in chunks so that the lattice buffers stay below it.
 
@@ -159,7 +166,12 @@ class PermutohedralLattice:
     """
 
     def __init__(
-        self, features: Tensor, *, symmetric: bool = True, max_chunk_elements: int = 2**25
+        self,
+        features: Tensor,
+        *,
+        symmetric: bool = True,
+        value_dtype: torch.dtype | None = None,
+        max_chunk_elements: int = 2**27,
     ) -> None:
         if not isinstance(features, Tensor) or features.ndim != 4:
             raise InputError(
@@ -177,6 +189,9 @@ class PermutohedralLattice:
         self.dtype = features.dtype
         self.device = features.device
         self.max_chunk_elements = int(max_chunk_elements)
+        self.value_dtype = features.dtype if value_dtype is None else value_dtype
+        if not self.value_dtype.is_floating_point:
+            raise InputError(f"expected a floating-point value_dtype, got {self.value_dtype}")
         self.symmetric = bool(symmetric)
         with warnings.catch_warnings():
             # torch's "sparse CSR is beta" / "invariant checks disabled" notices
@@ -404,8 +419,7 @@ class PermutohedralLattice:
         for start in range(0, C, chunk):
             part = values[:, start : start + chunk]
             c = part.shape[1]
-            if not part.is_contiguous():
-                part = part.contiguous()
+            part = part.to(self.value_dtype, memory_format=torch.contiguous_format)
             blurred = self._splat @ part  # (V, c)
             if self.symmetric:
                 passes = self._passes_symmetric
@@ -419,7 +433,7 @@ class PermutohedralLattice:
                 blurred = blur_pass @ blurred
             sliced = self._slice @ blurred  # (M, c)
             if out is None:
-                return sliced
+                return sliced.to(values.dtype)
             out[:, start : start + c] = sliced
         return out
 
