@@ -86,14 +86,6 @@ class _SparseRows:
         return dense
 
 
-def _rows_from_table(columns: Tensor, weights: Tensor, sentinel: int) -> _SparseRows:
-    """``(R, k)`` column table with ``sentinel`` for absent entries -> :class:`_SparseRows`."""
-    valid = columns != sentinel
-    rows = torch.zeros(columns.shape[0] + 1, dtype=torch.int64, device=columns.device)
-    rows[1:] = torch.cumsum(valid.sum(1), 0)
-    return _SparseRows(rows, columns[valid], weights[valid], sentinel)
-
-
 def _stack_rows(top: _SparseRows, bottom: _SparseRows, *, column_shift: int) -> _SparseRows:
     """``[top; bottom]`` with the bottom's columns shifted by ``column_shift``."""
     rows = torch.cat([top.rows, bottom.rows[1:] + top.nnz])
@@ -358,17 +350,25 @@ class PermutohedralLattice:
             table[second, 2] = first
             tables.append(table)
 
+        step_moves = torch.tensor([0, 1, 1], dtype=torch.int8, device=device)
+
         def compose(order: list[int]) -> _SparseRows:
-            # rows of B_{order[-1]} ... B_{order[0]}: expand from the last-applied step inward;
-            # entry p of a row took digit p_i (base 3) at step i: weight 2^-(non-self steps)
-            columns = torch.arange(V, device=device)[:, None]
+            # rows of B_{order[-1]} ... B_{order[0]}: expand from the last-applied step inward,
+            # dropping paths through missing vertices after every step; an entry's weight is
+            # 2^-(number of non-self steps on its path)
+            row_of = torch.arange(V, device=device)
+            columns = row_of
+            moves = torch.zeros(V, dtype=torch.int8, device=device)
             for j in reversed(order):
-                columns = tables[j][columns].reshape(V, -1)
-            moves = torch.zeros(1, dtype=torch.int64, device=device)
-            for _ in order:
-                moves = (moves[:, None] + torch.tensor([0, 1, 1], device=device)).reshape(-1)
-            weights = torch.pow(0.5, moves.to(self.dtype)).expand(V, -1)
-            return _rows_from_table(columns, weights, sentinel)
+                expanded = tables[j][columns]  # (entries, 3)
+                keep = expanded != sentinel
+                columns = expanded[keep]
+                row_of = row_of[:, None].expand(-1, 3)[keep]
+                moves = (moves[:, None] + step_moves)[keep]
+            rows = torch.zeros(V + 1, dtype=torch.int64, device=device)
+            rows[1:] = torch.cumsum(torch.bincount(row_of, minlength=V), 0)
+            weights = torch.pow(0.5, moves.to(self.dtype))
+            return _SparseRows(rows, columns, weights, V)
 
         forward_order = list(range(directions))
         groups = [
