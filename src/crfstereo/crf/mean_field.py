@@ -116,10 +116,11 @@ class _Kernel:
         # as if they weighed 1/100 (keeps the lattice's self-weight error from being amplified).
         degree = degree.clamp_min(_DEGREE_FLOOR)
         self.scale = degree.rsqrt() if normalization == "symmetric" else degree.reciprocal()
-        if normalization == "symmetric" and hasattr(gaussian, "scaled"):
-            # n^-1/2 K n^-1/2 folded into the lattice's splat and slice weights
-            self.fused = gaussian.scaled(self.scale)
+        if normalization == "symmetric":
             self.self_coefficient = self.self_weight * self.scale * self.scale  # (B, N, 1)
+            if hasattr(gaussian, "scaled"):
+                # n^-1/2 K n^-1/2 folded into the lattice's splat and slice weights
+                self.fused = gaussian.scaled(self.scale)
 
     def __call__(self, q: Tensor, *, inplace: bool = False) -> Tensor:
         # q: (B, N, D) -> message (B, N, D), self excluded
@@ -129,11 +130,10 @@ class _Kernel:
                 return message.addcmul_(q, self.self_coefficient, value=-1.0)
             return message - q * self.self_coefficient
         if self.normalization == "symmetric":
-            scaled = q * self.scale
+            filtered = self.gaussian.filter_pixels(q * self.scale)
             if inplace:  # no autograd: reuse buffers (the full-size volumes are 100s of MB)
-                filtered = self.gaussian.filter_pixels(scaled)
-                return filtered.sub_(scaled.mul_(self.self_weight)).mul_(self.scale)
-            return (self.gaussian.filter_pixels(scaled) - self.self_weight * scaled) * self.scale
+                return filtered.mul_(self.scale).addcmul_(q, self.self_coefficient, value=-1.0)
+            return filtered * self.scale - q * self.self_coefficient
         if inplace:
             message = self.gaussian.filter_pixels(q).sub_(q * self.self_weight)
             return message if self.scale is None else message.mul_(self.scale)
@@ -257,6 +257,7 @@ def mean_field(
         invalid = ~match_mask.expand(B, D, H, W).permute(0, 2, 3, 1).reshape(B, N, D)
     if compatibility is None:
         compatibility = paper_compatibility(D, dtype=unary.dtype, device=unary.device)
+    matrix = None
     if isinstance(compatibility, Tensor):
         matrix = compatibility.to(unary.dtype)
         if matrix.shape != (D, D):
@@ -315,6 +316,13 @@ def mean_field(
             else:
                 term = kernel(q) * weight
                 message = term if message is None else message + term
+        if matrix is not None:
+            # logits = -U - message mu^T as one GEMM with beta = alpha = -1
+            logits = torch.addmm(
+                energy.reshape(B * N, D), message.reshape(B * N, D), matrix.t(), beta=-1, alpha=-1
+            ).reshape(B, N, D)
+            del message
+            return normalise(logits)
         pairwise = transform(message)
         del message
         if inplace:
