@@ -1,5 +1,8 @@
 #!/usr/bin/env bash
-# Regenerate docs/results/*.md: `crfstereo table` on every dev dataset of ../shared/data.
+# Regenerate docs/results/*.md: `crfstereo table` on every dev validation set of ../shared/data
+# (KITTI and FlyingThings3D split "val"; Middlebury 2003 cones, 2005 Dolls (splits/*-val.txt),
+# 2014 Motorcycle, 2001 venus). The training pairs (splits/*-train.txt, KITTI/FT3D "train") are
+# what tools/calibrate_dev.py and training use.
 # Usage: tools/dev_results.sh [PIPELINES [SUFFIX]] (default: every available pipeline; SUFFIX
 # names the output, e.g. tools/dev_results.sh wta,sgm,opencv-sgbm,census baselines).
 # THREADS=N sets torch's CPU threads. The full outputs (HTML report, images) go to runs/results/<dataset>/; only table.md and
@@ -28,6 +31,8 @@ run kitti2015-val kitti2015 kitti2015 val mccnn-fast-kitti2012 --preset kitti201
 run kitti2012-val kitti2012 kitti2012 val mccnn-fast-kitti2012
 run flyingthings3d-val flyingthings3d flyingthings3d val mccnn-fast-kitti2012
 run middlebury2014 middlebury2014 middlebury2014 - mccnn-fast-middlebury
-run middlebury2003 middlebury2003 middlebury2003-quarter - mccnn-fast-middlebury
-run middlebury2005 middlebury2005 middlebury2005-third - mccnn-fast-middlebury
+run middlebury2003-val middlebury2003 middlebury2003-quarter splits/middlebury2003-val.txt \
+  mccnn-fast-middlebury
+run middlebury2005-val middlebury2005 middlebury2005-third splits/middlebury2005-val.txt \
+  mccnn-fast-middlebury
 run middlebury2001 middlebury2001 middlebury2001 - mccnn-fast-middlebury
