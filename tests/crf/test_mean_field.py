@@ -133,7 +133,8 @@ def test_paper_compatibility_sign_smooths(crop):
     assert (flipped == truth).float().mean() < wta - 0.2  # measured 0.05
 
 
-def test_gradcheck(crop):
+@pytest.mark.parametrize("bilateral_filter", ["permutohedral-onepass", "permutohedral"])
+def test_gradcheck(crop, bilateral_filter):
     torch.manual_seed(4)
     image = crop(100, 100, 4, 5)
     unary = torch.randn(1, 3, 4, 5, dtype=torch.float64, requires_grad=True)
@@ -152,6 +153,7 @@ def test_gradcheck(crop):
             kernel_weights=(w1, 0.7),
             compatibility=mu,
             match_mask=mask,
+            bilateral_filter=bilateral_filter,
         ).q
 
     assert torch.autograd.gradcheck(run, (unary, w1, mu))

@@ -111,7 +111,10 @@ class _Kernel:
             return
         ones = torch.ones(B, N, 1, dtype=like.dtype, device=like.device)
         with torch.no_grad():
-            degree = gaussian.filter_pixels(ones) - self.self_weight * ones  # (B, N, 1)
+            response = getattr(gaussian, "constant_response", None)  # the lattice has it
+            if response is None:
+                response = gaussian.filter_pixels(ones)
+            degree = response - self.self_weight * ones  # (B, N, 1)
         # Floor: a pixel whose neighbours weigh less than 1/100 of itself in total is normalised
         # as if they weighed 1/100 (keeps the lattice's self-weight error from being amplified).
         degree = degree.clamp_min(_DEGREE_FLOOR)

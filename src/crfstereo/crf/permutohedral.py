@@ -327,6 +327,7 @@ class PermutohedralLattice:
         degree = self._apply(torch.ones(M, 1, dtype=dtype, device=device)).reshape(M)
         self_weight = torch.minimum(self_weight.to(dtype), degree)
         self.self_weight = self_weight.reshape(B, N, 1)
+        self.constant_response = degree.reshape(B, N, 1)  # filter of ones, self included
 
     def _build_blur_operators(self, V: int) -> None:
         """Compose the ``d + 1`` blur steps into a few sparse passes (see ``docs/crf.md``).
@@ -464,6 +465,7 @@ class PermutohedralLattice:
             slice_.num_columns,
         )
         other.self_weight = self.self_weight * flat.reshape(self.self_weight.shape) ** 2
+        other.constant_response = None  # not the scaled filter's; recompute if needed
         return other
 
     def filter_pixels(self, values: Tensor) -> Tensor:
