@@ -25,7 +25,7 @@ def main() -> None:
     parser.add_argument("--no-backward", action="store_true")
     parser.add_argument("--no-peer", action="store_true", help="skip pydensecrf2")
     parser.add_argument("--device", default="cpu")
-    parser.add_argument("--bilateral-filter", default="permutohedral")
+    parser.add_argument("--bilateral-filter", default="permutohedral-onepass")
     parser.add_argument("--spatial-filter", default="separable")
     parser.add_argument("--compatibility", default="full", choices=["full", "toeplitz"])
     parser.add_argument("--output", type=Path, default=None, help="JSON file (default: stdout)")

@@ -249,7 +249,7 @@ def benchmark_crf(
     seed: int = 0,
     device: str = "cpu",
     threads: int | None = None,
-    bilateral_filter: str = "permutohedral",
+    bilateral_filter: str = "permutohedral-onepass",
     spatial_filter: str = "separable",
     compatibility: str = "full",
 ) -> dict:

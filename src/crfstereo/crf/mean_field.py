@@ -206,7 +206,7 @@ def mean_field(
     kernel_weights: tuple = (18.68, 68.68),
     compatibility: Tensor | Callable[[Tensor], Tensor] | None = None,
     match_mask: Tensor | None = None,
-    bilateral_filter: str = "permutohedral",
+    bilateral_filter: str = "permutohedral-onepass",
     spatial_filter: str = "separable",
     normalization: str = "symmetric",
     self_connection: bool = False,
@@ -228,6 +228,9 @@ def mean_field(
         match_mask: bool, broadcastable to ``(B, D, H, W)``, True = a match exists (see
             ``docs/conventions.md``); masked labels get probability 0.
         bilateral_filter, spatial_filter: names in :data:`crfstereo.crf.filtering.FILTERS`.
+            The appearance kernel's default is the one-pass lattice (Krähenbühl's blur order;
+            its backward applies the reverse order, the exact adjoint), ~20 % faster than the
+            exactly symmetric ``"permutohedral"``.
         normalization: ``"symmetric"`` (default, Krähenbühl's ``NORMALIZE_SYMMETRIC``),
             ``"row"`` (weighted mean of the neighbours) or ``"none"`` (raw sums).
         self_connection: include ``j = i`` in the messages (pydensecrf does; the paper's eq. 4
@@ -365,7 +368,7 @@ class MeanFieldConfig:
     unary_scale: float = 1.0
     compatibility: str = "full"
     max_offset: int = 4
-    bilateral_filter: str = "permutohedral"
+    bilateral_filter: str = "permutohedral-onepass"
     spatial_filter: str = "separable"
     normalization: str = "symmetric"
 
