@@ -361,11 +361,12 @@ class PermutohedralLattice:
             columns = row_of
             moves = torch.zeros(V, dtype=torch.int8, device=device)
             for j in reversed(order):
-                expanded = tables[j][columns]  # (entries, 3)
-                keep = expanded != sentinel
+                expanded = tables[j][columns].reshape(-1)  # (entries * 3,)
+                keep = torch.nonzero(expanded != sentinel).squeeze(1)
+                parent = torch.div(keep, 3, rounding_mode="floor")
                 columns = expanded[keep]
-                row_of = row_of[:, None].expand(-1, 3)[keep]
-                moves = (moves[:, None] + step_moves)[keep]
+                row_of = row_of[parent]
+                moves = moves[parent] + step_moves[keep - 3 * parent]
             rows = torch.zeros(V + 1, dtype=torch.int64, device=device)
             rows[1:] = torch.cumsum(torch.bincount(row_of, minlength=V), 0)
             weights = torch.pow(0.5, moves.to(self.dtype))
