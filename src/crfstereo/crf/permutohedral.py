@@ -23,8 +23,11 @@ to the gradient (the exact adjoint). ``symmetric=False`` blurs in one order only
 Krähenbühl's code (and reproduces pydensecrf's kernels to float precision); its backward
 applies the reverse order, again the exact adjoint.
 
-Sparse products use ``torch.sparse.mm`` on CSR matrices (MKL on CPU, cuSPARSE on CUDA); values
-are processed in chunks of channels to bound memory. Device and dtype follow the features.
+Every sparse product is one fused ``embedding_bag`` over CSR rows (:class:`_SparseRows`); the
+blur steps are composed 3 at a time into one sparse pass each (exactly the step-by-step blur,
+kept as ``_blur`` for tests), and the symmetrised blur runs both orders in the same 2 passes
+(see ``docs/crf.md``). Values are processed in chunks of channels to bound memory. Device and
+dtype follow the features (``value_dtype`` may lower the lattice buffers' precision).
 """
 
 from __future__ import annotations
@@ -138,7 +141,7 @@ class PermutohedralLattice:
     Args:
         features: ``(B, F, H, W)`` float features already divided by their kernel widths (e.g.
             ``(x / theta_alpha, y / theta_alpha, 255 r / theta_beta, ...)``). ``F >= 1``.
-        symmetric: average the blur in both direction orders (an exactly symmetric filter, twice
+        symmetric: average the blur in both direction orders (an exactly symmetric filter, ~2x
             the blur cost); False blurs in one order like Krähenbühl's code (the backward pass
             then applies the reverse order, the exact adjoint).
         value_dtype: dtype of the lattice buffers (splat, blur, slice), default the features'
