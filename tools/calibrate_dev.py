@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 from pathlib import Path
 
 import torch
@@ -132,10 +133,7 @@ def main() -> None:
         "initial_objective": result.initial_objective,
         "num_evaluations": result.num_evaluations,
         "pairs": [pair.name for pair in pairs],
-        "command": "python tools/calibrate_dev.py "
-        + " ".join(
-            f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if v not in (False, None)
-        ),
+        "command": "python tools/calibrate_dev.py " + " ".join(sys.argv[1:]),
     }
     Path(args.output).write_text(json.dumps(payload, indent=2) + "\n")
     print(json.dumps(payload, indent=2))
