@@ -35,6 +35,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 
+from crfstereo._arrays import as_image_array
 from crfstereo.errors import InputError
 
 __all__ = [
@@ -79,23 +80,6 @@ class DisparityMetrics:
         return values
 
 
-def _to_numpy(array: object, name: str) -> np.ndarray:
-    if isinstance(array, torch.Tensor):
-        array = array.detach().cpu().numpy()
-    if not isinstance(array, np.ndarray):
-        raise InputError(
-            f"expected {name} as a numpy array or torch tensor, got {type(array).__name__}"
-        )
-    if array.ndim == 3 and array.shape[0] == 1:
-        array = array[0]
-    if array.ndim != 2:
-        raise InputError(
-            f"expected {name} of shape (H, W) or (1, H, W), got {tuple(array.shape)}; "
-            "fix by scoring one image at a time"
-        )
-    return array
-
-
 def _check_float(array: np.ndarray, name: str) -> np.ndarray:
     if not (np.issubdtype(array.dtype, np.floating) or np.issubdtype(array.dtype, np.integer)):
         raise InputError(f"expected a real-valued {name}, got dtype {array.dtype}")
@@ -103,7 +87,7 @@ def _check_float(array: np.ndarray, name: str) -> np.ndarray:
 
 
 def _check_mask(mask: object, name: str, shape: tuple[int, int]) -> np.ndarray:
-    mask = _to_numpy(mask, name)
+    mask = as_image_array(mask, name)
     if mask.dtype != np.bool_:
         raise InputError(
             f"expected a boolean {name}, got dtype {mask.dtype}; fix by passing an explicit "
@@ -126,8 +110,8 @@ def _evaluated_errors(
     max_disparity: float | None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Validated ``(prediction, ground_truth)`` float64 vectors over the evaluated pixels."""
-    prediction_array = _check_float(_to_numpy(prediction, "prediction"), "prediction")
-    ground_truth_array = _check_float(_to_numpy(ground_truth, "ground_truth"), "ground_truth")
+    prediction_array = _check_float(as_image_array(prediction, "prediction"), "prediction")
+    ground_truth_array = _check_float(as_image_array(ground_truth, "ground_truth"), "ground_truth")
     if prediction_array.shape != ground_truth_array.shape:
         raise InputError(
             f"expected prediction and ground truth of the same size, got prediction "

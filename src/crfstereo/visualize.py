@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from crfstereo._arrays import as_image_array
 from crfstereo.errors import InputError
 
 __all__ = [
@@ -51,22 +52,8 @@ ERROR_COLORS = np.array(
 )
 
 
-def _to_numpy(array: object, name: str) -> np.ndarray:
-    if isinstance(array, torch.Tensor):
-        array = array.detach().cpu().numpy()
-    if not isinstance(array, np.ndarray):
-        raise InputError(
-            f"expected {name} as a numpy array or torch tensor, got {type(array).__name__}"
-        )
-    if array.ndim == 3 and array.shape[0] == 1:
-        array = array[0]
-    if array.ndim != 2:
-        raise InputError(f"expected {name} of shape (H, W) or (1, H, W), got {tuple(array.shape)}")
-    return array
-
-
 def _float_map(array: object, name: str) -> np.ndarray:
-    array = _to_numpy(array, name)
+    array = as_image_array(array, name)
     if not (np.issubdtype(array.dtype, np.floating) or np.issubdtype(array.dtype, np.integer)):
         raise InputError(f"expected a real-valued {name}, got dtype {array.dtype}")
     return array.astype(np.float64)
@@ -75,7 +62,7 @@ def _float_map(array: object, name: str) -> np.ndarray:
 def _mask(mask: object | None, name: str, shape: tuple[int, ...]) -> np.ndarray:
     if mask is None:
         return np.ones(shape, dtype=bool)
-    mask = _to_numpy(mask, name)
+    mask = as_image_array(mask, name)
     if mask.dtype != np.bool_:
         raise InputError(f"expected a boolean {name}, got dtype {mask.dtype}")
     if mask.shape != shape:
