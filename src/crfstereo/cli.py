@@ -356,6 +356,25 @@ def _cmd_train_mccnn(args: argparse.Namespace) -> int:
 # --- parser ----------------------------------------------------------------------------------
 
 
+def _add_training_data_options(
+    parser: argparse.ArgumentParser, *, split: str | None, validation: bool
+) -> None:
+    """``--dataset --root --split --synthetic --max-disparity --seed`` (+ validation options)."""
+    parser.add_argument("--dataset", help="dataset name, e.g. kitti2015")
+    parser.add_argument("--root", help="dataset root folder")
+    parser.add_argument(
+        "--split", default=split, help=f"training split (default {split or 'all'}) or a file"
+    )
+    parser.add_argument("--synthetic", type=int, default=0, help="add N synthetic pairs")
+    parser.add_argument(
+        "--max-disparity", type=_positive_int, help="labels D (synthetic pairs: their range)"
+    )
+    parser.add_argument("--seed", type=int, default=0, help="seed (also of synthetic pairs)")
+    if validation:
+        parser.add_argument("--val-split", default="val", help="validation split (default val)")
+        parser.add_argument("--val-pairs", type=_positive_int, help="validate on at most N")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from crfstereo import __version__
 
@@ -442,14 +461,10 @@ def build_parser() -> argparse.ArgumentParser:
         "(the paper: 20) over theta_alpha, theta_beta, theta_gamma, w1, w2. Every evaluation is "
         "logged to --log; running again with the same log resumes.",
     )
-    calibrate.add_argument("--dataset", help="dataset name, e.g. kitti2015")
-    calibrate.add_argument("--root", help="dataset root folder")
-    calibrate.add_argument("--split", default=None, help="split (default: all; e.g. train)")
-    calibrate.add_argument("--synthetic", type=int, default=0, help="add N synthetic pairs")
+    _add_training_data_options(calibrate, split=None, validation=False)
     calibrate.add_argument("--num-pairs", type=_positive_int, default=20)
     calibrate.add_argument("--weights", default="mccnn-fast-kitti2012", help="MC-CNN weights")
     calibrate.add_argument("--crf-config", help="start from this CRF config JSON")
-    calibrate.add_argument("--max-disparity", type=_positive_int, help="labels (default: dataset)")
     calibrate.add_argument("--crop", type=_size, help="centre crop HEIGHTxWIDTH per pair")
     calibrate.add_argument("--iterations", type=_positive_int, help="mean-field iterations")
     calibrate.add_argument("--unary-scale", type=_positive_float, help="s in U = -s * similarity")
@@ -457,7 +472,6 @@ def build_parser() -> argparse.ArgumentParser:
     calibrate.add_argument(
         "--calibrate-unary-scale", action="store_true", help="also search s (a sixth value)"
     )
-    calibrate.add_argument("--seed", type=int, default=0, help="seed of the synthetic pairs")
     calibrate.add_argument("--log", default="calibration.jsonl", help="evaluation log (resume)")
     calibrate.add_argument("--output", default="crf.json", help="calibrated CRF config JSON")
     calibrate.set_defaults(handler=_cmd_calibrate)
@@ -470,15 +484,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--output/{crf,joint}, CSV logs; writes --output/model.safetensors. Launch with torchrun "
         "for DDP.",
     )
-    train.add_argument("--dataset", help="dataset name, e.g. kitti2015")
-    train.add_argument("--root", help="dataset root folder")
-    train.add_argument("--split", default="train", help="training split (default train)")
-    train.add_argument("--val-split", default="val", help="validation split (default val)")
-    train.add_argument("--val-pairs", type=_positive_int, help="validate on at most N pairs")
-    train.add_argument("--synthetic", type=int, default=0, help="add N synthetic pairs")
+    _add_training_data_options(train, split="train", validation=True)
     train.add_argument("--weights", default="mccnn-fast-kitti2012", help="MC-CNN to start from")
     train.add_argument("--crf-config", help="initial CRF config JSON (e.g. from calibrate)")
-    train.add_argument("--max-disparity", type=_positive_int, help="labels D (default 228)")
     train.add_argument("--loss", choices=("pl", "ce"), default="pl")
     train.add_argument("--entropy-weight", type=float, default=0.1)
     train.add_argument("--crf-epochs", type=int, default=30)
@@ -489,7 +497,6 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--batch-size", type=_positive_int, default=1)
     train.add_argument("--max-steps", type=_positive_int, help="stop after N steps per stage")
     train.add_argument("--checkpoint-every", type=_positive_int, default=50)
-    train.add_argument("--seed", type=int, default=0)
     train.add_argument("--output", default="runs/crf", help="output folder")
     train.add_argument("--resume", action="store_true", help="continue an interrupted run")
     train.set_defaults(handler=_cmd_train)
@@ -502,11 +509,7 @@ def build_parser() -> argparse.ArgumentParser:
         "lr / 10 from epoch 12; atomic checkpoints beside --output, --resume. Writes a "
         "safetensors file for --weights.",
     )
-    train_mccnn.add_argument("--dataset", help="dataset name, e.g. kitti2012")
-    train_mccnn.add_argument("--root", help="dataset root folder")
-    train_mccnn.add_argument("--split", default=None, help="split (default: all)")
-    train_mccnn.add_argument("--synthetic", type=int, default=0, help="add N synthetic pairs")
-    train_mccnn.add_argument("--max-disparity", type=_positive_int, help="of synthetic pairs")
+    _add_training_data_options(train_mccnn, split=None, validation=False)
     train_mccnn.add_argument(
         "--kind", choices=("kitti", "middlebury"), default="kitti", help="offsets/augmentation"
     )
@@ -516,7 +519,6 @@ def build_parser() -> argparse.ArgumentParser:
     train_mccnn.add_argument("--steps-per-epoch", type=_positive_int, default=1000)
     train_mccnn.add_argument("--checkpoint-every", type=_positive_int, default=500)
     train_mccnn.add_argument("--max-steps", type=_positive_int)
-    train_mccnn.add_argument("--seed", type=int, default=0)
     train_mccnn.add_argument("--device", help="torch device (default cpu)")
     train_mccnn.add_argument("--output", default="mccnn-trained.safetensors")
     train_mccnn.add_argument("--resume", action="store_true")
@@ -529,13 +531,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--output; writes --output/dispnet.safetensors (the dispnet pipeline's --weights). "
         "Launch with torchrun for DDP.",
     )
-    train_dispnet.add_argument("--dataset", help="dataset name, e.g. flyingthings3d")
-    train_dispnet.add_argument("--root", help="dataset root folder")
-    train_dispnet.add_argument("--split", default="train", help="training split (default train)")
-    train_dispnet.add_argument("--val-split", default="val", help="validation split")
-    train_dispnet.add_argument("--val-pairs", type=_positive_int, help="validate on at most N")
-    train_dispnet.add_argument("--synthetic", type=int, default=0, help="add N synthetic pairs")
-    train_dispnet.add_argument("--max-disparity", type=_positive_int, help="of synthetic pairs")
+    _add_training_data_options(train_dispnet, split="train", validation=True)
     train_dispnet.add_argument(
         "--width", type=_positive_float, default=1.0, help="channel multiplier (1.0 = the paper's)"
     )
@@ -545,7 +541,6 @@ def build_parser() -> argparse.ArgumentParser:
     train_dispnet.add_argument("--learning-rate", type=_positive_float, default=1e-4)
     train_dispnet.add_argument("--max-steps", type=_positive_int)
     train_dispnet.add_argument("--checkpoint-every", type=_positive_int, default=500)
-    train_dispnet.add_argument("--seed", type=int, default=0)
     train_dispnet.add_argument("--output", default="runs/dispnet", help="output folder")
     train_dispnet.add_argument("--resume", action="store_true")
     train_dispnet.set_defaults(handler=_cmd_train_dispnet)
