@@ -434,7 +434,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=128,
         help="number of disparity labels D, searching 0..D-1 (default 128)",
     )
-    predict.add_argument("--pipeline", default="wta", help="pipeline name (default wta)")
+    predict.add_argument(
+        "--pipeline",
+        default="sgm",
+        help="pipeline name (default sgm, the best measured on the KITTI dev pairs; see "
+        "docs/results.md): wta, sgm, crf, crf-sgm, dispnet, opencv-sgbm, census",
+    )
     predict.add_argument("--weights", help="MC-CNN weights: a registered name or a path")
     predict.add_argument("--preset", help="SGM / post-processing parameter set")
     predict.add_argument(

@@ -34,13 +34,14 @@ class DemoConfig:
 
     output: Path = Path("demo-output")
     pipeline: str | None = None
-    compare: tuple[str, ...] = ("wta", "sgm", "crf", "opencv-sgbm")
+    compare: tuple[str, ...] = ("wta", "sgm", "opencv-sgbm")
     weights: str = "mccnn-fast-middlebury"
 
 
 def default_pipeline() -> str:
-    """The best pipeline this installation has, by the measured ranking in docs/results.md."""
-    for name in ("sgm", "crf-sgm", "crf", "wta", "census"):
+    """The best pipeline for the embedded pair, by the measured ranking in docs/results.md
+    (Motorcycle, calibrated CRF: crf 9.04 % bad3, sgm 10.20 %, wta 13.66 %)."""
+    for name in ("crf", "sgm", "crf-sgm", "wta", "census"):
         if name in available_pipelines():
             return name
     raise AssertionError("no pipeline registered")

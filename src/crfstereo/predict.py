@@ -31,7 +31,7 @@ class PredictConfig:
         device: ``"cpu"``, ``"cuda"``, ... ; ``None`` = CUDA when available, else CPU.
     """
 
-    pipeline: str = "wta"
+    pipeline: str = "sgm"
     max_disparity: int = 128
     weights: str | None = None
     preset: str | None = None
