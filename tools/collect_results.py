@@ -31,6 +31,10 @@ def main() -> None:
         for key in table:
             if key not in rows:
                 rows.append(key)
+    order = ["MC-CNN–WTA", "MC-CNN–SGM", "MC-CNN–CRF", "MC-CNN–CRF–SGM", "DispNetCorr1D"]
+    rows.sort(
+        key=lambda key: (order.index(key[0]) if key[0] in order else len(order), key[1] == "no")
+    )
     out = sys.stdout
     out.write("| pipeline | post | " + " | ".join(f"{d} bad3 / bad1" for d in datasets) + " |\n")
     out.write("|---|---|" + "---|" * len(datasets) + "\n")
