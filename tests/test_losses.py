@@ -95,3 +95,20 @@ def test_bad_input():
         cross_entropy_loss(logits, disparity[..., :2], valid)
     with pytest.raises(InputError, match="bool valid_mask"):
         cross_entropy_loss(logits, disparity, valid.float())
+
+
+def test_pixels_whose_ground_truth_has_no_match_are_left_out():
+    """At the left edge of a crop the ground-truth match can lie outside the image; such a
+    pixel has a -1e9 logit at its label and must not enter the loss."""
+    labels, width = 6, 5
+    logits = torch.zeros(1, labels, 1, width)
+    columns = torch.arange(width).view(1, 1, 1, width)
+    match_mask = columns >= torch.arange(labels).view(1, labels, 1, 1)
+    logits = logits.masked_fill(~match_mask, -1e9)
+    disparity = torch.full((1, 1, 1, width), 3.5)
+    valid = torch.ones(1, 1, 1, width, dtype=torch.bool)
+    log_q = F.log_softmax(logits, 1)
+    loss = disparity_distribution_loss(log_q, disparity, valid, match_mask=match_mask)
+    # Only x = 4 has both bins (3 and 4) matchable; there Q is uniform over 5 labels.
+    assert loss.item() == pytest.approx(math.log(5) + 0.1 * math.log(5), rel=1e-5)
+    assert disparity_distribution_loss(log_q, disparity, valid).item() > 1e8

@@ -45,10 +45,27 @@ def _check(log_probabilities: torch.Tensor, disparity: torch.Tensor, valid_mask:
         raise InputError(f"expected a bool valid_mask, got {valid_mask.dtype}")
 
 
-def training_mask(disparity: torch.Tensor, valid_mask: torch.Tensor, num_labels: int):
-    """``(B, 1, H, W)`` bool: valid pixels whose ground truth lies in ``[0, num_labels - 1]``."""
+def training_mask(
+    disparity: torch.Tensor,
+    valid_mask: torch.Tensor,
+    num_labels: int,
+    match_mask: torch.Tensor | None = None,
+):
+    """``(B, 1, H, W)`` bool: valid pixels whose ground truth lies in ``[0, num_labels - 1]``
+    and, given the volume's ``match_mask`` (broadcastable to ``(B, D, H, W)``), whose two bins
+    around the ground truth both have a match. Without that, a pixel whose match lies outside
+    the image (e.g. at the left edge of a training crop) would be asked for a label the model
+    cannot give (its logit is ``-1e9``)."""
     inside = (disparity >= 0) & (disparity <= num_labels - 1) & torch.isfinite(disparity)
-    return valid_mask & inside
+    mask = valid_mask & inside
+    if match_mask is not None:
+        B, _, H, W = disparity.shape
+        full = match_mask.expand(B, num_labels, H, W)
+        safe = torch.where(mask, disparity, torch.zeros_like(disparity))
+        lower = safe.floor().long().clamp(0, num_labels - 1)
+        upper = safe.ceil().long().clamp(0, num_labels - 1)
+        mask = mask & full.gather(1, lower) & full.gather(1, upper)
+    return mask
 
 
 def _selected(log_probabilities: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -66,7 +83,10 @@ def _mean(values: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
 
 
 def cross_entropy_loss(
-    log_probabilities: torch.Tensor, disparity: torch.Tensor, valid_mask: torch.Tensor
+    log_probabilities: torch.Tensor,
+    disparity: torch.Tensor,
+    valid_mask: torch.Tensor,
+    match_mask: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Mean over supervised pixels of ``-log Q(round(d_gt))``.
 
@@ -74,9 +94,10 @@ def cross_entropy_loss(
         log_probabilities: ``(B, D, H, W)`` log ``Q``.
         disparity: ``(B, 1, H, W)`` ground truth in pixels.
         valid_mask: ``(B, 1, H, W)`` bool.
+        match_mask: the volume's match mask; see :func:`training_mask`.
     """
     _check(log_probabilities, disparity, valid_mask)
-    mask = training_mask(disparity, valid_mask, log_probabilities.shape[1])
+    mask = training_mask(disparity, valid_mask, log_probabilities.shape[1], match_mask)
     rows = _selected(log_probabilities, mask)
     target = disparity[mask].round().long()
     picked = rows.gather(1, target[:, None])[:, 0]
@@ -84,7 +105,10 @@ def cross_entropy_loss(
 
 
 def piecewise_linear_loss(
-    log_probabilities: torch.Tensor, disparity: torch.Tensor, valid_mask: torch.Tensor
+    log_probabilities: torch.Tensor,
+    disparity: torch.Tensor,
+    valid_mask: torch.Tensor,
+    match_mask: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Cross-entropy against a target split linearly over the two bins around ``d_gt``.
 
@@ -93,7 +117,7 @@ def piecewise_linear_loss(
     """
     _check(log_probabilities, disparity, valid_mask)
     D = log_probabilities.shape[1]
-    mask = training_mask(disparity, valid_mask, D)
+    mask = training_mask(disparity, valid_mask, D, match_mask)
     rows = _selected(log_probabilities, mask)
     target = disparity[mask]
     lower = target.floor().long().clamp(max=D - 1)
@@ -122,19 +146,22 @@ def disparity_distribution_loss(
     *,
     kind: str = "pl",
     entropy_weight: float = 0.1,
+    match_mask: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """The paper's training loss: ``CE`` or ``PL`` plus ``entropy_weight * H(Q)``.
 
     Args:
         kind: ``"ce"`` or ``"pl"``.
         entropy_weight: alpha of the entropy penalty (paper: 0.1).
+        match_mask: the volume's match mask; pixels whose ground-truth bins have no match are
+            left out (:func:`training_mask`).
     """
     losses = {"ce": cross_entropy_loss, "pl": piecewise_linear_loss}
     if kind not in losses:
         raise InputError(f"unknown loss kind {kind!r}; valid kinds: {', '.join(sorted(losses))}")
-    loss = losses[kind](log_probabilities, disparity, valid_mask)
+    loss = losses[kind](log_probabilities, disparity, valid_mask, match_mask)
     if entropy_weight:
-        mask = training_mask(disparity, valid_mask, log_probabilities.shape[1])
+        mask = training_mask(disparity, valid_mask, log_probabilities.shape[1], match_mask)
         loss = loss + entropy_weight * entropy_penalty(log_probabilities, mask)
     return loss
 

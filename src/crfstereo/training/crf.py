@@ -110,7 +110,7 @@ def _loss_fn(config: CRFTrainingConfig):
                 f"expected training pairs with ground truth, got {batch['name']}; choose a "
                 "split with disparity maps"
             )
-        logits, _ = model(batch["left"], batch["right"])
+        logits, match_mask = model(batch["left"], batch["right"])
         mask = batch["valid_mask"]
         if batch.get("nonoccluded_mask") is not None:
             mask = mask & batch["nonoccluded_mask"]  # the paper excludes occluded pixels
@@ -120,6 +120,7 @@ def _loss_fn(config: CRFTrainingConfig):
             mask,
             kind=config.loss,
             entropy_weight=config.entropy_weight,
+            match_mask=match_mask,
         )
         return loss
 
