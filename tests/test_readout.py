@@ -2,7 +2,8 @@ import pytest
 import torch
 
 from crfstereo.errors import InputError
-from crfstereo.readout import argmax_disparity, parabola_subpixel, winner_take_all
+from crfstereo.postprocess.subpixel import subpixel_enhancement
+from crfstereo.readout import argmax_disparity, winner_take_all
 
 
 def test_winner_take_all_matches_python_loop():
@@ -31,18 +32,18 @@ def test_argmax_is_winner_take_all_of_negated_score():
     assert torch.equal(argmax_disparity(score), winner_take_all(-score))
 
 
-def test_parabola_subpixel_recovers_the_minimum_of_a_parabola():
+def test_subpixel_after_winner_take_all_recovers_the_minimum_of_a_parabola():
     labels = torch.arange(10, dtype=torch.float64).view(1, 10, 1, 1)
     cost = (labels - 3.3) ** 2
-    refined = parabola_subpixel(cost, winner_take_all(cost))
+    refined = subpixel_enhancement(winner_take_all(cost), cost)
     assert refined.item() == pytest.approx(3.3, abs=1e-12)
 
 
-def test_parabola_subpixel_keeps_border_labels_and_flat_costs():
+def test_subpixel_after_winner_take_all_keeps_border_labels_and_flat_costs():
     cost = torch.zeros(1, 5, 1, 3)
     cost[0, :, 0, 0] = torch.tensor([0.0, 1, 2, 3, 4])  # minimum at label 0: no neighbour below
     cost[0, :, 0, 1] = torch.tensor([4.0, 3, 2, 1, 0])  # minimum at the last label
-    refined = parabola_subpixel(cost, winner_take_all(cost))
+    refined = subpixel_enhancement(winner_take_all(cost), cost)
     assert refined[0, 0, 0, 0] == 0 and refined[0, 0, 0, 1] == 4 and refined[0, 0, 0, 2] == 0
 
 

@@ -224,12 +224,14 @@ def _build_sgm(*, weights: str | None = None, preset: str | None = None, post: b
 
 def _build_crf_sgm(*, weights: str | None = None, preset: str | None = None, post: bool = True):
     readout = MCCNNPostProcessing(preset or default_preset(weights), post=post)
-    cost, regularizer = _crf_parts(weights, both_views=readout.needs_right_view)
-    regularizer.output = "negative_q"  # MC-CNN's cost range, so SGM's penalties keep their scale
+    # -Q lies in MC-CNN's cost range, so the preset's SGM penalties keep their scale.
+    cost, regularizer = _crf_parts(
+        weights, both_views=readout.needs_right_view, output="negative_q"
+    )
     return StereoPipeline(cost=cost, regularizer=regularizer, readout=readout, name="crf-sgm")
 
 
-def _crf_parts(weights: str | None, *, both_views: bool = False):
+def _crf_parts(weights: str | None, *, both_views: bool = False, output: str = "negative_log_q"):
     """``(cost stage, CRF regularizer)``: from an MC-CNN + CRF file written by
     ``crfstereo train`` (``weights`` names one), else the MC-CNN ``weights`` with the packaged
     calibrated CRF settings."""
@@ -240,8 +242,9 @@ def _crf_parts(weights: str | None, *, both_views: bool = False):
 
         model = load_stereo_crf(weights)
         cost = MCCNNCostStage(MCCNNCost(model.network, border_fix=True), both_views=both_views)
-        return cost, CRFRegularizer(_TrainedCRF(model.crf, str(weights)))
-    return _mccnn_cost(weights, both_views=both_views), CRFRegularizer(_LazyCRF(load_crf_config()))
+        return cost, CRFRegularizer(_TrainedCRF(model.crf, str(weights)), output=output)
+    crf = _LazyCRF(load_crf_config())
+    return _mccnn_cost(weights, both_views=both_views), CRFRegularizer(crf, output=output)
 
 
 def _build_crf(*, weights: str | None = None, preset: str | None = None, post: bool = True):

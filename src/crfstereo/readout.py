@@ -1,5 +1,7 @@
 """Disparity read-out from a cost volume or label scores, honouring the match mask.
 
+Subpixel refinement is MC-CNN's rule, :func:`crfstereo.postprocess.subpixel_enhancement`.
+
 See ``docs/conventions.md``: volumes are ``(B, D, H, W)``, label ``d`` is disparity ``d`` pixels,
 ``match_mask`` (bool, broadcastable, True = a match exists) marks the entries that may be chosen.
 """
@@ -10,7 +12,7 @@ import torch
 
 from crfstereo.errors import InputError
 
-__all__ = ["winner_take_all", "argmax_disparity", "parabola_subpixel", "check_volume"]
+__all__ = ["winner_take_all", "argmax_disparity", "check_volume"]
 
 
 def check_volume(volume: torch.Tensor, match_mask: torch.Tensor | None, *, what: str) -> None:
@@ -62,42 +64,3 @@ def argmax_disparity(score: torch.Tensor, match_mask: torch.Tensor | None = None
     check_volume(score, match_mask, what="score")
     masked = _masked(score, match_mask, float("-inf"))
     return masked.argmax(dim=1, keepdim=True).to(score.dtype)
-
-
-def parabola_subpixel(
-    cost: torch.Tensor,
-    disparity: torch.Tensor,
-    match_mask: torch.Tensor | None = None,
-    *,
-    min_denominator: float = 1e-5,
-) -> torch.Tensor:
-    """Refine integer disparities by a parabola through the costs at ``d - 1, d, d + 1``.
-
-    MC-CNN's rule (DESIGN.md section 4): for ``1 <= d < D - 1`` with
-    ``denom = 2 (c+ + c- - 2 c0) > min_denominator``, ``d - clamp((c+ - c-) / denom, -1, 1)``;
-    other pixels, and pixels whose neighbour label has no match, keep ``d``.
-
-    Args:
-        cost: ``(B, D, H, W)`` cost volume (lower is better).
-        disparity: ``(B, 1, H, W)`` integer-valued disparity, e.g. from :func:`winner_take_all`.
-        match_mask: bool, broadcastable to ``cost``.
-
-    Returns:
-        ``(B, 1, H, W)`` float disparity.
-    """
-    check_volume(cost, match_mask, what="cost")
-    B, D, H, W = cost.shape
-    index = disparity.long().clamp(0, D - 1)
-    lower = (index - 1).clamp(min=0)
-    upper = (index + 1).clamp(max=D - 1)
-    c0 = cost.gather(1, index)
-    c_minus = cost.gather(1, lower)
-    c_plus = cost.gather(1, upper)
-    denominator = 2 * (c_plus + c_minus - 2 * c0)
-    usable = (index >= 1) & (index < D - 1) & (denominator > min_denominator)
-    if match_mask is not None:
-        mask = match_mask.expand(B, D, H, W)
-        usable &= mask.gather(1, lower) & mask.gather(1, upper)
-    safe = torch.where(usable, denominator, torch.ones_like(denominator))
-    offset = ((c_plus - c_minus) / safe).clamp(-1, 1)
-    return torch.where(usable, index.to(cost.dtype) - offset, index.to(cost.dtype))

@@ -16,7 +16,8 @@ import torch
 from torch import nn
 
 from crfstereo.cost.classical import census_cost
-from crfstereo.readout import parabola_subpixel, winner_take_all
+from crfstereo.postprocess.subpixel import subpixel_enhancement
+from crfstereo.readout import winner_take_all
 
 __all__ = [
     "CostVolume",
@@ -140,7 +141,7 @@ class WinnerTakeAll(nn.Module):
     def forward(self, volume: CostVolume, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
         disparity = winner_take_all(volume.cost, volume.match_mask)
         if self.subpixel:
-            disparity = parabola_subpixel(volume.cost, disparity, volume.match_mask)
+            disparity = subpixel_enhancement(disparity, volume.cost, volume.match_mask)
         return disparity
 
 

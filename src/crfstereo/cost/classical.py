@@ -13,21 +13,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from crfstereo.cost.mccnn import to_grey
 from crfstereo.errors import InputError
 
-__all__ = ["census_transform", "census_cost", "CensusCost", "to_grey"]
-
-_LUMA = (0.299, 0.587, 0.114)
-
-
-def to_grey(image: torch.Tensor) -> torch.Tensor:
-    """``(B, 3 or 1, H, W)`` -> ``(B, 1, H, W)`` luma ``0.299 R + 0.587 G + 0.114 B``."""
-    if image.dim() != 4 or image.shape[1] not in (1, 3):
-        raise InputError(f"expected an image of shape (B, 1 or 3, H, W), got {tuple(image.shape)}")
-    if image.shape[1] == 1:
-        return image
-    weights = image.new_tensor(_LUMA).view(1, 3, 1, 1)
-    return (image * weights).sum(dim=1, keepdim=True)
+__all__ = ["census_transform", "census_cost", "CensusCost"]
 
 
 def census_transform(grey: torch.Tensor, *, window: tuple[int, int] = (7, 9)) -> torch.Tensor:

@@ -6,7 +6,6 @@ See ``docs/sgm.md`` for the rules and the measured agreement with the original p
 from crfstereo.postprocess.chain import (
     MCCNNStereoResult,
     mccnn_stereo_method,
-    winner_take_all_masked,
 )
 from crfstereo.postprocess.cross import cross_arms, cross_based_cost_aggregation
 from crfstereo.postprocess.fill import MISMATCH_DIRECTIONS, fill_mismatches, fill_occlusions
@@ -42,7 +41,6 @@ __all__ = [
     "median_filter",
     "thresholded_gaussian_filter",
     "gaussian_window",
-    "winner_take_all_masked",
     "MCCNNStereoResult",
     "mccnn_stereo_method",
 ]

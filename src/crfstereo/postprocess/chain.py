@@ -18,9 +18,10 @@ from crfstereo.postprocess.lr_check import left_right_check
 from crfstereo.postprocess.presets import PostProcessingPreset, get_preset
 from crfstereo.postprocess.smoothing import median_filter, thresholded_gaussian_filter
 from crfstereo.postprocess.subpixel import subpixel_enhancement
+from crfstereo.readout import winner_take_all
 from crfstereo.sgm import semi_global_matching
 
-__all__ = ["MCCNNStereoResult", "mccnn_stereo_method", "winner_take_all_masked"]
+__all__ = ["MCCNNStereoResult", "mccnn_stereo_method"]
 
 
 class MCCNNStereoResult(NamedTuple):
@@ -46,13 +47,6 @@ class MCCNNStereoResult(NamedTuple):
     subpixel: torch.Tensor | None
     median: torch.Tensor | None
     cost_left: torch.Tensor
-
-
-def winner_take_all_masked(cost: torch.Tensor, match_mask: torch.Tensor | None) -> torch.Tensor:
-    """``(B, D, H, W)`` cost -> ``(B, 1, H, W)`` float argmin over matched labels (first wins)."""
-    if match_mask is not None:
-        cost = torch.where(match_mask, cost, torch.full_like(cost, float("inf")))
-    return cost.argmin(dim=1, keepdim=True).to(cost.dtype)
 
 
 def _regularize(
@@ -145,7 +139,7 @@ def mccnn_stereo_method(
     final_left = _regularize(
         cost_left, match_mask_left, left_grey, right_grey, run, "left", arms, num_threads, sgm
     )
-    wta_left = winner_take_all_masked(final_left, match_mask_left)
+    wta_left = winner_take_all(final_left, match_mask_left)
     if not post:
         return MCCNNStereoResult(wta_left, wta_left, None, None, None, None, None, final_left)
     disparity = wta_left
@@ -163,7 +157,7 @@ def mccnn_stereo_method(
             num_threads,
             sgm,
         )
-        wta_right = winner_take_all_masked(final_right, match_mask_right)
+        wta_right = winner_take_all(final_right, match_mask_right)
         labels = left_right_check(wta_left, wta_right, max_disparity=D)
         disparity = fill_occlusions(disparity, labels)
         disparity = fill_mismatches(disparity, labels)
