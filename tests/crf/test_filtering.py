@@ -213,3 +213,15 @@ def test_scaled_lattice_is_diagonally_scaled_filter(image):
     torch.testing.assert_close(lattice.scaled(scale).filter_pixels(values), expected)
     with pytest.raises(InputError, match="one value per pixel"):
         lattice.scaled(scale[:, :10])
+
+
+@pytest.mark.parametrize("name", ["brute-force", "separable", "permutohedral"])
+def test_every_filter_rejects_values_of_another_image(name):
+    from crfstereo.crf import smoothness_features
+
+    features = smoothness_features(torch.rand(1, 3, 6, 7), theta_gamma=2.0)
+    gaussian = build_gaussian_filter(name, features)
+    with pytest.raises(InputError, match="expected values with batch and size"):
+        gaussian.filter(torch.rand(1, 3, 6, 8))
+    with pytest.raises(InputError, match=r"expected values of shape \(B, C, H, W\)"):
+        gaussian.filter(torch.rand(3, 6, 7))

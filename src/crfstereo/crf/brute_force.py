@@ -9,6 +9,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from crfstereo.crf._checks import check_filter_values
 from crfstereo.errors import InputError
 
 __all__ = ["BruteForceGaussian", "brute_force_gaussian_filter"]
@@ -58,6 +59,7 @@ class BruteForceGaussian:
 
     def filter(self, values: Tensor) -> Tensor:
         """``(B, C, H, W)`` -> ``(B, C, H, W)``."""
+        check_filter_values(values, self.batch_size, self.height, self.width)
         B, C, H, W = values.shape
         pixels = values.permute(0, 2, 3, 1).reshape(B, H * W, C)  # (B, C, H, W) -> (B, N, C)
         return self.filter_pixels(pixels).reshape(B, H, W, C).permute(0, 3, 1, 2)

@@ -40,6 +40,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from crfstereo.crf._checks import check_filter_values
 from crfstereo.errors import InputError
 
 __all__ = ["PermutohedralLattice", "permutohedral_filter"]
@@ -488,18 +489,8 @@ class PermutohedralLattice:
 
     def filter(self, values: Tensor) -> Tensor:
         """Gaussian-filter ``values`` ``(B, C, H, W)`` -> ``(B, C, H, W)``, self included."""
-        if not isinstance(values, Tensor) or values.ndim != 4:
-            raise InputError(
-                "expected values of shape (B, C, H, W), got "
-                f"{getattr(values, 'shape', type(values).__name__)}"
-            )
+        check_filter_values(values, self.batch_size, self.height, self.width)
         B, C, H, W = values.shape
-        if (B, H, W) != (self.batch_size, self.height, self.width):
-            raise InputError(
-                f"expected values with batch and size {(self.batch_size, self.height, self.width)}"
-                f" (those of the lattice's features), got {(B, H, W)}; fix by building the "
-                "lattice from features of the same image"
-            )
         pixels = values.permute(0, 2, 3, 1).reshape(B, H * W, C)  # (B, C, H, W) -> (B, N, C)
         out = self.filter_pixels(pixels)
         return out.reshape(B, H, W, C).permute(0, 3, 1, 2).contiguous()

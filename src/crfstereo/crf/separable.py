@@ -15,6 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from crfstereo.crf._checks import check_filter_values
 from crfstereo.errors import InputError
 
 __all__ = ["SeparableGaussian", "separable_gaussian_filter"]
@@ -116,17 +117,7 @@ class SeparableGaussian:
 
     def filter(self, values: Tensor) -> Tensor:
         """``(B, C, H, W)`` -> ``(B, C, H, W)``."""
-        if not isinstance(values, Tensor) or values.ndim != 4:
-            raise InputError(
-                "expected values of shape (B, C, H, W), got "
-                f"{getattr(values, 'shape', type(values).__name__)}"
-            )
-        B, C, H, W = values.shape
-        if (B, H, W) != (self.batch_size, self.height, self.width):
-            raise InputError(
-                f"expected values of batch and size {(self.batch_size, self.height, self.width)}, "
-                f"got {(B, H, W)}"
-            )
+        check_filter_values(values, self.batch_size, self.height, self.width)
         return self._convolve(values)
 
 
