@@ -6,10 +6,17 @@ from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from crfstereo.errors import InputError
 
-__all__ = ["read_prediction", "score_files", "evaluate_predictions", "find_prediction"]
+__all__ = [
+    "read_prediction",
+    "score_files",
+    "evaluate_predictions",
+    "find_prediction",
+    "validate_model",
+]
 
 PREDICTION_SUFFIXES = (".pfm", ".png")
 
@@ -113,3 +120,34 @@ def evaluate_predictions(dataset, predictions: str | Path) -> dict[str, object]:
         "mean_over_images": asdict(aggregate["mean_over_images"]),
         "pixel_weighted": asdict(aggregate["pixel_weighted"]),
     }
+
+
+@torch.no_grad()
+def validate_model(model, predict, dataset, *, max_pairs: int | None = None):
+    """Mean-over-images metrics of ``predict(model, left, right) -> (1, 1, H, W)`` on the first
+    ``max_pairs`` pairs with ground truth (whole images, the model in eval mode meanwhile).
+
+    Returns:
+        :class:`crfstereo.metrics.DisparityMetrics` of the mean over images.
+    """
+    from crfstereo.metrics import aggregate_metrics, disparity_metrics
+
+    device = next(model.parameters()).device
+    was_training = model.training
+    model.eval()
+    scores = []
+    try:
+        count = len(dataset) if max_pairs is None else min(max_pairs, len(dataset))
+        for index in range(count):
+            sample = dataset[index]
+            if sample.disparity is None:
+                continue
+            prediction = predict(model, sample.left[None].to(device), sample.right[None].to(device))
+            scores.append(
+                disparity_metrics(prediction[0].cpu(), sample.disparity, sample.valid_mask)
+            )
+    finally:
+        model.train(was_training)
+    if not scores:
+        raise InputError("expected validation pairs with ground truth, got none")
+    return aggregate_metrics(scores)["mean_over_images"]

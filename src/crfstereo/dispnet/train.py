@@ -73,27 +73,10 @@ def evaluate_dispnet(
 ) -> dict[str, float]:
     """Mean over pairs of ``bad3``, ``bad1``, ``d1``, ``epe`` (:mod:`crfstereo.metrics`), whole
     images; pairs without ground truth are skipped."""
-    from crfstereo.metrics import aggregate_metrics, disparity_metrics
+    from crfstereo.evaluation import validate_model
 
-    device = next(model.parameters()).device
-    was_training = model.training
-    model.eval()
-    scores = []
-    try:
-        with torch.no_grad():
-            for index in range(len(dataset) if max_pairs is None else min(max_pairs, len(dataset))):
-                sample = dataset[index]
-                if sample.disparity is None:
-                    continue
-                prediction = model(sample.left[None].to(device), sample.right[None].to(device))
-                scores.append(
-                    disparity_metrics(prediction[0].cpu(), sample.disparity, sample.valid_mask)
-                )
-    finally:
-        model.train(was_training)
-    if not scores:
-        raise InputError("expected validation pairs with ground truth, got none")
-    mean = aggregate_metrics(scores)["mean_over_images"]
+    mean = validate_model(model, lambda network, left, right: network(left, right), dataset,
+                          max_pairs=max_pairs)  # fmt: skip
     return {"bad3": mean.bad3, "bad1": mean.bad1, "d1": mean.d1, "epe": mean.epe}
 
 

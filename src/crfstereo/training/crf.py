@@ -127,30 +127,16 @@ def _loss_fn(config: CRFTrainingConfig):
     return loss_fn
 
 
-@torch.no_grad()
 def evaluate_stereo_crf(model: nn.Module, dataset, *, max_pairs: int | None = None):
     """Mean over pairs of ``bad1`` and ``bad3`` (percent) of the CRF's argmax, whole images."""
-    from crfstereo.metrics import aggregate_metrics, disparity_metrics
+    from crfstereo.evaluation import validate_model
     from crfstereo.readout import argmax_disparity
 
-    device = next(model.parameters()).device
-    was_training = model.training
-    model.eval()
-    scores = []
-    try:
-        count = len(dataset) if max_pairs is None else min(max_pairs, len(dataset))
-        for index in range(count):
-            sample = dataset[index]
-            if sample.disparity is None:
-                continue
-            logits, mask = model(sample.left[None].to(device), sample.right[None].to(device))
-            disparity = argmax_disparity(logits, mask)[0].cpu()
-            scores.append(disparity_metrics(disparity, sample.disparity, sample.valid_mask))
-    finally:
-        model.train(was_training)
-    if not scores:
-        raise InputError("expected validation pairs with ground truth, got none")
-    mean = aggregate_metrics(scores)["mean_over_images"]
+    def predict(network, left, right):
+        logits, mask = network(left, right)
+        return argmax_disparity(logits, mask)
+
+    mean = validate_model(model, predict, dataset, max_pairs=max_pairs)
     return {"bad3": mean.bad3, "bad1": mean.bad1}
 
 
