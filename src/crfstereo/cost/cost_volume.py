@@ -41,7 +41,7 @@ __all__ = [
 
 Reference = Literal["left", "right"]
 
-_DEFAULT_BLOCK_WIDTH = 128
+_DEFAULT_BLOCK_WIDTH = 96
 # Bytes of matrix-product output per row chunk when chunk_size is not given.
 _CHUNK_BYTES = 8 * 2**20
 

@@ -143,6 +143,23 @@ def normalize_grey(image: torch.Tensor) -> torch.Tensor:
     return (grey - mean.view(B, 1, 1, 1)) / std.view(B, 1, 1, 1)
 
 
+def _single_channel_conv_nhwc(
+    image: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, padding: int
+) -> torch.Tensor:
+    """Convolution of a one-channel image, written straight into NHWC memory.
+
+    (B, 1, H, W) -> (B, F, H', W') with channels-last strides: one matrix product of the
+    (H' W', k k) patches with the (k k, F) weights, instead of a convolution followed by a
+    layout copy (a one-channel input is its own NHWC, so oneDNN would return NCHW).
+    """
+    B, _, H, W = image.shape
+    num_features, _, k, _ = weight.shape
+    out_height, out_width = H + 2 * padding - k + 1, W + 2 * padding - k + 1
+    patches = F.unfold(image, k, padding=padding).transpose(1, 2)  # (B, H' W', k k)
+    out = torch.addmm(bias, patches.reshape(-1, k * k), weight.reshape(num_features, -1).t())
+    return out.view(B, out_height, out_width, num_features).permute(0, 3, 1, 2)
+
+
 def mccnn_descriptors(
     image: torch.Tensor,
     weights: list[torch.Tensor],
@@ -177,15 +194,19 @@ def mccnn_descriptors(
     last = len(weights) - 1
     for index, (weight, bias) in enumerate(zip(weights, biases, strict=True)):
         pad = weight.shape[-1] // 2 if padding is None else padding
-        features = F.conv2d(features, weight, bias, padding=pad)
-        if index == 0:
-            # NHWC lets oneDNN run the 64 -> 64 convolutions faster on CPU (about 1.4x here). A
-            # one-channel input is ambiguous (NCHW == NHWC), so convert after the first layer.
-            features = features.contiguous(memory_format=torch.channels_last)
+        # NHWC (input and weights) lets oneDNN run the 64 -> 64 convolutions faster on CPU
+        # (about 1.4x here) without reordering the weights at every call.
+        if features.shape[1] == 1:
+            features = _single_channel_conv_nhwc(features, weight, bias, pad)
+        else:
+            weight = weight.contiguous(memory_format=torch.channels_last)
+            features = F.conv2d(features, weight, bias, padding=pad)
         if index < last:
-            features = F.relu(features)
-    norm = torch.sqrt((features * features).sum(dim=1, keepdim=True) + epsilon)
-    return features / norm
+            # In place is safe under autograd: a convolution's backward needs its input, not
+            # its output; it saves one pass over the maps.
+            features = F.relu_(features)
+    squared_norm = torch.linalg.vector_norm(features, dim=1, keepdim=True).square()
+    return features * torch.rsqrt(squared_norm + epsilon)
 
 
 class MCCNNFast(nn.Module):
