@@ -89,6 +89,19 @@ def test_relu_after_all_but_last_against_manual_reference():
     assert torch.allclose(network(image), expected, atol=1e-6)
 
 
+@pytest.mark.parametrize("padding", [0, 1])
+def test_single_channel_layer_matches_conv2d_and_is_channels_last(padding):
+    from crfstereo.cost.mccnn import _single_channel_conv_nhwc
+
+    torch.manual_seed(3)
+    image, weight, bias = torch.randn(2, 1, 11, 13), torch.randn(8, 1, 3, 3), torch.randn(8)
+    fast = _single_channel_conv_nhwc(image, weight, bias, padding)
+    expected = torch.nn.functional.conv2d(image, weight, bias, padding=padding)
+    assert fast.shape == expected.shape
+    assert fast.is_contiguous(memory_format=torch.channels_last)
+    assert torch.allclose(fast, expected, atol=1e-5)
+
+
 def test_batch_consistency():
     network = MCCNNFast(MCCNNConfig(num_features=8))
     image = torch.rand(3, 3, 9, 13)
