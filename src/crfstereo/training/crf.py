@@ -76,6 +76,10 @@ class CRFTrainingConfig:
         loss: ``"pl"`` or ``"ce"``; ``entropy_weight``: alpha of ``H(Q)`` (paper 0.1).
         crf_epochs, joint_epochs: the two stages (paper: 30 and 50; 0 skips a stage).
         crf_learning_rate: Adagrad learning rate of the CRF parameters (paper 0.1).
+        crf_learning_rates: optional per-parameter rates overriding ``crf_learning_rate``, keyed
+            by the first component of the CRF parameter's name (``unary_scale``,
+            ``appearance_weight``, ``smoothness_weight``, ``compatibility``): the parameters
+            live on very different scales (weights ~20, compatibility ~1).
         cnn_learning_rate: learning rate of MC-CNN in the joint stage.
         loop: the loop settings shared by both stages (crop, batch, seed, output_dir, ...).
     """
@@ -88,6 +92,7 @@ class CRFTrainingConfig:
     crf_epochs: int = 30
     joint_epochs: int = 50
     crf_learning_rate: float = 0.1
+    crf_learning_rates: dict[str, float] | None = None
     cnn_learning_rate: float = 1e-3
     loop: TrainConfig = field(
         default_factory=lambda: TrainConfig(
@@ -172,7 +177,7 @@ def train_stereo_crf(
             continue
         for parameter in model.network.parameters():
             parameter.requires_grad_(joint)
-        groups = [{"params": list(model.crf.parameters()), "lr": config.crf_learning_rate}]
+        groups = _crf_parameter_groups(model.crf, config)
         if joint:
             groups.append(
                 {"params": list(model.network.parameters()), "lr": config.cnn_learning_rate}
@@ -193,6 +198,19 @@ def train_stereo_crf(
         model = result.model
         results.append(result)
     return model, results
+
+
+def _crf_parameter_groups(crf: nn.Module, config: CRFTrainingConfig) -> list[dict[str, Any]]:
+    rates = dict(config.crf_learning_rates or {})
+    names = {name.split(".", 1)[0] for name, _ in crf.named_parameters()}
+    unknown = sorted(set(rates) - names)
+    if unknown:
+        raise InputError(f"expected crf_learning_rates keys among {sorted(names)}, got {unknown}")
+    groups: dict[float, list[nn.Parameter]] = {}
+    for name, parameter in crf.named_parameters():
+        rate = rates.get(name.split(".", 1)[0], config.crf_learning_rate)
+        groups.setdefault(rate, []).append(parameter)
+    return [{"params": params, "lr": rate} for rate, params in groups.items()]
 
 
 def _config_dict(config: CRFTrainingConfig) -> dict[str, Any]:
