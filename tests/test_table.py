@@ -47,6 +47,13 @@ def test_table_cli_on_a_plain_folder(tmp_path, capsys):
     assert (tmp_path / "out" / "report.html").is_file()
 
 
+def test_table_report_shows_the_crf_compatibility(tmp_path):
+    dataset = SyntheticStereo(num_samples=1, height=32, width=48, max_disparity=8, seed=3)
+    run_table(dataset, output=tmp_path, pipelines=["crf"], progress=False)
+    assert (tmp_path / "images" / "compatibility.png").is_file()
+    assert "images/kernel_weights.png" in (tmp_path / "report.html").read_text()
+
+
 def test_unknown_table_pipeline_is_rejected(tmp_path):
     dataset = SyntheticStereo(num_samples=1, height=32, width=48, max_disparity=8)
     with pytest.raises(InputError, match="unknown table pipeline"):

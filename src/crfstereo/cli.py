@@ -205,6 +205,34 @@ def _cmd_table(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_plot(args: argparse.Namespace) -> int:
+    from crfstereo.plots import crf_figures, plot_training_curves
+
+    if args.weights is None and args.log is None and args.labels is None:
+        raise InputError("expected --weights FILE, --log CSV or --labels N; see --help")
+    written = []
+    if args.weights is not None:
+        from crfstereo.training.crf import is_stereo_crf_file, load_stereo_crf
+
+        if not is_stereo_crf_file(args.weights):
+            raise InputError(
+                f"expected a trained MC-CNN + CRF file (crfstereo train's model.safetensors) "
+                f"for --weights, got '{args.weights}'"
+            )
+        written += crf_figures(load_stereo_crf(args.weights).crf, args.output, label="learned")
+    elif args.labels is not None:
+        from crfstereo.crf import MeanFieldCRF
+        from crfstereo.pipeline import load_crf_config
+
+        crf = MeanFieldCRF(load_crf_config(args.crf_config), num_labels=args.labels)
+        written += crf_figures(crf, args.output, label="initial")
+    if args.log is not None:
+        written.append(plot_training_curves(args.log, Path(args.output) / "training_curves.png"))
+    for path in written:
+        print(f"wrote {path}")
+    return 0
+
+
 def _cmd_calibrate(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
@@ -571,6 +599,20 @@ def build_parser() -> argparse.ArgumentParser:
     table.add_argument("--preset", help="SGM / post-processing preset (default: by weights)")
     table.add_argument("--device", help="torch device (default: cuda if available, else cpu)")
     table.set_defaults(handler=_cmd_table)
+
+    plot = commands.add_parser(
+        "plot",
+        help="figures of a CRF: compatibility heat map, kernel weights, training curves",
+        description="Writes compatibility.png (mu as a heat map, the paper's Figure 2) and "
+        "kernel_weights.png of a trained CRF (--weights) or of the initial CRF for N labels "
+        "(--labels), and training_curves.png from a training run's log.csv (--log).",
+    )
+    plot.add_argument("--weights", help="a trained MC-CNN + CRF file (crfstereo train)")
+    plot.add_argument("--labels", type=_positive_int, help="initial CRF with N labels instead")
+    plot.add_argument("--crf-config", help="CRF config JSON for --labels (default: packaged)")
+    plot.add_argument("--log", help="log.csv of a training run")
+    plot.add_argument("--output", default="figures", help="output folder")
+    plot.set_defaults(handler=_cmd_plot)
 
     bench = commands.add_parser("bench", help="time the CRF or SGM and print JSON")
     bench_targets = bench.add_subparsers(dest="target", required=True, metavar="TARGET")

@@ -3,8 +3,9 @@
 ``run_table`` runs the chosen rows on the same pairs and writes ``table.md``, ``table.csv``
 (columns exactly ``pipeline, post, bad3, bad1, d1, epe, seconds``: means over the pairs),
 ``table.json`` (the means plus every pair's scores) and ``report.html`` (per pair: the left image,
-each row's disparity and error maps and its scores; the learned compatibility heat map when the
-CRF provides one). Pipelines are named as in the paper (e.g. ``MC-CNN–CRF–SGM``).
+each row's disparity and error maps and its scores; the CRF's compatibility heat map and kernel
+weights when a CRF row ran: "learned" for a trained CRF, "initial" for the calibrated
+settings). Pipelines are named as in the paper (e.g. ``MC-CNN–CRF–SGM``).
 """
 
 from __future__ import annotations
@@ -177,8 +178,31 @@ def run_table(
         for row in rows
     ]
     result = TableResult(rows=rows, means=means, pairs=pairs)
+    _write_crf_figures(built.values(), images)
     _write_outputs(result, output)
     return result
+
+
+def _crf_of(pipeline) -> tuple[torch.nn.Module, str] | None:
+    """The MeanFieldCRF a pipeline ran, with "learned" or "initial" (calibrated config)."""
+    regularizer = getattr(pipeline, "regularizer", None)
+    holder = getattr(regularizer, "crf", None)
+    if holder is None:
+        return None
+    if hasattr(holder, "crfs"):  # calibrated settings, built per label count
+        crfs = list(holder.crfs.values())
+        return (max(crfs, key=lambda crf: crf.num_labels), "initial") if crfs else None
+    return (holder.crf, "learned") if hasattr(holder, "crf") else None
+
+
+def _write_crf_figures(pipelines, images: Path) -> None:
+    from crfstereo.plots import crf_figures
+
+    for pipeline in pipelines:
+        found = _crf_of(pipeline)
+        if found is not None:
+            crf_figures(found[0], images, label=found[1])
+            return
 
 
 def _to_rgb(image: torch.Tensor) -> np.ndarray:
@@ -235,7 +259,10 @@ def _write_html(result: TableResult, records: list[dict[str, object]], output: P
     ]
     mu_image = output / "images" / "compatibility.png"
     if mu_image.is_file():
-        parts.append("<h2>Learned compatibility μ</h2><img src='images/compatibility.png'>")
+        parts.append(
+            "<h2>The CRF's compatibility μ and kernel weights</h2>"
+            "<img src='images/compatibility.png'> <img src='images/kernel_weights.png'>"
+        )
     for pair in result.pairs:
         slug = _slug(str(pair["name"]))
         parts.append(f"<h2>{html.escape(str(pair['name']))}</h2>")

@@ -1,0 +1,162 @@
+"""Figures of a CRF: the compatibility mu as a heat map (the paper's Figure 2), the per-label
+kernel weights, and training curves from a training run's ``log.csv``.
+
+Each function writes one PNG (matplotlib, Agg backend) and returns its path.
+
+    crfstereo plot --weights runs/crf-train/model.safetensors --log runs/crf-train/crf/log.csv \\
+        --output figures/
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from crfstereo.errors import InputError
+
+__all__ = [
+    "crf_figures",
+    "plot_compatibility",
+    "plot_kernel_weights",
+    "plot_training_curves",
+    "read_training_log",
+]
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)  # files only, never a window
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(figure, path: str | Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path, dpi=110, bbox_inches="tight")
+    _pyplot().close(figure)
+    return path
+
+
+def plot_compatibility(
+    matrix: torch.Tensor | np.ndarray, path: str | Path, *, title: str = "compatibility μ"
+) -> Path:
+    """Heat map of a ``(D, D)`` compatibility ``mu(i, j)`` (row i: label of the pixel, column j:
+    label of its neighbours). Negative entries (blue) lower the energy: they attract."""
+    values = matrix.detach().cpu().numpy() if isinstance(matrix, torch.Tensor) else matrix
+    values = np.asarray(values, dtype=np.float64)
+    if values.ndim != 2 or values.shape[0] != values.shape[1]:
+        raise InputError(f"expected a square (D, D) compatibility, got shape {values.shape}")
+    limit = float(np.abs(values).max()) or 1.0
+    plt = _pyplot()
+    figure, axis = plt.subplots(figsize=(5.2, 4.4))
+    image = axis.imshow(values, cmap="RdBu_r", vmin=-limit, vmax=limit, interpolation="nearest")
+    axis.set_xlabel("label j (disparity)")
+    axis.set_ylabel("label i (disparity)")
+    axis.set_title(title)
+    figure.colorbar(image, ax=axis, shrink=0.85)
+    return _save(figure, path)
+
+
+def plot_kernel_weights(
+    appearance: torch.Tensor | np.ndarray,
+    smoothness: torch.Tensor | np.ndarray,
+    path: str | Path,
+    *,
+    title: str = "per-label kernel weights",
+) -> Path:
+    """The appearance (w1) and smoothness (w2) weights against the disparity label."""
+    curves = []
+    for name, values in (("appearance w1", appearance), ("smoothness w2", smoothness)):
+        values = values.detach().cpu().numpy() if isinstance(values, torch.Tensor) else values
+        values = np.atleast_1d(np.asarray(values, dtype=np.float64))
+        if values.ndim != 1:
+            raise InputError(f"expected a (D,) vector of {name} weights, got {values.shape}")
+        curves.append((name, values))
+    plt = _pyplot()
+    figure, axis = plt.subplots(figsize=(6, 3.2))
+    for name, values in curves:
+        axis.plot(np.arange(values.size), values, label=name)
+    axis.set_xlabel("disparity label")
+    axis.set_ylabel("weight")
+    axis.set_title(title)
+    axis.legend()
+    axis.grid(alpha=0.3)
+    return _save(figure, path)
+
+
+def read_training_log(path: str | Path) -> list[dict[str, str]]:
+    """Rows of a training ``log.csv`` (:mod:`crfstereo.training`)."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"expected a training log.csv at '{path}', got no such file")
+    with open(path, newline="") as handle:
+        return list(csv.DictReader(handle))
+
+
+def _series(rows: list[dict[str, str]], split: str, column: str) -> tuple[np.ndarray, np.ndarray]:
+    steps, values = [], []
+    for row in rows:
+        if row.get("split") != split or not row.get(column):
+            continue
+        steps.append(float(row["step"]))
+        values.append(float(row[column]))
+    return np.asarray(steps), np.asarray(values)
+
+
+def plot_training_curves(log: str | Path | list[dict[str, str]], path: str | Path) -> Path:
+    """Training loss against the step, and validation bad3 / bad1 (when logged) on a second
+    panel."""
+    rows = read_training_log(log) if isinstance(log, str | Path) else log
+    steps, loss = _series(rows, "train", "loss")
+    if steps.size == 0:
+        raise InputError("expected training rows (split 'train' with a loss) in the log, got none")
+    plt = _pyplot()
+    figure, (left, right) = plt.subplots(1, 2, figsize=(10, 3.4))
+    left.plot(steps, loss, lw=0.8, alpha=0.5, label="loss (per logged step)")
+    if loss.size >= 10:
+        window = max(2, loss.size // 20)
+        smooth = np.convolve(loss, np.ones(window) / window, mode="valid")
+        left.plot(steps[window - 1 :], smooth, lw=1.8, label=f"mean of {window}")
+    left.set_xlabel("step")
+    left.set_ylabel("training loss")
+    left.legend()
+    left.grid(alpha=0.3)
+    for metric in ("bad3", "bad1"):
+        val_steps, values = _series(rows, "val", metric)
+        if val_steps.size:
+            right.plot(val_steps, values, marker="o", label=f"validation {metric}")
+    right.set_xlabel("step")
+    right.set_ylabel("percent")
+    right.legend()
+    right.grid(alpha=0.3)
+    return _save(figure, path)
+
+
+def crf_figures(crf: nn.Module, output: str | Path, *, label: str = "learned") -> list[Path]:
+    """``compatibility.png`` and ``kernel_weights.png`` of a
+    :class:`~crfstereo.crf.MeanFieldCRF` in ``output``."""
+    if not hasattr(crf, "compatibility") or not hasattr(crf, "appearance_weight"):
+        raise InputError(f"expected a MeanFieldCRF, got {type(crf).__name__}")
+    output = Path(output)
+    num_labels = int(crf.appearance_weight.numel())
+    with torch.no_grad():
+        matrix = crf.compatibility.as_matrix(num_labels)
+        kind = crf.config.compatibility
+        return [
+            plot_compatibility(
+                matrix, output / "compatibility.png", title=f"{label} compatibility μ ({kind})"
+            ),
+            plot_kernel_weights(
+                crf.appearance_weight,
+                crf.smoothness_weight,
+                output / "kernel_weights.png",
+                title=f"{label} per-label kernel weights",
+            ),
+        ]
