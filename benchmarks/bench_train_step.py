@@ -1,0 +1,169 @@
+"""Benchmark: one end-to-end training step of MC-CNN + dense CRF on a crop.
+
+    python benchmarks/bench_train_step.py [--height 256 --width 512 --labels 228]
+        [--stage crf|joint] [--compatibility full|toeplitz] [--repeats 3] [--threads N]
+        [--device cpu|cuda] [--output result.json]
+
+A step is forward (descriptors, cost volume, 5 mean-field iterations), the PL loss with the
+entropy penalty, backward and an Adagrad update, exactly as ``crfstereo train`` runs it
+(``crf``: MC-CNN frozen, the paper's stage 1; ``joint``: both). The input is a synthetic pair
+with real occlusions and ground truth, so the appearance lattice is that of a textured scene.
+The measurement runs in a fresh subprocess: its peak resident memory (``VmHWM``) belongs to
+this work alone. Times are medians over ``--repeats`` steps after one warm-up step; threads,
+versions and the load average are recorded. After timing: the loss is finite, every trainable
+parameter got a finite gradient, and the step changed the CRF parameters.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+
+def _status_kib(field: str) -> int | None:
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith(field + ":"):
+                return int(line.split()[1])
+    except OSError:
+        return None
+    return None
+
+
+def _worker(args: argparse.Namespace) -> dict:
+    import torch
+
+    from crfstereo.cost import load_mccnn
+    from crfstereo.data.synthetic import make_synthetic_pair
+    from crfstereo.losses import disparity_distribution_loss
+    from crfstereo.pipeline import load_crf_config
+    from crfstereo.training.crf import StereoCRFNet
+
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    pair = make_synthetic_pair(
+        height=args.height, width=args.width, max_disparity=min(args.labels, 160), seed=0
+    )
+    left = torch.from_numpy(pair.left).permute(2, 0, 1)[None].float().to(device)
+    right = torch.from_numpy(pair.right).permute(2, 0, 1)[None].float().to(device)
+    truth = torch.from_numpy(pair.disparity)[None, None].float().to(device)
+    valid = torch.from_numpy(pair.nonoccluded_mask)[None, None].to(device)
+    from dataclasses import replace
+
+    config = replace(load_crf_config(None), compatibility=args.compatibility)
+    model = StereoCRFNet(load_mccnn("mccnn-fast-kitti2012"), config, args.labels).to(device)
+    for parameter in model.network.parameters():
+        parameter.requires_grad_(args.stage == "joint")
+    trainable = [p for p in model.parameters() if p.requires_grad]
+    optimizer = torch.optim.Adagrad(trainable, lr=0.01)
+
+    def synchronize() -> None:
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+
+    def step() -> tuple[float, dict[str, float]]:
+        timings = {}
+        start = time.perf_counter()
+        optimizer.zero_grad(set_to_none=True)
+        logits, match_mask = model(left, right)
+        loss = disparity_distribution_loss(
+            torch.log_softmax(logits, dim=1), truth, valid, kind="pl", entropy_weight=0.1,
+            match_mask=match_mask,
+        )  # fmt: skip
+        synchronize()
+        timings["forward_s"] = time.perf_counter() - start
+        middle = time.perf_counter()
+        loss.backward()
+        optimizer.step()
+        synchronize()
+        timings["backward_and_update_s"] = time.perf_counter() - middle
+        timings["step_s"] = time.perf_counter() - start
+        return float(loss), timings
+
+    rss_before_kib = _status_kib("VmRSS")
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats()
+    step()  # warm-up
+    samples = [step()[1] for _ in range(args.repeats)]
+    peak_kib = _status_kib("VmHWM")
+    # Correctness after timing.
+    before = [p.detach().clone() for p in model.crf.parameters()]
+    loss, _ = step()
+    assert torch.isfinite(torch.tensor(loss)), loss
+    for name, parameter in model.named_parameters():
+        if parameter.requires_grad:
+            assert parameter.grad is not None and torch.isfinite(parameter.grad).all(), name
+    changed = any(
+        not torch.equal(old, new.detach()) for old, new in zip(before, model.crf.parameters())
+    )
+    assert changed, "the update left every CRF parameter unchanged"
+    result = {
+        "benchmark": "mccnn_crf_training_step",
+        "shape": {"height": args.height, "width": args.width, "labels": args.labels},
+        "stage": args.stage,
+        "compatibility": args.compatibility,
+        "trainable_parameters": sum(p.numel() for p in trainable),
+        "device": str(device),
+        "repeats": args.repeats,
+        "median_s": {key: statistics.median(s[key] for s in samples) for key in samples[0]},
+        "min_s": {key: min(s[key] for s in samples) for key in samples[0]},
+        "final_loss": loss,
+        "load_average_1_5_15min": list(os.getloadavg()),
+        "peak_rss_gib": None if peak_kib is None else peak_kib / 2**20,
+        "peak_rss_increase_gib": None
+        if peak_kib is None or rss_before_kib is None
+        else (peak_kib - rss_before_kib) / 2**20,
+        "memory_method": "VmHWM (peak resident set) of a fresh worker process, /proc/self/status",
+        "threads": torch.get_num_threads(),
+        "cpu_count": os.cpu_count(),
+        "torch": torch.__version__,
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "correctness_checks": "finite loss, finite gradients, CRF parameters updated",
+    }
+    if device.type == "cuda":
+        result["cuda_peak_allocated_gib"] = torch.cuda.max_memory_allocated() / 2**30
+        result["gpu"] = torch.cuda.get_device_name(device)
+    return result
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--height", type=int, default=256)
+    parser.add_argument("--width", type=int, default=512)
+    parser.add_argument("--labels", type=int, default=228)
+    parser.add_argument("--stage", choices=["crf", "joint"], default="crf")
+    parser.add_argument("--compatibility", choices=["full", "toeplitz"], default="full")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--threads", type=int, help="torch.set_num_threads (default: torch's)")
+    parser.add_argument("--output", type=Path)
+    parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.worker:
+        print(json.dumps(_worker(args)))
+        return
+    command = [sys.executable, __file__, "--worker"] + [
+        a for a in sys.argv[1:] if a not in ("--output", str(args.output))
+    ]
+    completed = subprocess.run(command, capture_output=True, text=True, check=False)
+    if completed.returncode != 0:
+        sys.stderr.write(completed.stderr)
+        raise SystemExit(completed.returncode)
+    result = json.loads(completed.stdout.strip().splitlines()[-1])
+    text = json.dumps(result, indent=2)
+    print(text)
+    if args.output:
+        args.output.write_text(text + "\n")
+
+
+if __name__ == "__main__":
+    main()
