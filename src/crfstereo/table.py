@@ -252,7 +252,8 @@ def _write_html(result: TableResult, records: list[dict[str, object]], output: P
         "<style>body{font-family:sans-serif;margin:2em}table{border-collapse:collapse}"
         "td,th{border:1px solid #ccc;padding:4px 8px;text-align:right}"
         "figure{display:inline-block;margin:4px;text-align:center}"
-        "img{max-width:360px}</style></head><body>",
+        "img{max-width:360px}table.pair td{padding:2px}td.name{text-align:left;"
+        "white-space:nowrap}</style></head><body>",
         "<h1>Disparity pipelines</h1>",
         f"<p>Mean over {len(result.pairs)} pairs; errors in percent, EPE in pixels.</p>",
         f"<table><tr>{head}</tr>{body}</table>",
@@ -267,19 +268,21 @@ def _write_html(result: TableResult, records: list[dict[str, object]], output: P
         slug = _slug(str(pair["name"]))
         parts.append(f"<h2>{html.escape(str(pair['name']))}</h2>")
         parts.append(
-            f"<figure><img src='images/{slug}_left.png'><figcaption>left</figcaption></figure>"
+            f"<figure><img src='images/{slug}_left.png'><figcaption>left image"
+            "</figcaption></figure>"
         )
+        parts.append("<table class='pair'><tr><th>pipeline</th><th>disparity</th><th>error"
+                     "</th></tr>")  # fmt: skip
         for row in result.rows:
             scores = pair["rows"][row.key]
-            caption = html.escape(
-                f"{row.title} ({'post' if row.post else 'no post'}): bad3 {scores['bad3']:.2f} %, "
-                f"bad1 {scores['bad1']:.2f} %"
+            label = html.escape(f"{row.title} ({'post' if row.post else 'no post'})")
+            numbers = f"bad3 {scores['bad3']:.2f} %<br>bad1 {scores['bad1']:.2f} %"
+            cells = "".join(
+                f"<td><img src='images/{slug}_{_slug(row.key)}_{kind}.png' alt='{kind}'></td>"
+                for kind in ("disparity", "error")
             )
-            for kind in ("disparity", "error"):
-                parts.append(
-                    f"<figure><img src='images/{slug}_{_slug(row.key)}_{kind}.png'>"
-                    f"<figcaption>{caption} — {kind}</figcaption></figure>"
-                )
+            parts.append(f"<tr><td class='name'>{label}<br>{numbers}</td>{cells}</tr>")
+        parts.append("</table>")
     parts.append("</body></html>")
     (output / "report.html").write_text("\n".join(parts))
 
