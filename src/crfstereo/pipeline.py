@@ -183,21 +183,27 @@ def _build_wta(*, weights: str | None = None, preset: str | None = None, post: b
 
 
 class _TrainedCRF(nn.Module):
-    """A CRF trained for a fixed number of labels; any other count is a user error."""
+    """A trained CRF; a label count other than the trained one uses
+    :meth:`~crfstereo.crf.MeanFieldCRF.with_num_labels` (Toeplitz compatibility only; a full
+    matrix is a user error naming the trained count)."""
 
     def __init__(self, crf: nn.Module, source: str) -> None:
         super().__init__()
         self.crf = crf
         self.source = source
+        self.resized = nn.ModuleDict()
 
     def forward(self, similarity, image, match_mask):
-        if similarity.shape[1] != self.crf.num_labels:
-            raise InputError(
-                f"the CRF in '{self.source}' was trained for {self.crf.num_labels} disparity "
-                f"labels, got {similarity.shape[1]}; run with --max-disparity "
-                f"{self.crf.num_labels}"
-            )
-        return self.crf(similarity, image, match_mask)
+        labels = similarity.shape[1]
+        if labels == self.crf.num_labels:
+            return self.crf(similarity, image, match_mask)
+        key = str(labels)
+        if key not in self.resized:
+            try:
+                self.resized[key] = self.crf.with_num_labels(labels)
+            except InputError as error:
+                raise InputError(f"the CRF in '{self.source}': {error}") from error
+        return self.resized[key](similarity, image, match_mask)
 
 
 # The original program pairs each network with its own parameter column (DESIGN.md section 4).

@@ -268,3 +268,26 @@ def test_float16_lattice_marginals_close_to_float32(crop, name):
     difference = (result - expected).abs().max()
     assert 0 < difference < 1e-2
     assert (result.argmax(1) == expected.argmax(1)).float().mean() > 0.99
+
+
+def test_with_num_labels_transfers_a_toeplitz_crf():
+    torch.manual_seed(4)
+    crf = MeanFieldCRF(MeanFieldConfig(compatibility="toeplitz", num_iterations=2), num_labels=6)
+    with torch.no_grad():
+        crf.appearance_weight.copy_(torch.arange(6.0) + 1)
+        crf.compatibility.prior.add_(0.1)
+    smaller, larger = crf.with_num_labels(4), crf.with_num_labels(9)
+    assert smaller.appearance_weight.tolist() == [1, 2, 3, 4]
+    assert larger.appearance_weight.tolist() == [1, 2, 3, 4, 5, 6, 6, 6, 6]
+    assert torch.equal(larger.compatibility.prior, crf.compatibility.prior)
+    assert crf.with_num_labels(6) is crf
+    # Cutting the labels equals the original CRF on a volume whose extra labels have no match.
+    similarity, image = torch.randn(1, 6, 5, 7), torch.rand(1, 3, 5, 7)
+    mask = torch.ones(1, 6, 1, 7, dtype=torch.bool)
+    mask[:, 4:] = False
+    with torch.no_grad():
+        full = crf(similarity, image, mask).logits[:, :4]
+        cut = smaller(similarity[:, :4], image, mask[:, :4]).logits
+    assert torch.allclose(torch.log_softmax(full, 1), torch.log_softmax(cut, 1), atol=1e-5)
+    with pytest.raises(InputError, match="does not transfer"):
+        MeanFieldCRF(MeanFieldConfig(), num_labels=6).with_num_labels(4)

@@ -89,5 +89,5 @@ def test_crf_pipeline_runs_a_trained_file_and_checks_its_label_count(tmp_path, d
     with torch.no_grad():
         disparity = pipeline(sample.left[None], sample.right[None], 8)
     assert disparity.shape == (1, 1, 28, 44) and torch.isfinite(disparity).all()
-    with pytest.raises(InputError, match="trained for 8 disparity labels"):
+    with pytest.raises(InputError, match=r"full \(8, 8\) compatibility.*--max-disparity 8"):
         pipeline(sample.left[None], sample.right[None], 6)

@@ -421,6 +421,29 @@ class MeanFieldCRF(nn.Module):
         else:
             self.compatibility = ToeplitzCompatibility(config.max_offset)
 
+    def with_num_labels(self, num_labels: int) -> MeanFieldCRF:
+        """This CRF for another label count: the per-label kernel weights are cut to the first
+        ``num_labels`` disparities, or extended with the last one's value; the label-difference
+        (Toeplitz) compatibility is shared by every ``D``, so it carries over as is. A full
+        ``(D, D)`` compatibility belongs to its ``D`` and raises ``InputError``."""
+        if num_labels == self.num_labels:
+            return self
+        if self.config.compatibility != "toeplitz":
+            raise InputError(
+                f"this CRF has a full ({self.num_labels}, {self.num_labels}) compatibility, "
+                f"which does not transfer to {num_labels} labels; run with --max-disparity "
+                f"{self.num_labels}, or train with compatibility='toeplitz'"
+            )
+        other = MeanFieldCRF(self.config, num_labels=num_labels).to(self.unary_scale.device)
+        with torch.no_grad():
+            other.unary_scale.copy_(self.unary_scale)
+            other.compatibility.prior.copy_(self.compatibility.prior)
+            for name in ("appearance_weight", "smoothness_weight"):
+                values = getattr(self, name)
+                index = torch.arange(num_labels, device=values.device).clamp(max=values.numel() - 1)
+                getattr(other, name).copy_(values[index])
+        return other
+
     def forward(
         self, similarity: Tensor, image: Tensor, match_mask: Tensor | None = None
     ) -> MeanFieldResult:
