@@ -19,19 +19,29 @@ def main() -> None:
     tables = {}
     for path in sorted(RESULTS.glob("*.json")):
         payload = json.loads(path.read_text())
-        name = path.stem
-        for suffix in ("-baselines", "-crf"):
+        name, label = path.stem, ""
+        if name.endswith("-crf-trained"):  # a CRF trained end to end (tools/train_crf_dev.py)
+            name, label = name.removesuffix("-crf-trained"), " (trained)"
+        for suffix in ("-baselines", "-crf", "-dispnet"):
             name = name.removesuffix(suffix)
         tables.setdefault(name, {})
         for row in payload["rows"]:
-            tables[name][(row["pipeline"], row["post"])] = row
+            tables[name][(row["pipeline"] + label, row["post"])] = row
     datasets = list(tables)
     rows = []
     for table in tables.values():
         for key in table:
             if key not in rows:
                 rows.append(key)
-    order = ["MC-CNN–WTA", "MC-CNN–SGM", "MC-CNN–CRF", "MC-CNN–CRF–SGM", "DispNetCorr1D"]
+    order = [
+        "MC-CNN–WTA",
+        "MC-CNN–SGM",
+        "MC-CNN–CRF",
+        "MC-CNN–CRF (trained)",
+        "MC-CNN–CRF–SGM",
+        "MC-CNN–CRF–SGM (trained)",
+        "DispNetCorr1D",
+    ]
     rows.sort(
         key=lambda key: (order.index(key[0]) if key[0] in order else len(order), key[1] == "no")
     )

@@ -5,7 +5,9 @@
 # what tools/calibrate_dev.py and training use.
 # Usage: tools/dev_results.sh [PIPELINES [SUFFIX]] (default: every available pipeline; SUFFIX
 # names the output, e.g. tools/dev_results.sh wta,sgm,opencv-sgbm,census baselines).
-# THREADS=N sets torch's CPU threads. The full outputs (HTML report, images) go to runs/results/<dataset>/; only table.md and
+# THREADS=N sets torch's CPU threads; WEIGHTS=FILE replaces every dataset's MC-CNN weights (e.g. a
+# trained MC-CNN + CRF file: WEIGHTS=... tools/dev_results.sh crf,crf-sgm crf-trained).
+# The full outputs (HTML report, images) go to runs/results/<dataset>/; only table.md and
 # table.json are copied into docs/results/.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -17,7 +19,7 @@ run() {  # name dataset root split weights [extra...]
   local name=$1$SUFFIX dataset=$2 root=$3 split=$4 weights=$5
   shift 5
   local args=(${THREADS:+--threads $THREADS} table --dataset "$dataset" --root "$DATA/$root" --output "runs/results/$name"
-              --weights "$weights" "$@")
+              --weights "${WEIGHTS:-$weights}" "$@")
   [ "$split" != "-" ] && args+=(--split "$split")
   [ -n "$PIPELINES" ] && args+=(--pipelines "$PIPELINES")
   echo "== $name: crfstereo ${args[*]}"

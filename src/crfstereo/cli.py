@@ -196,6 +196,7 @@ def _cmd_table(args: argparse.Namespace) -> int:
         device=args.device,
         weights=args.weights,
         preset=args.preset,
+        dispnet_weights=args.dispnet_weights,
     )
     print((Path(args.output) / "table.md").read_text(), end="")
     print(
@@ -595,7 +596,12 @@ def build_parser() -> argparse.ArgumentParser:
     table.add_argument(
         "--pipelines", help="comma-separated subset of pipeline names, e.g. sgm,crf,opencv-sgbm"
     )
-    table.add_argument("--weights", help="MC-CNN weights of the MC-CNN pipelines")
+    table.add_argument(
+        "--weights", help="MC-CNN (or trained MC-CNN + CRF) weights of the MC-CNN pipelines"
+    )
+    table.add_argument(
+        "--dispnet-weights", help="DispNetCorr1D weights file (default: the packaged network)"
+    )
     table.add_argument("--preset", help="SGM / post-processing preset (default: by weights)")
     table.add_argument("--device", help="torch device (default: cuda if available, else cpu)")
     table.set_defaults(handler=_cmd_table)

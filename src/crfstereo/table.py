@@ -97,6 +97,7 @@ def run_table(
     device: str | None = None,
     weights: str | None = None,
     preset: str | None = None,
+    dispnet_weights: str | None = None,
 ) -> TableResult:
     """Run the table rows on every pair of ``dataset`` that has ground truth.
 
@@ -109,6 +110,7 @@ def run_table(
         device: torch device (default: CUDA when available).
         weights: MC-CNN weights of the MC-CNN rows (default: each pipeline's).
         preset: SGM / post-processing preset (default: the one matching the weights).
+        dispnet_weights: weights of the DispNetCorr1D row (default: the packaged network).
     """
     from tqdm.auto import tqdm
 
@@ -123,7 +125,12 @@ def run_table(
     images = output / "images"
     images.mkdir(parents=True, exist_ok=True)
     built = {
-        row.key: build_pipeline(row.pipeline, weights=weights, preset=preset, post=row.post)
+        row.key: build_pipeline(
+            row.pipeline,
+            weights=dispnet_weights if row.pipeline == "dispnet" else weights,
+            preset=preset,
+            post=row.post,
+        )
         for row in rows
     }
     per_row: dict[str, list[dict[str, float]]] = {row.key: [] for row in rows}
