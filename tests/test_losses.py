@@ -11,6 +11,7 @@ from crfstereo.losses import (
     disparity_distribution_loss,
     entropy_penalty,
     piecewise_linear_loss,
+    tolerance_loss,
 )
 
 
@@ -49,7 +50,31 @@ def test_entropy_of_uniform_is_log_labels():
     assert entropy_penalty(log_q, valid).item() == pytest.approx(math.log(8), rel=1e-6)
 
 
-@pytest.mark.parametrize("kind", ["ce", "pl"])
+def test_tolerance_loss_by_hand_and_its_limits():
+    q = torch.tensor([0.05, 0.1, 0.2, 0.3, 0.15, 0.1, 0.06, 0.04], dtype=torch.float64)
+    log_q = torch.log(q).view(1, 8, 1, 1)
+    disparity = torch.full((1, 1, 1, 1), 3.4, dtype=torch.float64)
+    valid = torch.ones(1, 1, 1, 1, dtype=torch.bool)
+    # |l - 3.4| <= 2: labels 2, 3, 4, 5
+    expected = -math.log(0.2 + 0.3 + 0.15 + 0.1)
+    assert tolerance_loss(log_q, disparity, valid, tolerance=2).item() == pytest.approx(expected)
+    # tolerance 0 on integer ground truth is the CE loss; a tolerance covering every label is 0
+    logits, truth, mask = _inputs(3)
+    log_p = F.log_softmax(logits, 1)
+    integer = truth.round()
+    assert tolerance_loss(log_p, integer, mask, tolerance=0).item() == pytest.approx(
+        cross_entropy_loss(log_p, integer, mask).item()
+    )
+    # tolerance 0 on fractional ground truth still keeps the nearest bin
+    assert tolerance_loss(log_p, truth, mask, tolerance=0).item() == pytest.approx(
+        cross_entropy_loss(log_p, truth, mask).item()
+    )
+    assert tolerance_loss(log_p, truth, mask, tolerance=10).item() == pytest.approx(0, abs=1e-12)
+    with pytest.raises(InputError, match="tolerance"):
+        tolerance_loss(log_p, truth, mask, tolerance=-1)
+
+
+@pytest.mark.parametrize("kind", ["ce", "pl", "tolerance"])
 def test_masked_pixels_get_exactly_zero_gradient(kind):
     logits, disparity, valid = _inputs(1)
     disparity[0, 0, 0, 0] = 100.0  # outside the label range: excluded as well

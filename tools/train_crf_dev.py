@@ -71,7 +71,7 @@ def main() -> None:
     parser.add_argument("--val-crop", type=int, nargs=2, default=(256, 512), help="val crop H W")
     parser.add_argument("--compatibility", choices=("toeplitz", "full"), default="toeplitz")
     parser.add_argument("--max-offset", type=int, default=8, help="Toeplitz band half-width")
-    parser.add_argument("--loss", choices=("pl", "ce"), default="pl")
+    parser.add_argument("--loss", choices=("pl", "ce", "tolerance"), default="pl")
     parser.add_argument("--lr", type=float, default=0.01, help="compatibility learning rate")
     parser.add_argument("--weight-lr", type=float, default=0.2, help="kernel weights' rate")
     parser.add_argument("--scale-lr", type=float, default=0.05, help="unary scale's rate")

@@ -521,7 +521,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_training_data_options(train, split="train", validation=True)
     train.add_argument("--weights", default="mccnn-fast-kitti2012", help="MC-CNN to start from")
     train.add_argument("--crf-config", help="initial CRF config JSON (e.g. from calibrate)")
-    train.add_argument("--loss", choices=("pl", "ce"), default="pl")
+    train.add_argument("--loss", choices=("pl", "ce", "tolerance"), default="pl")
     train.add_argument("--entropy-weight", type=float, default=0.1)
     train.add_argument("--crf-epochs", type=int, default=30)
     train.add_argument("--joint-epochs", type=int, default=50)

@@ -22,6 +22,7 @@ from crfstereo.errors import InputError
 __all__ = [
     "cross_entropy_loss",
     "piecewise_linear_loss",
+    "tolerance_loss",
     "entropy_penalty",
     "disparity_distribution_loss",
     "DisparityDistributionLoss",
@@ -129,6 +130,37 @@ def piecewise_linear_loss(
     return _mean(-((1 - fraction) * log_lower + fraction * log_upper), log_probabilities)
 
 
+def tolerance_loss(
+    log_probabilities: torch.Tensor,
+    disparity: torch.Tensor,
+    valid_mask: torch.Tensor,
+    match_mask: torch.Tensor | None = None,
+    *,
+    tolerance: float = 3.0,
+) -> torch.Tensor:
+    """Mean over supervised pixels of ``-log sum_{|l - d_gt| <= tolerance} Q(l)``.
+
+    Beyond the paper: the mass the CRF puts within the error threshold of the benchmark (3 px
+    for bad3), so that training rewards "right within 3 px" rather than a sharp peak on the exact
+    bin; with ``tolerance`` 0 and integer ground truth it is the CE loss. Shapes as
+    :func:`cross_entropy_loss`.
+    """
+    _check(log_probabilities, disparity, valid_mask)
+    if not tolerance >= 0:
+        raise InputError(f"expected a tolerance >= 0 (pixels), got {tolerance!r}")
+    D = log_probabilities.shape[1]
+    mask = training_mask(disparity, valid_mask, D, match_mask)
+    rows = _selected(log_probabilities, mask)
+    target = disparity[mask]
+    labels = torch.arange(D, device=rows.device, dtype=target.dtype)
+    band = (labels[None, :] - target[:, None]).abs() <= tolerance  # (N, D)
+    # The label nearest to d_gt is always in the band (training_mask keeps both bins matched).
+    nearest = target.round().long().clamp(0, D - 1)
+    band = band.scatter(1, nearest[:, None], True)
+    in_band = rows.masked_fill(~band, float("-inf")).logsumexp(dim=1)
+    return _mean(-in_band, log_probabilities)
+
+
 def entropy_penalty(log_probabilities: torch.Tensor, valid_mask: torch.Tensor) -> torch.Tensor:
     """Mean over ``valid_mask`` pixels of ``H(Q) = -sum_l Q(l) log Q(l)`` (``0 log 0 = 0``)."""
     if valid_mask.dim() != 4 or valid_mask.shape[1] != 1:
@@ -151,12 +183,12 @@ def disparity_distribution_loss(
     """The paper's training loss: ``CE`` or ``PL`` plus ``entropy_weight * H(Q)``.
 
     Args:
-        kind: ``"ce"`` or ``"pl"``.
+        kind: ``"ce"``, ``"pl"`` or ``"tolerance"`` (:func:`tolerance_loss`, 3 px).
         entropy_weight: alpha of the entropy penalty (paper: 0.1).
         match_mask: the volume's match mask; pixels whose ground-truth bins have no match are
             left out (:func:`training_mask`).
     """
-    losses = {"ce": cross_entropy_loss, "pl": piecewise_linear_loss}
+    losses = {"ce": cross_entropy_loss, "pl": piecewise_linear_loss, "tolerance": tolerance_loss}
     if kind not in losses:
         raise InputError(f"unknown loss kind {kind!r}; valid kinds: {', '.join(sorted(losses))}")
     loss = losses[kind](log_probabilities, disparity, valid_mask, match_mask)

@@ -73,7 +73,8 @@ class CRFTrainingConfig:
         weights: the MC-CNN to start from (registered name or path).
         num_labels: ``D``.
         crf: initial CRF settings (e.g. from ``crfstereo calibrate``).
-        loss: ``"pl"`` or ``"ce"``; ``entropy_weight``: alpha of ``H(Q)`` (paper 0.1).
+        loss: ``"pl"``, ``"ce"`` or ``"tolerance"`` (3 px band); ``entropy_weight``: alpha of
+            ``H(Q)`` (paper 0.1).
         crf_epochs, joint_epochs: the two stages (paper: 30 and 50; 0 skips a stage).
         crf_learning_rate: Adagrad learning rate of the CRF parameters (paper 0.1).
         crf_learning_rates: optional per-parameter rates overriding ``crf_learning_rate``, keyed
