@@ -224,3 +224,19 @@ def test_bad_options():
         aggregate_metrics([])
     with pytest.raises(InputError, match="DisparityMetrics items"):
         aggregate_metrics([{"bad1": 1.0}])
+
+
+def test_metrics_by_disparity_bins_by_ground_truth():
+    from crfstereo.metrics import metrics_by_disparity
+
+    truth = np.array([[2.0, 5.0, 12.0, 30.0]], dtype=np.float32)
+    prediction = np.array([[2.0, 9.0, 12.5, 20.0]], dtype=np.float32)
+    valid = np.array([[True, True, True, False]])
+    bins = metrics_by_disparity(prediction, truth, valid, [0, 8, 16, 64])
+    assert [(low, high) for low, high, _ in bins] == [(0, 8), (8, 16), (16, 64)]
+    (_, _, near), (_, _, far), (_, _, empty) = bins
+    assert near.num_pixels == 2 and near.bad3 == pytest.approx(50.0)
+    assert far.num_pixels == 1 and far.bad3 == 0.0
+    assert empty is None  # the only pixel there is invalid
+    with pytest.raises(InputError, match="increasing bin edges"):
+        metrics_by_disparity(prediction, truth, valid, [4, 4])

@@ -43,6 +43,7 @@ __all__ = [
     "aggregate_metrics",
     "disparity_metrics",
     "disparity_metrics_by_region",
+    "metrics_by_disparity",
 ]
 
 THRESHOLDS = (1.0, 2.0, 3.0)
@@ -230,6 +231,46 @@ def disparity_metrics_by_region(
             max_disparity=max_disparity,
         )
     return regions
+
+
+def metrics_by_disparity(
+    prediction: np.ndarray | torch.Tensor,
+    ground_truth: np.ndarray | torch.Tensor,
+    valid_mask: np.ndarray | torch.Tensor,
+    edges: Sequence[float],
+    *,
+    max_disparity: float | None = None,
+) -> list[tuple[float, float, DisparityMetrics | None]]:
+    """Metrics per ground-truth disparity range (the paper's analysis of near objects).
+
+    Args:
+        edges: increasing bin edges ``e_0 < e_1 < ...``; bin ``k`` holds the valid pixels with
+            ``e_k <= d_gt < e_{k+1}``.
+        others: as in :func:`disparity_metrics`.
+
+    Returns:
+        ``[(low, high, metrics or None when the bin has no pixel), ...]``.
+    """
+    edges = [float(edge) for edge in edges]
+    if len(edges) < 2 or any(b <= a for a, b in zip(edges, edges[1:], strict=False)):
+        raise InputError(f"expected at least two increasing bin edges, got {edges}")
+    truth = np.asarray(as_image_array(ground_truth, "ground_truth"), dtype=np.float64)
+    valid = np.asarray(as_image_array(valid_mask, "valid_mask"))
+    if valid.dtype != np.bool_ or valid.shape != truth.shape:
+        raise InputError(
+            f"expected a bool valid_mask of shape {truth.shape}, got {valid.dtype} {valid.shape}"
+        )
+    safe = np.where(valid, truth, -np.inf)
+    bins = []
+    for low, high in zip(edges, edges[1:], strict=False):
+        inside = valid & (safe >= low) & (safe < high)
+        metrics = None
+        if inside.any():
+            metrics = disparity_metrics(
+                prediction, ground_truth, inside, max_disparity=max_disparity
+            )
+        bins.append((low, high, metrics))
+    return bins
 
 
 def aggregate_metrics(metrics: Sequence[DisparityMetrics]) -> dict[str, DisparityMetrics]:
