@@ -63,6 +63,7 @@ def main() -> None:
     parser.add_argument("--val-crop", type=int, nargs=2, default=(320, 640))
     parser.add_argument("--batch-size", type=int, default=2)
     parser.add_argument("--lr", type=float, default=1e-4)
+    parser.add_argument("--initial", help="start from these weights (checkpoint or safetensors)")
     parser.add_argument("--resume", action="store_true")
     parser.add_argument("--threads", type=int, default=None)
     args = parser.parse_args()
@@ -114,6 +115,7 @@ def main() -> None:
         train_datasets=[synthetic, *_real("train")],
         val_datasets=val,
         model_config=DispNetConfig(width_multiplier=args.width),
+        initial_weights=args.initial,
         resume=args.resume,
     )
     output = Path(args.output)
