@@ -7,6 +7,7 @@
 # names the output, e.g. tools/dev_results.sh wta,sgm,opencv-sgbm,census baselines).
 # THREADS=N sets torch's CPU threads; WEIGHTS=FILE replaces every dataset's MC-CNN weights (e.g. a
 # trained MC-CNN + CRF file: WEIGHTS=... tools/dev_results.sh crf,crf-sgm crf-trained).
+# ONLY="kitti2015-val synthetic-val" runs just those sets.
 # The full outputs (HTML report, images) go to runs/results/<dataset>/; only table.md and
 # table.json are copied into docs/results/.
 set -euo pipefail
@@ -16,6 +17,7 @@ PIPELINES=${1:-}
 SUFFIX=${2:+-$2}
 CLI=${CLI:-.venv/bin/crfstereo}
 run() {  # name dataset root split weights [extra...]
+  if [ -n "${ONLY:-}" ] && [[ " $ONLY " != *" $1 "* ]]; then return 0; fi
   local name=$1$SUFFIX dataset=$2 root=$3 split=$4 weights=$5
   shift 5
   local args=(${THREADS:+--threads $THREADS} table --dataset "$dataset" --root "$DATA/$root" --output "runs/results/$name"
@@ -38,3 +40,5 @@ run middlebury2003-val middlebury2003 middlebury2003-quarter splits/middlebury20
 run middlebury2005-val middlebury2005 middlebury2005-third splits/middlebury2005-val.txt \
   mccnn-fast-middlebury
 run middlebury2001 middlebury2001 middlebury2001 - mccnn-fast-middlebury
+# Synthetic validation pairs: seed 0 (training and calibration use seeds 100, 200, 300, 400, 500).
+run synthetic-val synthetic synthetic - mccnn-fast-kitti2012 --max-disparity 64
