@@ -174,6 +174,8 @@ def main() -> None:
             "origin": {key: value for key, value in origin.items() if key != "training_options"},
             "metrics": metrics,
         }
+    # Entries this tool does not make (trained MC-CNN + CRF bundles) are kept as they are.
+    registry.update({key: value for key, value in old.items() if key not in registry})
     REGISTRY_FILE.write_text(
         json.dumps({"format": "crfstereo.weights-registry/1", "weights": registry}, indent=2) + "\n"
     )

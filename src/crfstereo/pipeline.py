@@ -241,12 +241,13 @@ def _crf_parts(weights: str | None, *, both_views: bool = False, output: str = "
     """``(cost stage, CRF regularizer)``: from an MC-CNN + CRF file written by
     ``crfstereo train`` (``weights`` names one), else the MC-CNN ``weights`` with the packaged
     calibrated CRF settings."""
+    from crfstereo.cost.weights import resolve_weights
     from crfstereo.training.crf import is_stereo_crf_file, load_stereo_crf
 
-    if weights is not None and is_stereo_crf_file(weights):
+    if weights is not None and is_stereo_crf_file(resolve_weights(weights)):
         from crfstereo.cost import MCCNNCost
 
-        model = load_stereo_crf(weights)
+        model = load_stereo_crf(resolve_weights(weights))
         cost = MCCNNCostStage(MCCNNCost(model.network, border_fix=True), both_views=both_views)
         return cost, CRFRegularizer(_TrainedCRF(model.crf, str(weights)), output=output)
     crf = _LazyCRF(load_crf_config())

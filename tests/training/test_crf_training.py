@@ -67,6 +67,11 @@ def test_save_and_load_round_trip(tmp_path, data):
         actual = loaded(sample.left[None], sample.right[None])[0]
     assert torch.allclose(expected, actual)
     assert evaluate_stereo_crf(loaded, data).keys() == {"bad1", "bad3"}
+    from crfstereo.cost import load_mccnn
+
+    image = sample.left[None]
+    with torch.no_grad():  # an MC-CNN + CRF file also serves as MC-CNN weights (wta, sgm)
+        assert torch.equal(load_mccnn(path)(image), model.network(image))
 
 
 def test_load_rejects_other_files(tmp_path):

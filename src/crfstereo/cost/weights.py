@@ -39,6 +39,7 @@ __all__ = [
     "load_mccnn",
     "read_torch7_mccnn",
     "registry",
+    "resolve_weights",
     "save_mccnn",
     "weights_path",
 ]
@@ -69,6 +70,35 @@ def weights_path(name: str) -> Path:
             f"{name!r}; fix the --weights option"
         )
     return WEIGHTS_DIR / entries[name]["file"]
+
+
+def resolve_weights(name_or_path: str | Path) -> Path:
+    """The file of a shipped weights name (its sha256 verified), else ``name_or_path`` as a
+    path; raises ``InputError`` for a name that is neither."""
+    entries = registry()
+    name = str(name_or_path)
+    if name in entries:
+        path = WEIGHTS_DIR / entries[name]["file"]
+        if not path.is_file():
+            raise InputError(
+                f"expected the shipped weights file '{path}' for {name!r}, got no such file; fix "
+                "by reinstalling crfstereo"
+            )
+        digest = _sha256(path)
+        if digest != entries[name]["sha256"]:
+            raise InputError(
+                f"expected sha256 {entries[name]['sha256']} for '{path}', got {digest}; fix by "
+                "reinstalling crfstereo or regenerating the file with "
+                "tools/convert_mccnn_weights.py"
+            )
+        return path
+    path = Path(name_or_path)
+    if not path.suffix == ".safetensors" and not path.exists():
+        raise InputError(
+            f"expected a weights name in {sorted(entries)} or a path to a .safetensors file, "
+            f"got {name!r}; fix the --weights option"
+        )
+    return path
 
 
 def _sha256(path: Path) -> str:
@@ -153,29 +183,11 @@ def load_mccnn(name_or_path: str | Path, *, map_location: str | torch.device = "
             sha256 mismatch of a shipped file, or tensors whose shapes do not fit the config
             (naming expected and actual shape per tensor).
     """
-    entries = registry()
-    name = str(name_or_path)
-    if name in entries:
-        path = WEIGHTS_DIR / entries[name]["file"]
-        if not path.is_file():
-            raise InputError(
-                f"expected the shipped weights file '{path}' for {name!r}, got no such file; fix "
-                "by reinstalling crfstereo"
-            )
-        digest = _sha256(path)
-        if digest != entries[name]["sha256"]:
-            raise InputError(
-                f"expected sha256 {entries[name]['sha256']} for '{path}', got {digest}; fix by "
-                "reinstalling crfstereo or regenerating the file with "
-                "tools/convert_mccnn_weights.py"
-            )
-    else:
-        path = Path(name_or_path)
-        if not path.suffix == ".safetensors" and not path.exists():
-            raise InputError(
-                f"expected a weights name in {sorted(entries)} or a path to a .safetensors file, "
-                f"got {name!r}; fix the --weights option"
-            )
+    path = resolve_weights(name_or_path)
+    from crfstereo.training.crf import is_stereo_crf_file, load_stereo_crf
+
+    if is_stereo_crf_file(path):  # a trained MC-CNN + CRF: its MC-CNN
+        return load_stereo_crf(path).network.to(map_location).eval()
     tensors, metadata = _read_safetensors(path)
     if metadata.get("format") != FORMAT or "config" not in metadata:
         raise InputError(
