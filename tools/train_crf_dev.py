@@ -65,7 +65,9 @@ def _synthetic(count: int, seed: int):
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--output", default="runs/crf-train")
-    parser.add_argument("--epochs", type=int, default=12)
+    parser.add_argument("--epochs", type=int, default=12, help="stage 1 (CRF only) epochs")
+    parser.add_argument("--joint-epochs", type=int, default=0, help="stage 2 (joint) epochs")
+    parser.add_argument("--cnn-lr", type=float, default=1e-4, help="MC-CNN rate in stage 2")
     parser.add_argument("--synthetic", type=int, default=21, help="synthetic training pairs")
     parser.add_argument("--crop", type=int, nargs=2, default=(160, 320), help="train crop H W")
     parser.add_argument("--val-crop", type=int, nargs=2, default=(256, 512), help="val crop H W")
@@ -95,7 +97,8 @@ def main() -> None:
         crf=crf,
         loss=args.loss,
         crf_epochs=args.epochs,
-        joint_epochs=0,
+        joint_epochs=args.joint_epochs,
+        cnn_learning_rate=args.cnn_lr,
         crf_learning_rate=args.lr,
         crf_learning_rates={
             "appearance_weight": args.weight_lr,
@@ -122,7 +125,7 @@ def main() -> None:
             initial = evaluate_stereo_crf(start, val_data)
         print(f"validation before training (calibrated CRF): {initial}", flush=True)
     model, results = train_stereo_crf(config, train_data, val_dataset=val_data, resume=args.resume)
-    best = Path(args.output) / "crf" / "best.pt"
+    best = Path(args.output) / ("joint" if args.joint_epochs else "crf") / "best.pt"
     if best.is_file():  # ship the epoch with the best validation bad3, not the last
         model.load_state_dict(torch.load(best, map_location="cpu", weights_only=False)["model"])
     path = save_stereo_crf(Path(args.output) / "model.safetensors", model, origin="train_crf_dev")
