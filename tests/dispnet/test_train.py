@@ -69,6 +69,12 @@ def test_train_dispnet_from_registry_names_and_reload(tmp_path):
     again = load_dispnet(path)
     with torch.no_grad():
         torch.testing.assert_close(again(left, right), model(left, right))
+    half = save_dispnet_weights(model, tmp_path / "half.safetensors", dtype=torch.float16)
+    assert half.stat().st_size < 0.6 * path.stat().st_size
+    small = load_dispnet(half)
+    assert all(p.dtype == torch.float32 for p in small.parameters())
+    for ours, theirs in zip(small.parameters(), model.parameters(), strict=True):
+        torch.testing.assert_close(ours, theirs.half().float())
 
     # Resume after the end is a no-op that reproduces the same parameters.
     resumed = train_dispnet(

@@ -147,14 +147,23 @@ def train_dispnet(
 
 
 def save_dispnet_weights(
-    model: DispNetCorr1D, path: str | os.PathLike[str], *, metadata: Mapping[str, str] = ()
+    model: DispNetCorr1D,
+    path: str | os.PathLike[str],
+    *,
+    metadata: Mapping[str, str] = (),
+    dtype: torch.dtype = torch.float32,
 ) -> Path:
-    """Write the weights as safetensors with the config (JSON) in the file's metadata."""
+    """Write the weights as safetensors with the config (JSON) in the file's metadata.
+
+    ``dtype=torch.float16`` halves the file (the shipped network); :func:`load_dispnet` always
+    returns float32 parameters.
+    """
     from safetensors.torch import save_file
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tensors = {key: value.detach().cpu().contiguous() for key, value in model.state_dict().items()}
+    state = model.state_dict()
+    tensors = {key: value.detach().cpu().to(dtype).contiguous() for key, value in state.items()}
     header = {"model_class": "DispNetCorr1D", "model_config": json.dumps(model.config.to_dict())}
     header.update(dict(metadata))
     save_file(tensors, str(path), metadata=header)
@@ -173,7 +182,7 @@ def load_dispnet(
 
         with safe_open(str(path), framework="pt", device=str(map_location)) as handle:
             header = handle.metadata() or {}
-            state = {key: handle.get_tensor(key) for key in handle.keys()}
+            state = {key: handle.get_tensor(key).float() for key in handle.keys()}  # noqa: SIM118
         if "model_config" not in header:
             raise InputError(
                 f"expected 'model_config' in the metadata of '{path}', got keys {sorted(header)}; "
