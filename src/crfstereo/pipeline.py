@@ -297,6 +297,7 @@ class DispNetStage(nn.Module):
 
 def _build_dispnet(*, weights: str | None = None, preset: str | None = None, post: bool = True):
     del preset, post  # DispNetCorr1D has no MC-CNN post-processing
+    from crfstereo.cost.weights import list_weights, resolve_weights
     from crfstereo.dispnet.train import load_dispnet
 
     if weights is None:
@@ -307,6 +308,8 @@ def _build_dispnet(*, weights: str | None = None, preset: str | None = None, pos
                 "`crfstereo train-dispnet` and pass --weights PATH"
             )
         weights = str(packaged)
+    elif weights in list_weights("dispnet"):
+        weights = str(resolve_weights(weights))  # sha256 verified
     return DispNetStage(load_dispnet(weights))
 
 

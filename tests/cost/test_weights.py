@@ -14,6 +14,7 @@ from crfstereo.cost.weights import (
     load_mccnn,
     read_torch7_mccnn,
     registry,
+    resolve_weights,
     save_mccnn,
 )
 from crfstereo.errors import InputError
@@ -33,12 +34,20 @@ def test_round_trip(tmp_path):
 
 
 def test_registry_lists_shipped_weights_with_metadata():
-    assert list_weights() == ["mccnn-fast-kitti2012", "mccnn-fast-middlebury"]
+    assert list_weights("mccnn") == ["mccnn-fast-kitti2012", "mccnn-fast-middlebury"]
     for name, entry in registry().items():
+        assert entry["origin"]["license"] and entry["metrics"]
+        kind = entry.get("kind", "mccnn")
+        if kind == "dispnet":
+            from crfstereo.dispnet.train import load_dispnet
+
+            assert load_dispnet(resolve_weights(name)).config.to_dict() == entry["config"]
+            continue
         network = load_mccnn(name)  # verifies the sha256
-        assert network.config == MCCNNConfig.from_dict(entry["config"])
-        assert entry["origin"]["license"]
-        assert entry["metrics"]["wta_bad3_percent"]
+        config = entry["config"]["mccnn"] if kind == "mccnn+crf" else entry["config"]
+        assert network.config == MCCNNConfig.from_dict(config)
+        if kind == "mccnn":
+            assert entry["metrics"]["wta_bad3_percent"]
     assert load_mccnn("mccnn-fast-kitti2012").config.num_layers == 4
     assert load_mccnn("mccnn-fast-middlebury").config.num_layers == 5
 

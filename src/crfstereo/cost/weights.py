@@ -56,9 +56,15 @@ def registry() -> dict[str, dict[str, Any]]:
     return json.loads(REGISTRY_FILE.read_text(encoding="utf-8"))["weights"]
 
 
-def list_weights() -> list[str]:
-    """Names of the shipped weights, e.g. ``["mccnn-fast-kitti2012", "mccnn-fast-middlebury"]``."""
-    return sorted(registry())
+def list_weights(kind: str | None = None) -> list[str]:
+    """Names of the shipped weights, e.g. ``["mccnn-fast-kitti2012", "mccnn-fast-middlebury"]``.
+
+    ``kind``: only entries of that kind: ``"mccnn"`` (MC-CNN networks), ``"mccnn+crf"`` (trained
+    MC-CNN + CRF bundles, which also serve as MC-CNN weights) or ``"dispnet"``.
+    """
+    return sorted(
+        name for name, entry in registry().items() if kind in (None, entry.get("kind", "mccnn"))
+    )
 
 
 def weights_path(name: str) -> Path:
