@@ -110,6 +110,7 @@ def main() -> None:
             crop=tuple(args.crop),
             batch_size=1,
             checkpoint_every=10,
+            log_every=1,
             output_dir=args.output,
         ),
     )

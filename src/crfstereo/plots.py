@@ -45,22 +45,42 @@ def _save(figure, path: str | Path) -> Path:
 
 
 def plot_compatibility(
-    matrix: torch.Tensor | np.ndarray, path: str | Path, *, title: str = "compatibility μ"
+    matrix: torch.Tensor | np.ndarray,
+    path: str | Path,
+    *,
+    title: str = "compatibility μ",
+    max_offset: int = 16,
 ) -> Path:
     """Heat map of a ``(D, D)`` compatibility ``mu(i, j)`` (row i: label of the pixel, column j:
-    label of its neighbours). Negative entries (blue) lower the energy: they attract."""
+    label of its neighbours; negative entries, blue, lower the energy: they attract), beside the
+    rows of three labels (near, middle and far end of the range) against the label difference
+    ``j - i`` within ``max_offset``, where a banded prior's shape is visible."""
     values = matrix.detach().cpu().numpy() if isinstance(matrix, torch.Tensor) else matrix
     values = np.asarray(values, dtype=np.float64)
     if values.ndim != 2 or values.shape[0] != values.shape[1]:
         raise InputError(f"expected a square (D, D) compatibility, got shape {values.shape}")
+    num_labels = values.shape[0]
     limit = float(np.abs(values).max()) or 1.0
     plt = _pyplot()
-    figure, axis = plt.subplots(figsize=(5.2, 4.4))
-    image = axis.imshow(values, cmap="RdBu_r", vmin=-limit, vmax=limit, interpolation="nearest")
-    axis.set_xlabel("label j (disparity)")
-    axis.set_ylabel("label i (disparity)")
-    axis.set_title(title)
-    figure.colorbar(image, ax=axis, shrink=0.85)
+    figure, (heat, rows) = plt.subplots(
+        1, 2, figsize=(10, 4.2), gridspec_kw={"width_ratios": (1.15, 1)}
+    )
+    image = heat.imshow(values, cmap="RdBu_r", vmin=-limit, vmax=limit, interpolation="nearest")
+    heat.set_xlabel("label j (disparity)")
+    heat.set_ylabel("label i (disparity)")
+    heat.set_title(title)
+    figure.colorbar(image, ax=heat, shrink=0.85)
+    for label in sorted({min(8, num_labels - 1), num_labels // 2, max(num_labels - 9, 0)}):
+        offsets = np.arange(-max_offset, max_offset + 1)
+        columns = label + offsets
+        inside = (columns >= 0) & (columns < num_labels)
+        rows.plot(offsets[inside], values[label, columns[inside]], marker=".", label=f"i = {label}")
+    rows.axhline(0.0, color="black", lw=0.6)
+    rows.set_xlabel("label difference j - i")
+    rows.set_ylabel("μ(i, j)")
+    rows.set_title("rows of μ near the diagonal")
+    rows.legend()
+    rows.grid(alpha=0.3)
     return _save(figure, path)
 
 
