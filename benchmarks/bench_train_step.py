@@ -17,24 +17,10 @@ parameter got a finite gradient, and the step changed the CRF parameters.
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
 import statistics
-import subprocess
-import sys
 import time
-from pathlib import Path
 
-
-def _status_kib(field: str) -> int | None:
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith(field + ":"):
-                return int(line.split()[1])
-    except OSError:
-        return None
-    return None
+from _common import environment, memory_record, run_benchmark, status_kib
 
 
 def _worker(args: argparse.Namespace) -> dict:
@@ -88,12 +74,12 @@ def _worker(args: argparse.Namespace) -> dict:
         timings["step_s"] = time.perf_counter() - start
         return float(loss), timings
 
-    rss_before_kib = _status_kib("VmRSS")
+    rss_before_kib = status_kib("VmRSS")
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats()
     step()  # warm-up
     samples = [step()[1] for _ in range(args.repeats)]
-    peak_kib = _status_kib("VmHWM")
+    peak_kib = status_kib("VmHWM")
     # Correctness after timing.
     before = [p.detach().clone() for p in model.crf.parameters()]
     loss, _ = step()
@@ -102,7 +88,8 @@ def _worker(args: argparse.Namespace) -> dict:
         if parameter.requires_grad:
             assert parameter.grad is not None and torch.isfinite(parameter.grad).all(), name
     changed = any(
-        not torch.equal(old, new.detach()) for old, new in zip(before, model.crf.parameters())
+        not torch.equal(old, new.detach())
+        for old, new in zip(before, model.crf.parameters(), strict=True)
     )
     assert changed, "the update left every CRF parameter unchanged"
     result = {
@@ -116,22 +103,10 @@ def _worker(args: argparse.Namespace) -> dict:
         "median_s": {key: statistics.median(s[key] for s in samples) for key in samples[0]},
         "min_s": {key: min(s[key] for s in samples) for key in samples[0]},
         "final_loss": loss,
-        "load_average_1_5_15min": list(os.getloadavg()),
-        "peak_rss_gib": None if peak_kib is None else peak_kib / 2**20,
-        "peak_rss_increase_gib": None
-        if peak_kib is None or rss_before_kib is None
-        else (peak_kib - rss_before_kib) / 2**20,
-        "memory_method": "VmHWM (peak resident set) of a fresh worker process, /proc/self/status",
-        "threads": torch.get_num_threads(),
-        "cpu_count": os.cpu_count(),
-        "torch": torch.__version__,
-        "python": platform.python_version(),
-        "platform": platform.platform(),
+        **memory_record(rss_before_kib, peak_kib),
+        **environment(torch, device),
         "correctness_checks": "finite loss, finite gradients, CRF parameters updated",
     }
-    if device.type == "cuda":
-        result["cuda_peak_allocated_gib"] = torch.cuda.max_memory_allocated() / 2**30
-        result["gpu"] = torch.cuda.get_device_name(device)
     return result
 
 
@@ -145,24 +120,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=int, help="torch.set_num_threads (default: torch's)")
-    parser.add_argument("--output", type=Path)
-    parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
-    args = parser.parse_args()
-    if args.worker:
-        print(json.dumps(_worker(args)))
-        return
-    command = [sys.executable, __file__, "--worker"] + [
-        a for a in sys.argv[1:] if a not in ("--output", str(args.output))
-    ]
-    completed = subprocess.run(command, capture_output=True, text=True, check=False)
-    if completed.returncode != 0:
-        sys.stderr.write(completed.stderr)
-        raise SystemExit(completed.returncode)
-    result = json.loads(completed.stdout.strip().splitlines()[-1])
-    text = json.dumps(result, indent=2)
-    print(text)
-    if args.output:
-        args.output.write_text(text + "\n")
+    run_benchmark(parser, _worker, __file__)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,83 @@
+"""Shared by the benchmark scripts: each measurement runs in a fresh worker process, so that its
+peak resident memory (``VmHWM`` of ``/proc/self/status``, Linux) belongs to that work alone, and
+every JSON records the same environment (threads, versions, machine, load average)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+
+def status_kib(field: str) -> int | None:
+    """A ``kB`` field of ``/proc/self/status`` (``VmRSS``, ``VmHWM``), ``None`` off Linux."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith(field + ":"):
+                return int(line.split()[1])
+    except OSError:
+        return None
+    return None
+
+
+def memory_record(rss_before_kib: int | None, peak_kib: int | None) -> dict:
+    """Peak resident set of the worker and its increase over ``rss_before_kib`` (GiB)."""
+    return {
+        "peak_rss_gib": None if peak_kib is None else peak_kib / 2**20,
+        "peak_rss_increase_gib": None
+        if peak_kib is None or rss_before_kib is None
+        else (peak_kib - rss_before_kib) / 2**20,
+        "memory_method": "VmHWM (peak resident set) of a fresh worker process, /proc/self/status",
+    }
+
+
+def environment(torch, device) -> dict:
+    """Threads, versions, machine and load average; the GPU and its peak memory on CUDA."""
+    record = {
+        "load_average_1_5_15min": list(os.getloadavg()),
+        "threads": torch.get_num_threads(),
+        "cpu_count": os.cpu_count(),
+        "torch": torch.__version__,
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+    }
+    if device.type == "cuda":
+        record["cuda_peak_allocated_gib"] = torch.cuda.max_memory_allocated() / 2**30
+        record["gpu"] = torch.cuda.get_device_name(device)
+    return record
+
+
+def run_benchmark(
+    parser: argparse.ArgumentParser, worker: Callable[[argparse.Namespace], dict], script: str
+) -> None:
+    """Parse the command line; measure ``worker(args)`` in a fresh ``python script --worker``
+    process, print its JSON and write it to ``--output`` when given."""
+    parser.add_argument("--output", type=Path, help="also write the JSON here")
+    parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.worker:
+        print(json.dumps(worker(args)))
+        return
+    arguments = sys.argv[1:]
+    if args.output is not None:
+        index = arguments.index("--output") if "--output" in arguments else None
+        if index is not None:
+            del arguments[index : index + 2]
+        else:  # --output=PATH
+            arguments = [a for a in arguments if not a.startswith("--output=")]
+    command = [sys.executable, script, "--worker", *arguments]
+    completed = subprocess.run(command, capture_output=True, text=True, check=False)
+    if completed.returncode != 0:
+        sys.stderr.write(completed.stderr)
+        raise SystemExit(completed.returncode)
+    text = json.dumps(json.loads(completed.stdout.strip().splitlines()[-1]), indent=2)
+    print(text)
+    if args.output is not None:
+        args.output.parent.mkdir(parents=True, exist_ok=True)
+        args.output.write_text(text + "\n")
