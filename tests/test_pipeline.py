@@ -115,3 +115,33 @@ def test_dispnet_pipeline_runs_given_weights_and_says_when_none_ship(tmp_path):
     if not pipeline_module.PIPELINES["dispnet"].available():
         with pytest.raises(InputError, match="train-dispnet"):
             build_pipeline("dispnet")
+
+
+@pytest.mark.parametrize("post", [True, False])
+@pytest.mark.parametrize("name", ["crf", "crf-sgm"])
+def test_shipped_trained_crf_runs_by_name(name, post, synthetic_sample):
+    """``crf-trained-kitti`` (MC-CNN + CRF trained by tools/train_crf_dev.py) through the CRF
+    pipelines, with its learned CRF (not the calibrated settings)."""
+    from crfstereo.metrics import disparity_metrics
+
+    sample = synthetic_sample
+    pipeline = build_pipeline(name, weights="crf-trained-kitti", post=post)
+    prior = pipeline.regularizer.crf.crf.compatibility.prior.detach()
+    assert prior.numel() == 9 and not torch.allclose(
+        prior[:5], torch.tensor([-1, -0.8, -0.6, -0.4, -0.2])
+    )
+    with torch.no_grad():
+        disparity = pipeline(sample.left[None], sample.right[None], 16)
+    assert torch.isfinite(disparity).all() and disparity.min() >= 0 and disparity.max() <= 15
+    assert disparity_metrics(disparity[0], sample.disparity, sample.valid_mask).bad3 < 25
+
+
+def test_trained_crf_bundle_keeps_the_original_mccnn():
+    """The CRF was trained with MC-CNN frozen: its MC-CNN is the original KITTI network."""
+    from crfstereo.cost import load_mccnn
+
+    trained, original = load_mccnn("crf-trained-kitti"), load_mccnn("mccnn-fast-kitti2012")
+    for (name, a), (_, b) in zip(
+        trained.state_dict().items(), original.state_dict().items(), strict=True
+    ):
+        assert torch.equal(a, b), name

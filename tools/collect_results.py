@@ -13,6 +13,9 @@ import sys
 from pathlib import Path
 
 RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
+# File suffix -> row label: a CRF trained end to end (tools/train_crf_dev.py, its own MC-CNN, the
+# KITTI one), and the calibrated CRF run with the KITTI MC-CNN on Middlebury (the control for it).
+LABELS = {"-crf-trained": " (trained)", "-crf-kittinet": " (KITTI net)"}
 
 
 def main() -> None:
@@ -20,8 +23,9 @@ def main() -> None:
     for path in sorted(RESULTS.glob("*.json")):
         payload = json.loads(path.read_text())
         name, label = path.stem, ""
-        if name.endswith("-crf-trained"):  # a CRF trained end to end (tools/train_crf_dev.py)
-            name, label = name.removesuffix("-crf-trained"), " (trained)"
+        for suffix, tag in LABELS.items():
+            if name.endswith(suffix):
+                name, label = name.removesuffix(suffix), tag
         for suffix in ("-baselines", "-crf", "-dispnet"):
             name = name.removesuffix(suffix)
         tables.setdefault(name, {})
@@ -37,8 +41,10 @@ def main() -> None:
         "MC-CNN–WTA",
         "MC-CNN–SGM",
         "MC-CNN–CRF",
+        "MC-CNN–CRF (KITTI net)",
         "MC-CNN–CRF (trained)",
         "MC-CNN–CRF–SGM",
+        "MC-CNN–CRF–SGM (KITTI net)",
         "MC-CNN–CRF–SGM (trained)",
         "DispNetCorr1D",
     ]

@@ -121,7 +121,11 @@ def _build_census(*, weights: str | None = None, preset: str | None = None, post
 
 
 DEFAULT_WEIGHTS = "mccnn-fast-kitti2012"
-# The CRF settings the crf pipelines use unless told otherwise (written by `crfstereo calibrate`).
+# The MC-CNN + CRF file the crf pipelines use without --weights: the CRF trained here
+# (docs/training.md). An MC-CNN name such as mccnn-fast-kitti2012 instead runs that network
+# with the calibrated CRF settings below.
+DEFAULT_CRF_WEIGHTS = "crf-trained-kitti"
+# The calibrated CRF settings (written by `crfstereo calibrate`).
 DEFAULT_CRF_CONFIG = "crf-default.json"
 
 
@@ -210,6 +214,7 @@ class _TrainedCRF(nn.Module):
 PRESET_FOR_WEIGHTS = {
     "mccnn-fast-kitti2012": "kitti2012-fast",
     "mccnn-fast-middlebury": "middlebury-fast",
+    "crf-trained-kitti": "kitti2012-fast",  # its MC-CNN is mccnn-fast-kitti2012, frozen
 }
 DEFAULT_PRESET = "kitti2015-fast"
 
@@ -239,11 +244,13 @@ def _build_crf_sgm(*, weights: str | None = None, preset: str | None = None, pos
 
 def _crf_parts(weights: str | None, *, both_views: bool = False, output: str = "negative_log_q"):
     """``(cost stage, CRF regularizer)``: from an MC-CNN + CRF file written by
-    ``crfstereo train`` (``weights`` names one), else the MC-CNN ``weights`` with the packaged
-    calibrated CRF settings."""
-    from crfstereo.cost.weights import resolve_weights
+    ``crfstereo train`` (``weights`` names one; ``None`` = :data:`DEFAULT_CRF_WEIGHTS`), else
+    the MC-CNN ``weights`` with the packaged calibrated CRF settings."""
+    from crfstereo.cost.weights import list_weights, resolve_weights
     from crfstereo.training.crf import is_stereo_crf_file, load_stereo_crf
 
+    if weights is None and DEFAULT_CRF_WEIGHTS in list_weights():
+        weights = DEFAULT_CRF_WEIGHTS
     if weights is not None and is_stereo_crf_file(resolve_weights(weights)):
         from crfstereo.cost import MCCNNCost
 
