@@ -259,7 +259,8 @@ def _write_html(result: TableResult, records: list[dict[str, object]], output: P
         "<style>body{font-family:sans-serif;margin:2em}table{border-collapse:collapse}"
         "td,th{border:1px solid #ccc;padding:4px 8px;text-align:right}"
         "figure{display:inline-block;margin:4px;text-align:center}"
-        "img{max-width:360px}table.pair td{padding:2px}td.name{text-align:left;"
+        "img{max-width:360px}img.figure{max-width:640px}table.pair td{padding:2px}"
+        "td.name{text-align:left;"
         "white-space:nowrap}</style></head><body>",
         "<h1>Disparity pipelines</h1>",
         f"<p>Mean over {len(result.pairs)} pairs; errors in percent, EPE in pixels.</p>",
@@ -269,7 +270,8 @@ def _write_html(result: TableResult, records: list[dict[str, object]], output: P
     if mu_image.is_file():
         parts.append(
             "<h2>The CRF's compatibility μ and kernel weights</h2>"
-            "<img src='images/compatibility.png'> <img src='images/kernel_weights.png'>"
+            "<img class='figure' src='images/compatibility.png'> "
+            "<img class='figure' src='images/kernel_weights.png'>"
         )
     for pair in result.pairs:
         slug = _slug(str(pair["name"]))
