@@ -137,15 +137,27 @@ def _cmd_predict(args: argparse.Namespace) -> int:
 def _cmd_demo(args: argparse.Namespace) -> int:
     from crfstereo.demo import DemoConfig, run_demo
 
-    rows = run_demo(DemoConfig(output=Path(args.output), pipeline=args.pipeline))
-    print("Middlebury 2014 Motorcycle (skimage.data.stereo_motorcycle), 70 labels:")
+    config = DemoConfig(
+        output=Path(args.output),
+        pipeline=args.pipeline,
+        weights=args.weights,
+        compare=tuple(name for name in args.compare.split(",") if name),
+    )
+    rows = run_demo(config)
+    print(
+        "Middlebury 2014 Motorcycle (skimage.data.stereo_motorcycle), 70 labels, "
+        f"weights {config.weights}:"
+    )
     print(f"{'pipeline':<10} {'bad1 %':>8} {'bad3 %':>8} {'EPE px':>8} {'seconds':>8}")
     for row in rows:
         print(
             f"{row['pipeline']:<10} {row['bad1']:>8.2f} {row['bad3']:>8.2f} "
             f"{row['epe']:>8.3f} {row['seconds']:>8.1f}"
         )
-    print(f"wrote disparity.pfm, disparity.png, error.png to {args.output}/")
+    print(
+        f"wrote disparity.pfm, disparity.png, error.png ({rows[0]['pipeline']}) and "
+        f"disparity-NAME.png of the others to {args.output}/"
+    )
     return 0
 
 
@@ -486,6 +498,18 @@ def build_parser() -> argparse.ArgumentParser:
     )
     demo.add_argument("--output", default="demo-output", help="output folder")
     demo.add_argument("--pipeline", help="main pipeline (default: the best available)")
+    demo.add_argument(
+        "--compare",
+        default="wta,sgm,opencv-sgbm",
+        help="comma-separated pipelines scored beside it (default %(default)s; those not "
+        "installed are skipped)",
+    )
+    demo.add_argument(
+        "--weights",
+        default="crf-trained-kitti",
+        help="weights of the MC-CNN pipelines (default crf-trained-kitti: the trained CRF and its "
+        "MC-CNN)",
+    )
     demo.set_defaults(handler=_cmd_demo)
 
     calibrate = commands.add_parser(

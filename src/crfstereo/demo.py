@@ -29,18 +29,20 @@ class DemoConfig:
     output: folder for the written files.
     pipeline: the main pipeline; ``None`` = :func:`default_pipeline`.
     compare: further pipelines scored beside it (those not installed are skipped).
-    weights: MC-CNN weights of the MC-CNN pipelines (the pair is Middlebury's).
+    weights: weights of the MC-CNN pipelines: the trained MC-CNN + CRF file by default, whose
+        MC-CNN (the original KITTI 2012 network) also serves ``wta`` and ``sgm``.
     """
 
     output: Path = Path("demo-output")
     pipeline: str | None = None
     compare: tuple[str, ...] = ("wta", "sgm", "opencv-sgbm")
-    weights: str = "mccnn-fast-middlebury"
+    weights: str = "crf-trained-kitti"
 
 
 def default_pipeline() -> str:
-    """The best pipeline for the embedded pair, by the measured ranking in docs/results.md
-    (Motorcycle, calibrated CRF: crf 9.04 % bad3, sgm 10.20 %, wta 13.66 %)."""
+    """The best trained pipeline for the embedded pair, by the measured ranking in
+    docs/results.md (Middlebury 2014 Motorcycle with ``crf-trained-kitti``: crf 6.81 % bad3,
+    crf-sgm 7.25 %)."""
     for name in ("crf", "sgm", "crf-sgm", "wta", "census"):
         if name in available_pipelines():
             return name
