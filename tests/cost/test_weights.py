@@ -41,7 +41,8 @@ def test_registry_lists_shipped_weights_with_metadata():
         if kind == "dispnet":
             from crfstereo.dispnet.train import load_dispnet
 
-            assert load_dispnet(resolve_weights(name)).config.to_dict() == entry["config"]
+            config = load_dispnet(resolve_weights(name)).config.to_dict()
+            assert json.loads(json.dumps(config)) == entry["config"]
             continue
         network = load_mccnn(name)  # verifies the sha256
         config = entry["config"]["mccnn"] if kind == "mccnn+crf" else entry["config"]
