@@ -225,14 +225,17 @@ def _cmd_plot(args: argparse.Namespace) -> int:
         raise InputError("expected --weights FILE, --log CSV or --labels N; see --help")
     written = []
     if args.weights is not None:
+        from crfstereo.cost.weights import list_weights, resolve_weights
         from crfstereo.training.crf import is_stereo_crf_file, load_stereo_crf
 
-        if not is_stereo_crf_file(args.weights):
+        path = resolve_weights(args.weights)  # a registered name or a path
+        if not is_stereo_crf_file(path):
             raise InputError(
-                f"expected a trained MC-CNN + CRF file (crfstereo train's model.safetensors) "
-                f"for --weights, got '{args.weights}'"
+                "expected a trained MC-CNN + CRF file (crfstereo train's model.safetensors, or "
+                f"one of {', '.join(list_weights('mccnn+crf'))}) for --weights, got "
+                f"'{args.weights}'"
             )
-        written += crf_figures(load_stereo_crf(args.weights).crf, args.output, label="learned")
+        written += crf_figures(load_stereo_crf(path).crf, args.output, label="learned")
     elif args.labels is not None:
         from crfstereo.crf import MeanFieldCRF
         from crfstereo.pipeline import load_crf_config

@@ -131,31 +131,36 @@ def _series(rows: list[dict[str, str]], split: str, column: str) -> tuple[np.nda
 
 
 def plot_training_curves(log: str | Path | list[dict[str, str]], path: str | Path) -> Path:
-    """Training loss against the step, and validation bad3 / bad1 (when logged) on a second
-    panel."""
+    """Training loss against the step (with the per-epoch mean when logged), and each logged
+    validation metric (bad3, bad1) on a panel of its own, so that small changes stay visible."""
     rows = read_training_log(log) if isinstance(log, str | Path) else log
     steps, loss = _series(rows, "train", "loss")
     if steps.size == 0:
         raise InputError("expected training rows (split 'train' with a loss) in the log, got none")
+    metrics = [m for m in ("bad3", "bad1") if _series(rows, "val", m)[0].size]
     plt = _pyplot()
-    figure, (left, right) = plt.subplots(1, 2, figsize=(10, 3.4))
+    figure, axes = plt.subplots(1, 1 + len(metrics), figsize=(4.6 * (1 + len(metrics)), 3.4))
+    axes = np.atleast_1d(axes)
+    left = axes[0]
     left.plot(steps, loss, lw=0.8, alpha=0.5, label="loss (per logged step)")
     if loss.size >= 10:
         window = max(2, loss.size // 20)
         smooth = np.convolve(loss, np.ones(window) / window, mode="valid")
         left.plot(steps[window - 1 :], smooth, lw=1.8, label=f"mean of {window}")
+    epoch_steps, epoch_loss = _series(rows, "train", "epoch_loss")
+    if epoch_steps.size:
+        left.plot(epoch_steps, epoch_loss, marker="o", lw=1.5, label="epoch mean")
     left.set_xlabel("step")
     left.set_ylabel("training loss")
     left.legend()
     left.grid(alpha=0.3)
-    for metric in ("bad3", "bad1"):
+    for axis, metric in zip(axes[1:], metrics, strict=True):
         val_steps, values = _series(rows, "val", metric)
-        if val_steps.size:
-            right.plot(val_steps, values, marker="o", label=f"validation {metric}")
-    right.set_xlabel("step")
-    right.set_ylabel("percent")
-    right.legend()
-    right.grid(alpha=0.3)
+        axis.plot(val_steps, values, marker="o", color="tab:red" if metric == "bad3" else None)
+        axis.set_xlabel("step")
+        axis.set_ylabel(f"validation {metric} (%)")
+        axis.grid(alpha=0.3)
+    figure.tight_layout(w_pad=2.0)
     return _save(figure, path)
 
 
