@@ -10,12 +10,16 @@ the SGM run libsgm when the dev extra is installed. Expect tens of minutes on 2 
 from __future__ import annotations
 
 import argparse
+import os
 import subprocess
 import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-KITTI_LEFT = HERE.parents[1] / "shared" / "data" / "kitti2015" / "training" / "image_2"
+# The CRF benchmark's appearance kernel runs on a real KITTI image when ../shared/data is here
+# (CRFSTEREO_SHARED_DATA, as for the tests), else on the embedded Middlebury pair.
+DATA = Path(os.environ.get("CRFSTEREO_SHARED_DATA", HERE.parents[1] / "shared" / "data"))
+KITTI_LEFT = DATA / "kitti2015" / "training" / "image_2"
 
 # name -> (script, arguments, output file)
 BENCHMARKS = {

@@ -15,14 +15,9 @@ def test_embedded_pair_has_ground_truth():
 
 def test_the_default_is_the_trained_crf_and_the_cli_matches_the_config():
     assert default_pipeline() == "crf" and DemoConfig().weights == "crf-trained-kitti"
-    demo = next(
-        action.choices["demo"]
-        for action in build_parser()._actions
-        if getattr(action, "choices", None) and "demo" in action.choices
-    )
-    defaults = {action.dest: action.default for action in demo._actions}
-    assert defaults["compare"].split(",") == list(DemoConfig().compare)
-    assert defaults["weights"] == DemoConfig().weights
+    defaults = build_parser().parse_args(["demo"])
+    assert defaults.compare.split(",") == list(DemoConfig().compare)
+    assert defaults.weights == DemoConfig().weights
 
 
 def test_demo_writes_maps_and_prints_a_table(tmp_path, capsys):

@@ -123,18 +123,36 @@ def test_dispnet_pipeline_runs_given_weights_and_says_when_none_ship(tmp_path):
 def test_shipped_trained_crf_runs_by_name(name, post, synthetic_sample):
     """``crf-trained-kitti`` (MC-CNN + CRF trained by tools/train_crf_dev.py) through the CRF
     pipelines, with its learned CRF (not the calibrated settings)."""
+    from dataclasses import replace
+
+    from crfstereo.crf import MeanFieldCRF
     from crfstereo.metrics import disparity_metrics
+    from crfstereo.pipeline import load_crf_config
 
     sample = synthetic_sample
     pipeline = build_pipeline(name, weights="crf-trained-kitti", post=post)
     prior = pipeline.regularizer.crf.crf.compatibility.prior.detach()
-    assert prior.numel() == 9 and not torch.allclose(
-        prior[:5], torch.tensor([-1, -0.8, -0.6, -0.4, -0.2])
-    )
+    calibrated = replace(load_crf_config(), compatibility="toeplitz", max_offset=8)
+    initial = MeanFieldCRF(calibrated, num_labels=228).compatibility.prior.detach()
+    assert prior.shape == initial.shape and not torch.allclose(prior, initial)
     with torch.no_grad():
         disparity = pipeline(sample.left[None], sample.right[None], 16)
     assert torch.isfinite(disparity).all() and disparity.min() >= 0 and disparity.max() <= 15
     assert disparity_metrics(disparity[0], sample.disparity, sample.valid_mask).bad3 < 25
+
+
+@pytest.mark.parametrize("name", ["crf", "crf-sgm"])
+def test_crf_pipelines_default_to_the_trained_crf_and_its_preset(name):
+    """Without --weights: ``crf-trained-kitti`` and the preset its registry entry records
+    (``kitti2012-fast``, that of its MC-CNN); an MC-CNN name gives the calibrated CRF."""
+    from crfstereo.pipeline import DEFAULT_CRF_WEIGHTS, _TrainedCRF, default_preset
+
+    assert default_preset(DEFAULT_CRF_WEIGHTS) == "kitti2012-fast"
+    default = build_pipeline(name)
+    assert isinstance(default.regularizer.crf, _TrainedCRF)
+    assert default.readout.preset.name == "kitti2012-fast"
+    calibrated = build_pipeline(name, weights="mccnn-fast-kitti2012")
+    assert not isinstance(calibrated.regularizer.crf, _TrainedCRF)
 
 
 def test_trained_crf_bundle_keeps_the_original_mccnn():

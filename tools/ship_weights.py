@@ -1,7 +1,7 @@
 """Ship a trained network inside the package: copy it to src/crfstereo/weights/ and register it.
 
     python tools/ship_weights.py crf runs/crf-train-tol/model.safetensors --name crf-trained-kitti \
-        --description "..." --metrics docs/results/crf-trained-metrics.json
+        --description "..." --metrics docs/results/crf-trained-metrics.json --preset kitti2012-fast
     python tools/ship_weights.py dispnet runs/dispnet-train/best.pt --name dispnet-corr1d \
         --description "..." --metrics metrics.json
 
@@ -34,6 +34,11 @@ def main() -> None:
     parser.add_argument("--description", required=True)
     parser.add_argument("--metrics", type=Path, help="JSON object of measured metrics")
     parser.add_argument("--license", default="same as crfstereo", help="licence of the file")
+    parser.add_argument(
+        "--preset",
+        help="SGM / post-processing preset the pipelines default to with these weights (that "
+        "of its MC-CNN, e.g. kitti2012-fast for mccnn-fast-kitti2012)",
+    )
     args = parser.parse_args()
     target = WEIGHTS_DIR / f"{args.name}.safetensors"
     if args.kind == "crf":
@@ -66,6 +71,8 @@ def main() -> None:
         "origin": {"description": args.description, "license": args.license},
         "metrics": json.loads(args.metrics.read_text()) if args.metrics else {},
     }
+    if args.preset:
+        payload["weights"][args.name]["preset"] = args.preset
     REGISTRY_FILE.write_text(json.dumps(payload, indent=2) + "\n")
     print(f"{args.name}: {target} ({target.stat().st_size / 2**20:.1f} MiB) sha256 {digest}")
 

@@ -214,14 +214,18 @@ class _TrainedCRF(nn.Module):
 PRESET_FOR_WEIGHTS = {
     "mccnn-fast-kitti2012": "kitti2012-fast",
     "mccnn-fast-middlebury": "middlebury-fast",
-    "crf-trained-kitti": "kitti2012-fast",  # its MC-CNN is mccnn-fast-kitti2012, frozen
 }
 DEFAULT_PRESET = "kitti2015-fast"
 
 
 def default_preset(weights: str | None) -> str:
-    """The preset matching the MC-CNN ``weights`` (``kitti2015-fast`` for other files)."""
-    return PRESET_FOR_WEIGHTS.get(weights or DEFAULT_WEIGHTS, DEFAULT_PRESET)
+    """The preset matching the ``weights``: a registry entry's ``preset`` (trained files record
+    the preset of their MC-CNN, ``tools/ship_weights.py --preset``), else the original
+    program's pairing above, else ``kitti2015-fast``."""
+    from crfstereo.cost.weights import registry
+
+    name = weights or DEFAULT_WEIGHTS
+    return registry().get(name, {}).get("preset") or PRESET_FOR_WEIGHTS.get(name, DEFAULT_PRESET)
 
 
 def _build_sgm(*, weights: str | None = None, preset: str | None = None, post: bool = True):
@@ -233,7 +237,17 @@ def _build_sgm(*, weights: str | None = None, preset: str | None = None, post: b
     )
 
 
+def _crf_weights(weights: str | None) -> str | None:
+    """``weights``, or :data:`DEFAULT_CRF_WEIGHTS` when none is given and it ships."""
+    from crfstereo.cost.weights import list_weights
+
+    if weights is None and DEFAULT_CRF_WEIGHTS in list_weights():
+        return DEFAULT_CRF_WEIGHTS
+    return weights
+
+
 def _build_crf_sgm(*, weights: str | None = None, preset: str | None = None, post: bool = True):
+    weights = _crf_weights(weights)
     readout = MCCNNPostProcessing(preset or default_preset(weights), post=post)
     # -Q lies in MC-CNN's cost range, so the preset's SGM penalties keep their scale.
     cost, regularizer = _crf_parts(
@@ -244,17 +258,16 @@ def _build_crf_sgm(*, weights: str | None = None, preset: str | None = None, pos
 
 def _crf_parts(weights: str | None, *, both_views: bool = False, output: str = "negative_log_q"):
     """``(cost stage, CRF regularizer)``: from an MC-CNN + CRF file written by
-    ``crfstereo train`` (``weights`` names one; ``None`` = :data:`DEFAULT_CRF_WEIGHTS`), else
-    the MC-CNN ``weights`` with the packaged calibrated CRF settings."""
-    from crfstereo.cost.weights import list_weights, resolve_weights
+    ``crfstereo train`` (``weights`` names one), else the MC-CNN ``weights`` with the packaged
+    calibrated CRF settings."""
+    from crfstereo.cost.weights import resolve_weights
     from crfstereo.training.crf import is_stereo_crf_file, load_stereo_crf
 
-    if weights is None and DEFAULT_CRF_WEIGHTS in list_weights():
-        weights = DEFAULT_CRF_WEIGHTS
-    if weights is not None and is_stereo_crf_file(resolve_weights(weights)):
+    path = None if weights is None else resolve_weights(weights)  # sha256 checked once
+    if path is not None and is_stereo_crf_file(path):
         from crfstereo.cost import MCCNNCost
 
-        model = load_stereo_crf(resolve_weights(weights))
+        model = load_stereo_crf(path)
         cost = MCCNNCostStage(MCCNNCost(model.network, border_fix=True), both_views=both_views)
         return cost, CRFRegularizer(_TrainedCRF(model.crf, str(weights)), output=output)
     crf = _LazyCRF(load_crf_config())
@@ -262,6 +275,7 @@ def _crf_parts(weights: str | None, *, both_views: bool = False, output: str = "
 
 
 def _build_crf(*, weights: str | None = None, preset: str | None = None, post: bool = True):
+    weights = _crf_weights(weights)
     if not post:
         cost, regularizer = _crf_parts(weights)
         readout = WinnerTakeAll(subpixel=True)

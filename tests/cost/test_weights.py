@@ -37,6 +37,10 @@ def test_registry_lists_shipped_weights_with_metadata():
     assert list_weights("mccnn") == ["mccnn-fast-kitti2012", "mccnn-fast-middlebury"]
     for name, entry in registry().items():
         assert entry["origin"]["license"] and entry["metrics"]
+        if "preset" in entry:
+            from crfstereo.postprocess.presets import PRESETS
+
+            assert entry["preset"] in PRESETS, name
         kind = entry.get("kind", "mccnn")
         if kind == "dispnet":
             from crfstereo.dispnet.train import load_dispnet
