@@ -1,6 +1,7 @@
 """Run every benchmark at the size its target is stated for (``make bench``).
 
-    python benchmarks/run_all.py [--output-dir benchmarks/results] [--only cost crf sgm train]
+    python benchmarks/run_all.py [--output-dir benchmarks/results]
+        [--only cost crf crf-breakdown sgm train]
 
 Writes one JSON per benchmark into ``--output-dir`` (the files docs/results.md quotes) and stops
 at the first benchmark that fails its correctness checks. The CRF run compares pydensecrf2 and
@@ -30,6 +31,11 @@ BENCHMARKS = {
         + ["--repeats", "1", "--no-backward"],
         "crf_375x1242_forward.json",
     ),
+    "crf-breakdown": (
+        "bench_crf_breakdown.py",
+        ["--height", "375", "--width", "1242", "--labels", "228", "--iterations", "5"],
+        "crf_breakdown_375x1242x228.json",
+    ),
     "sgm": ("bench_sgm.py", ["--directions", "8", "--threads", "0"], "sgm_375x1242x228.json"),
     "train": ("bench_train_step.py", ["--repeats", "3"], "train_step_256x512x228_crf.json"),
 }
@@ -42,7 +48,7 @@ def main() -> None:
     args = parser.parse_args()
     for name in args.only:
         script, arguments, output = BENCHMARKS[name]
-        if name == "crf" and (KITTI_LEFT / "000000_10.png").is_file():
+        if name.startswith("crf") and (KITTI_LEFT / "000000_10.png").is_file():
             arguments = [*arguments, "--image", str(KITTI_LEFT / "000000_10.png")]
         command = [sys.executable, str(HERE / script), *arguments]
         command += ["--output", str(args.output_dir / output)]

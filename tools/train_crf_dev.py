@@ -1,7 +1,9 @@
 """Train the CRF (MC-CNN frozen) on the dev training pairs of ../shared/data plus synthetic pairs.
 
 Training pairs (never the validation pairs of docs/results.md): KITTI 2015 and 2012 split
-"train", FlyingThings3D split "train" and ``--synthetic`` synthetic pairs (seed 200). Validation,
+"train", FlyingThings3D split "train", with ``--middlebury`` the Middlebury 2003/2005 training
+scenes of ``splits/``, each visited ``--repeat-real`` times per epoch, and ``--synthetic``
+synthetic pairs (seed 200). Validation,
 every epoch, on centre crops (``--val-crop``) of the KITTI 2015, KITTI 2012 and FlyingThings3D
 "val" pairs and two synthetic pairs of another seed; ``best.pt`` keeps the best validation bad3.
 MC-CNN is ``mccnn-fast-kitti2012`` for every pair, D = 228. Starts from the calibrated CRF
@@ -48,11 +50,30 @@ class _CentreCropped(torch.utils.data.Dataset):
         return center_crop(sample, height, width)
 
 
+SPLITS = Path(__file__).resolve().parents[1] / "splits"
+
+
 def _real(split: str) -> list:
     return [
         build_dataset("kitti2015", DATA / "kitti2015", split=split),
         build_dataset("kitti2012", DATA / "kitti2012", split=split),
         build_dataset("flyingthings3d", DATA / "flyingthings3d", split=split),
+    ]
+
+
+def _middlebury_train() -> list:
+    """The Middlebury training scenes of ``splits/`` (teddy; Art, Books), never the val ones."""
+    return [
+        build_dataset(
+            "middlebury2003",
+            DATA / "middlebury2003-quarter",
+            split=SPLITS / "middlebury2003-train.txt",
+        ),
+        build_dataset(
+            "middlebury2005",
+            DATA / "middlebury2005-third",
+            split=SPLITS / "middlebury2005-train.txt",
+        ),
     ]
 
 
@@ -69,6 +90,15 @@ def main() -> None:
     parser.add_argument("--joint-epochs", type=int, default=0, help="stage 2 (joint) epochs")
     parser.add_argument("--cnn-lr", type=float, default=1e-4, help="MC-CNN rate in stage 2")
     parser.add_argument("--synthetic", type=int, default=21, help="synthetic training pairs")
+    parser.add_argument(
+        "--middlebury", action="store_true", help="add the Middlebury training scenes of splits/"
+    )
+    parser.add_argument(
+        "--repeat-real",
+        type=int,
+        default=1,
+        help="visits of each real training pair per epoch (each visit draws its own crop)",
+    )
     parser.add_argument("--crop", type=int, nargs=2, default=(160, 320), help="train crop H W")
     parser.add_argument("--val-crop", type=int, nargs=2, default=(256, 512), help="val crop H W")
     parser.add_argument("--compatibility", choices=("toeplitz", "full"), default="toeplitz")
@@ -82,8 +112,9 @@ def main() -> None:
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
+    real = _real("train") + (_middlebury_train() if args.middlebury else [])
     train_data = torch.utils.data.ConcatDataset(
-        _real("train") + [_synthetic(args.synthetic, seed=200)]
+        real * args.repeat_real + ([_synthetic(args.synthetic, seed=200)] if args.synthetic else [])
     )
     val_data = _CentreCropped(
         torch.utils.data.ConcatDataset(_real("val") + [_synthetic(2, seed=300)]), *args.val_crop
