@@ -28,6 +28,9 @@ def main() -> None:
     parser.add_argument("--bilateral-filter", default="permutohedral-onepass")
     parser.add_argument("--spatial-filter", default="separable")
     parser.add_argument("--compatibility", default="full", choices=["full", "toeplitz"])
+    parser.add_argument(
+        "--reuse-memory", action="store_true", help="as crfstereo --reuse-memory (glibc heap reuse)"
+    )
     parser.add_argument("--output", type=Path, default=None, help="JSON file (default: stdout)")
     args = parser.parse_args()
     result = benchmark_crf(
@@ -43,6 +46,7 @@ def main() -> None:
         bilateral_filter=args.bilateral_filter,
         spatial_filter=args.spatial_filter,
         compatibility=args.compatibility,
+        reuse_memory=args.reuse_memory,
     )
     text = json.dumps(result, indent=2)
     if args.output is None:

@@ -1,7 +1,8 @@
 """Benchmark: where the mean-field forward spends its time, against this machine's memory speed.
 
     python benchmarks/bench_crf_breakdown.py [--height 375 --width 1242 --labels 228]
-        [--iterations 5] [--image PATH] [--repeats 3] [--threads N] [--output result.json]
+        [--iterations 5] [--image PATH] [--repeats 3] [--threads N] [--reuse-memory]
+        [--output result.json]
 
 Times, on the inputs of ``benchmarks/bench_crf.py`` (seeded N(0, 1) unary energies, the image
 resized to H x W, the paper's widths, full paper ``mu``): the appearance lattice build, one
@@ -57,7 +58,9 @@ def _worker(args: argparse.Namespace) -> dict:
     from crfstereo.crf import build_gaussian_filter, mean_field, paper_compatibility
     from crfstereo.crf.benchmark import PAPER, load_benchmark_image
     from crfstereo.crf.mean_field import appearance_features, smoothness_features
+    from crfstereo.runtime import reuse_freed_memory
 
+    reuse_memory = reuse_freed_memory() if args.reuse_memory else False
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     torch.set_grad_enabled(False)
@@ -141,6 +144,7 @@ def _worker(args: argparse.Namespace) -> dict:
         "iterations": T,
         "image": args.image or "skimage stereo_motorcycle left",
         "repeats": repeats,
+        "reuse_memory": reuse_memory,
         "pixels": N,
         "lattice_vertices": V,
         "seconds": {
@@ -176,6 +180,9 @@ def main() -> None:
     parser.add_argument("--image", default=None, help="image path (default: skimage motorcycle)")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument(
+        "--reuse-memory", action="store_true", help="as crfstereo --reuse-memory (glibc heap reuse)"
+    )
     run_benchmark(parser, _worker, __file__)
 
 

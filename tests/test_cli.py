@@ -1,6 +1,8 @@
 """The CLI contract: option names, JSON keys, one-line errors with exit status 2."""
 
 import json
+import platform
+import sys
 
 import numpy as np
 import pytest
@@ -194,3 +196,21 @@ def test_bench_prints_json_with_seconds_and_peak_memory(arguments, capsys):
     assert main(["bench", *arguments, "--repeats", "1", "--no-peer", "--json"]) == 0
     result = json.loads(capsys.readouterr().out)
     assert result["seconds"] > 0 and result["peak_mb"] > 0
+
+
+def test_reuse_memory_flag_reaches_the_benchmark_children(capsys):
+    from crfstereo.runtime import reuse_freed_memory
+
+    try:
+        code = main(
+            ["--reuse-memory", "bench", "crf", "--height", "24", "--width", "40", "--labels", "8"]
+            + ["--iterations", "1", "--repeats", "1", "--no-peer", "--json"]
+        )
+    finally:
+        reuse_freed_memory(False)  # this test process goes back to glibc's defaults
+    assert code == 0
+    captured = capsys.readouterr()
+    result = json.loads(captured.out)
+    assert result["reuse_memory"] is True and result["seconds"] > 0
+    glibc = sys.platform.startswith("linux") and platform.libc_ver()[0] == "glibc"
+    assert result["reuse_memory_applied"] is glibc

@@ -173,6 +173,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             image=args.image,
             repeats=args.repeats,
             compare_pydensecrf=not args.no_peer,
+            reuse_memory=args.reuse_memory,
         )
     else:
         from crfstereo.sgm.benchmark import benchmark_sgm
@@ -432,6 +433,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=_positive_int,
         help="CPU threads for torch (default: torch's choice; 1 is faster on a busy machine)",
     )
+    parser.add_argument(
+        "--reuse-memory",
+        action="store_true",
+        help="keep freed memory in the process for reuse (Linux/glibc): no page faults for "
+        "repeated large tensors, faster CRF and batch runs, higher peak memory "
+        "(see docs/crf.md)",
+    )
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     score = commands.add_parser(
@@ -675,6 +683,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         import torch
 
         torch.set_num_threads(args.threads)
+    if args.reuse_memory:
+        from crfstereo.runtime import reuse_freed_memory
+
+        if not reuse_freed_memory():
+            print(
+                "crfstereo: note: --reuse-memory needs Linux with glibc; ignored", file=sys.stderr
+            )
     try:
         return args.handler(args)
     except InputError as error:

@@ -67,12 +67,20 @@ def _peak_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
 
 
+def _apply_memory_setting(task: dict) -> None:
+    if task.get("reuse_memory"):
+        from crfstereo.runtime import reuse_freed_memory
+
+        task["reuse_memory_applied"] = reuse_freed_memory()
+
+
 def _run_ours(task: dict) -> dict:
     import torch
 
     from crfstereo.crf.compatibility import ToeplitzCompatibility, paper_compatibility
     from crfstereo.crf.mean_field import mean_field
 
+    _apply_memory_setting(task)
     if task["threads"]:
         torch.set_num_threads(task["threads"])
     device = torch.device(task["device"])
@@ -127,6 +135,7 @@ def _run_ours(task: dict) -> dict:
         max_sum_error=float((q.sum(1) - 1).abs().max()),
         finite=bool(torch.isfinite(q).all()),
         threads=torch.get_num_threads(),
+        reuse_memory_applied=task.get("reuse_memory_applied", False),
     )
     if device.type == "cuda":
         result["cuda_peak_mb"] = torch.cuda.max_memory_allocated(device) / 2**20
@@ -136,6 +145,7 @@ def _run_ours(task: dict) -> dict:
 def _run_pydensecrf(task: dict) -> dict:
     import pydensecrf.densecrf as densecrf
 
+    _apply_memory_setting(task)
     from crfstereo.crf.compatibility import paper_compatibility
 
     D, H, W = task["num_labels"], task["height"], task["width"]
@@ -252,8 +262,12 @@ def benchmark_crf(
     bilateral_filter: str = "permutohedral-onepass",
     spatial_filter: str = "separable",
     compatibility: str = "full",
+    reuse_memory: bool = False,
 ) -> dict:
     """Time ``mean_field`` (paper widths and weights, both kernels) and pydensecrf2.
+
+    ``reuse_memory``: both children call :func:`crfstereo.runtime.reuse_freed_memory` first
+    (``crfstereo --reuse-memory``); recorded as ``reuse_memory`` in the result.
 
     Returns a JSON-ready dict: ``seconds`` (forward median), ``peak_mb`` (child's max RSS),
     ``backward_seconds`` (forward + backward median minus the forward median) and
@@ -282,6 +296,7 @@ def benchmark_crf(
         "spatial_filter": spatial_filter,
         "compatibility": compatibility,
         "backward": False,
+        "reuse_memory": reuse_memory,
     }
     ours = _in_child(_run_ours, task)
     report = {
@@ -298,6 +313,8 @@ def benchmark_crf(
         "bilateral_filter": bilateral_filter,
         "spatial_filter": spatial_filter,
         "compatibility": compatibility,
+        "reuse_memory": reuse_memory,
+        "reuse_memory_applied": ours["reuse_memory_applied"],
         "seconds": ours["seconds"],
         "all_seconds": ours["all_seconds"],
         "peak_mb": ours["peak_mb"],

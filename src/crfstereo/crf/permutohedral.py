@@ -421,6 +421,7 @@ class PermutohedralLattice:
         M, C = values.shape
         V = self.num_vertices
         chunk = max(1, min(C, self.max_chunk_elements // max(V, 1)))
+        chunk = -(-C // -(-C // chunk))  # equal chunks: buffers of one size are reused
         out = None if chunk >= C else values.new_empty(M, C)
         for start in range(0, C, chunk):
             part = values[:, start : start + chunk]
