@@ -2,7 +2,7 @@
 
     python benchmarks/bench_train_step.py [--height 256 --width 512 --labels 228]
         [--stage crf|joint] [--compatibility full|toeplitz] [--repeats 3] [--threads N]
-        [--device cpu|cuda] [--output result.json]
+        [--device cpu|cuda] [--reuse-memory] [--output result.json]
 
 A step is forward (descriptors, cost volume, 5 mean-field iterations), the PL loss with the
 entropy penalty, backward and an Adagrad update, exactly as ``crfstereo train`` runs it
@@ -30,8 +30,10 @@ def _worker(args: argparse.Namespace) -> dict:
     from crfstereo.data.synthetic import make_synthetic_pair
     from crfstereo.losses import disparity_distribution_loss
     from crfstereo.pipeline import load_crf_config
+    from crfstereo.runtime import reuse_freed_memory
     from crfstereo.training.crf import StereoCRFNet
 
+    reuse_memory = reuse_freed_memory() if args.reuse_memory else False
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
@@ -100,6 +102,7 @@ def _worker(args: argparse.Namespace) -> dict:
         "trainable_parameters": sum(p.numel() for p in trainable),
         "device": str(device),
         "repeats": args.repeats,
+        "reuse_memory": reuse_memory,
         "median_s": {key: statistics.median(s[key] for s in samples) for key in samples[0]},
         "min_s": {key: min(s[key] for s in samples) for key in samples[0]},
         "final_loss": loss,
@@ -120,6 +123,9 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=int, help="torch.set_num_threads (default: torch's)")
+    parser.add_argument(
+        "--reuse-memory", action="store_true", help="as crfstereo --reuse-memory (glibc heap reuse)"
+    )
     run_benchmark(parser, _worker, __file__)
 
 
