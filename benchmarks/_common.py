@@ -81,3 +81,20 @@ def run_benchmark(
     if args.output is not None:
         args.output.parent.mkdir(parents=True, exist_ok=True)
         args.output.write_text(text + "\n")
+
+
+def add_crf_arguments(parser: argparse.ArgumentParser) -> None:
+    """The CRF benchmarks' shared options: size, labels, iterations, image, repeats, memory."""
+    parser.add_argument("--height", type=int, default=375)
+    parser.add_argument("--width", type=int, default=1242)
+    parser.add_argument("--labels", type=int, default=228)
+    parser.add_argument("--iterations", type=int, default=5)
+    parser.add_argument("--image", default=None, help="image path (default: skimage motorcycle)")
+    parser.add_argument("--repeats", type=int, default=3)
+    add_reuse_memory_argument(parser)
+
+
+def add_reuse_memory_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--reuse-memory", action="store_true", help="as crfstereo --reuse-memory (glibc heap reuse)"
+    )

@@ -11,26 +11,19 @@ import argparse
 import json
 from pathlib import Path
 
+from _common import add_crf_arguments
 from crfstereo.crf.benchmark import benchmark_crf
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--height", type=int, default=375)
-    parser.add_argument("--width", type=int, default=1242)
-    parser.add_argument("--labels", type=int, default=228)
-    parser.add_argument("--iterations", type=int, default=5)
-    parser.add_argument("--image", default=None, help="image path (default: skimage motorcycle)")
-    parser.add_argument("--repeats", type=int, default=3)
+    add_crf_arguments(parser)
     parser.add_argument("--no-backward", action="store_true")
     parser.add_argument("--no-peer", action="store_true", help="skip pydensecrf2")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--bilateral-filter", default="permutohedral-onepass")
     parser.add_argument("--spatial-filter", default="separable")
     parser.add_argument("--compatibility", default="full", choices=["full", "toeplitz"])
-    parser.add_argument(
-        "--reuse-memory", action="store_true", help="as crfstereo --reuse-memory (glibc heap reuse)"
-    )
     parser.add_argument("--output", type=Path, default=None, help="JSON file (default: stdout)")
     args = parser.parse_args()
     result = benchmark_crf(

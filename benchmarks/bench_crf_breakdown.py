@@ -27,7 +27,7 @@ import argparse
 import statistics
 import time
 
-from _common import environment, memory_record, run_benchmark, status_kib
+from _common import add_crf_arguments, environment, memory_record, run_benchmark, status_kib
 
 
 def _median_seconds(function, repeats: int) -> float:
@@ -173,16 +173,8 @@ def _worker(args: argparse.Namespace) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--height", type=int, default=375)
-    parser.add_argument("--width", type=int, default=1242)
-    parser.add_argument("--labels", type=int, default=228)
-    parser.add_argument("--iterations", type=int, default=5)
-    parser.add_argument("--image", default=None, help="image path (default: skimage motorcycle)")
-    parser.add_argument("--repeats", type=int, default=3)
+    add_crf_arguments(parser)
     parser.add_argument("--threads", type=int, default=None)
-    parser.add_argument(
-        "--reuse-memory", action="store_true", help="as crfstereo --reuse-memory (glibc heap reuse)"
-    )
     run_benchmark(parser, _worker, __file__)
 
 

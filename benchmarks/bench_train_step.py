@@ -20,7 +20,13 @@ import argparse
 import statistics
 import time
 
-from _common import environment, memory_record, run_benchmark, status_kib
+from _common import (
+    add_reuse_memory_argument,
+    environment,
+    memory_record,
+    run_benchmark,
+    status_kib,
+)
 
 
 def _worker(args: argparse.Namespace) -> dict:
@@ -123,9 +129,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=int, help="torch.set_num_threads (default: torch's)")
-    parser.add_argument(
-        "--reuse-memory", action="store_true", help="as crfstereo --reuse-memory (glibc heap reuse)"
-    )
+    add_reuse_memory_argument(parser)
     run_benchmark(parser, _worker, __file__)
 
 
