@@ -46,7 +46,9 @@ def reuse_freed_memory(enable: bool = True) -> bool:
     without page faults. Faster for repeated large work (every mean-field iteration, every pair
     of ``crfstereo table``, every training step); the resident set stays at its high-water mark,
     which fragmentation raises (measured 6.1 GB against 3.6 GB for one 375x1242x228 CRF forward).
-    ``enable=False`` restores glibc's defaults and returns the free heap to the OS.
+    ``enable=False`` puts back glibc's default values (65536 mmaps, 128 KiB trim threshold; its
+    dynamic threshold adjustment stays off, as after any ``mallopt``) and returns the free heap
+    to the OS (``malloc_trim(0)``).
 
     Returns whether the setting took effect: ``False`` off Linux/glibc, where nothing changes.
     CLI: ``crfstereo --reuse-memory COMMAND``.
