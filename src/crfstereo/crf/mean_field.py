@@ -297,13 +297,15 @@ def mean_field(
 
     fill = _masked_logit(unary.dtype)
 
-    def normalise(logits: Tensor) -> tuple[Tensor, Tensor]:
+    def normalise(logits: Tensor, q_out: Tensor | None = None) -> tuple[Tensor, Tensor]:
         if invalid is not None:
             logits = (
                 logits.masked_fill_(invalid, fill)
                 if not torch.is_grad_enabled()
                 else logits.masked_fill(invalid, fill)
             )
+        if q_out is not None:
+            return logits, torch.softmax(logits, dim=-1, out=q_out)
         return logits, torch.softmax(logits, dim=-1)
 
     # Without autograd the iteration reuses its buffers in place (peak memory, not results).
@@ -311,7 +313,10 @@ def mean_field(
     if checkpoint is None:
         checkpoint = torch.is_grad_enabled() and B * N * D > _CHECKPOINT_ELEMENTS
 
-    def step(q: Tensor) -> tuple[Tensor, Tensor]:
+    def step(q: Tensor, logits_out: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        # Without autograd, the new logits go into ``logits_out`` and the new marginals into
+        # ``q``'s storage (dead once the messages are computed): no fresh (B, N, D) volumes,
+        # whose page faults cost more than the arithmetic on them (docs/crf.md).
         message = None
         for kernel, weight in kernels:
             if inplace:
@@ -324,19 +329,26 @@ def mean_field(
                 message = term if message is None else message + term
         if matrix is not None:
             # logits = -U - message mu^T as one GEMM with beta = alpha = -1
-            logits = torch.addmm(
-                energy.reshape(B * N, D), message.reshape(B * N, D), matrix.t(), beta=-1, alpha=-1
-            ).reshape(B, N, D)
-            del message
-            return normalise(logits)
+            operands = (energy.reshape(B * N, D), message.reshape(B * N, D), matrix.t())
+            if logits_out is not None and logits_out.is_contiguous():
+                logits = torch.addmm(
+                    *operands, beta=-1, alpha=-1, out=logits_out.view(B * N, D)
+                ).view(B, N, D)
+            else:
+                logits = torch.addmm(*operands, beta=-1, alpha=-1).reshape(B, N, D)
+            del message, operands
+            return normalise(logits, q if inplace else None)
         pairwise = transform(message)
         del message
         if inplace:
-            return normalise(pairwise.neg_().sub_(energy))
+            return normalise(pairwise.neg_().sub_(energy), q)
         return normalise(-energy - pairwise)
 
     logits, q = normalise(-energy)
     for _ in range(num_iterations if kernels else 0):
+        if inplace:
+            logits, q = step(q, logits)
+            continue
         del logits
         if checkpoint and torch.is_grad_enabled():
             # keep only each iteration's input; recompute its inside during backward
