@@ -222,9 +222,11 @@ def test_bad_input(crop):
         MeanFieldCRF(num_labels=4)(torch.zeros(1, 3, 4, 5), image)
 
 
+@pytest.mark.parametrize("compatibility", ["matrix", "toeplitz"])
 @pytest.mark.parametrize("normalization", ["symmetric", "row", "none"])
-def test_inference_mode_matches_autograd_mode(crop, normalization):
-    # without autograd the iteration reuses buffers in place; the result must not change
+def test_inference_mode_matches_autograd_mode(crop, normalization, compatibility):
+    # without autograd the iteration reuses buffers in place (the GEMM writes into the previous
+    # logits, the softmax into q's storage); the result must not change
     torch.manual_seed(7)
     image = crop(100, 100, 10, 12).expand(2, -1, -1, -1)
     unary = torch.randn(2, 9, 10, 12, dtype=torch.float64)
@@ -233,6 +235,7 @@ def test_inference_mode_matches_autograd_mode(crop, normalization):
         normalization=normalization,
         num_iterations=3,
         kernel_weights=(torch.rand(9, dtype=torch.float64) * 3, 0.5),
+        compatibility=None if compatibility == "matrix" else ToeplitzCompatibility(3).double(),
     )
     with_grad = mean_field(unary.requires_grad_(), image, **kwargs)
     with torch.no_grad():
