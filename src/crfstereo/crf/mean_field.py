@@ -313,10 +313,11 @@ def mean_field(
     if checkpoint is None:
         checkpoint = torch.is_grad_enabled() and B * N * D > _CHECKPOINT_ELEMENTS
 
-    def step(q: Tensor, logits_out: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        # Without autograd, the new logits go into ``logits_out`` and the new marginals into
-        # ``q``'s storage (dead once the messages are computed): no fresh (B, N, D) volumes,
-        # whose page faults cost more than the arithmetic on them (docs/crf.md).
+    def step(q: Tensor) -> tuple[Tensor, Tensor]:
+        # Without autograd the new marginals go into q's storage (dead once the messages are
+        # computed): one fresh (B, N, D) volume less per iteration, whose page faults cost more
+        # than the arithmetic on it (docs/crf.md). The previous logits are freed before the
+        # filtering instead of reused, which would keep one more volume alive at the peak.
         message = None
         for kernel, weight in kernels:
             if inplace:
@@ -329,14 +330,10 @@ def mean_field(
                 message = term if message is None else message + term
         if matrix is not None:
             # logits = -U - message mu^T as one GEMM with beta = alpha = -1
-            operands = (energy.reshape(B * N, D), message.reshape(B * N, D), matrix.t())
-            if logits_out is not None and logits_out.is_contiguous():
-                logits = torch.addmm(
-                    *operands, beta=-1, alpha=-1, out=logits_out.view(B * N, D)
-                ).view(B, N, D)
-            else:
-                logits = torch.addmm(*operands, beta=-1, alpha=-1).reshape(B, N, D)
-            del message, operands
+            logits = torch.addmm(
+                energy.reshape(B * N, D), message.reshape(B * N, D), matrix.t(), beta=-1, alpha=-1
+            ).reshape(B, N, D)
+            del message
             return normalise(logits, q if inplace else None)
         pairwise = transform(message)
         del message
@@ -346,9 +343,6 @@ def mean_field(
 
     logits, q = normalise(-energy)
     for _ in range(num_iterations if kernels else 0):
-        if inplace:
-            logits, q = step(q, logits)
-            continue
         del logits
         if checkpoint and torch.is_grad_enabled():
             # keep only each iteration's input; recompute its inside during backward
