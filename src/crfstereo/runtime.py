@@ -45,7 +45,8 @@ def reuse_freed_memory(enable: bool = True) -> bool:
     trimmed (``M_TRIM_THRESHOLD = -1``), so a freed tensor's pages are reused by the next one
     without page faults. Faster for repeated large work (every mean-field iteration, every pair
     of ``crfstereo table``, every training step); the resident set stays at its high-water mark,
-    which fragmentation raises (measured 6.1 GB against 3.6 GB for one 375x1242x228 CRF forward).
+    which fragmentation raises (measured 5.9 GB against 4.3 GB for three 375x1242x228 CRF
+    forwards, ``docs/crf.md``).
     ``enable=False`` puts back glibc's default values (65536 mmaps, 128 KiB trim threshold; its
     dynamic threshold adjustment stays off, as after any ``mallopt``) and returns the free heap
     to the OS (``malloc_trim(0)``).
