@@ -15,11 +15,12 @@ import argparse
 import json
 import os
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import torch
 
-from crfstereo.crf import filtering
+from crfstereo.crf import MeanFieldCRF
 from crfstereo.data import build_dataset
 from crfstereo.metrics import disparity_metrics
 from crfstereo.pipeline import build_pipeline
@@ -42,19 +43,16 @@ def _datasets():
 
 
 def _predict(sample, labels: int, post: bool, lattice: str) -> tuple[torch.Tensor, float]:
-    # the shipped CRFs use the symmetric lattice; patch both names to their float16 twins
-    original = dict(filtering.FILTERS)
-    if lattice == "fp16":
-        for name in ("permutohedral", "permutohedral-onepass"):
-            filtering.FILTERS[name] = filtering.FILTERS[name + "-fp16"]
-    try:
-        pipeline = build_pipeline("crf", post=post)
-        start = time.perf_counter()
-        with torch.no_grad():
-            disparity = pipeline(sample.left[None], sample.right[None], labels)[0]
-        return disparity, time.perf_counter() - start
-    finally:
-        filtering.FILTERS.update(original)
+    pipeline = build_pipeline("crf", post=post)
+    if lattice == "fp16":  # the same lattice with float16 buffers (label-count copies inherit it)
+        for module in pipeline.modules():
+            if isinstance(module, MeanFieldCRF):
+                name = module.config.bilateral_filter
+                module.config = replace(module.config, bilateral_filter=name + "-fp16")
+    start = time.perf_counter()
+    with torch.no_grad():
+        disparity = pipeline(sample.left[None], sample.right[None], labels)[0]
+    return disparity, time.perf_counter() - start
 
 
 def main() -> None:

@@ -110,6 +110,8 @@ def main() -> None:
     parser.add_argument("--resume", action="store_true")
     parser.add_argument("--threads", type=int, default=None)
     args = parser.parse_args()
+    if args.repeat_real < 1 or args.synthetic < 0:
+        parser.error("expected --repeat-real >= 1 and --synthetic >= 0")
     if args.threads:
         torch.set_num_threads(args.threads)
     real = _real("train") + (_middlebury_train() if args.middlebury else [])

@@ -67,11 +67,13 @@ def _peak_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
 
 
-def _apply_memory_setting(task: dict) -> None:
-    if task.get("reuse_memory"):
-        from crfstereo.runtime import reuse_freed_memory
+def _apply_memory_setting(task: dict) -> bool:
+    """In a child: ``crfstereo --reuse-memory`` when the task asks for it; whether it applied."""
+    if not task.get("reuse_memory"):
+        return False
+    from crfstereo.runtime import reuse_freed_memory
 
-        task["reuse_memory_applied"] = reuse_freed_memory()
+    return reuse_freed_memory()
 
 
 def _run_ours(task: dict) -> dict:
@@ -80,7 +82,7 @@ def _run_ours(task: dict) -> dict:
     from crfstereo.crf.compatibility import ToeplitzCompatibility, paper_compatibility
     from crfstereo.crf.mean_field import mean_field
 
-    _apply_memory_setting(task)
+    reuse_memory_applied = _apply_memory_setting(task)
     if task["threads"]:
         torch.set_num_threads(task["threads"])
     device = torch.device(task["device"])
@@ -135,7 +137,7 @@ def _run_ours(task: dict) -> dict:
         max_sum_error=float((q.sum(1) - 1).abs().max()),
         finite=bool(torch.isfinite(q).all()),
         threads=torch.get_num_threads(),
-        reuse_memory_applied=task.get("reuse_memory_applied", False),
+        reuse_memory_applied=reuse_memory_applied,
     )
     if device.type == "cuda":
         result["cuda_peak_mb"] = torch.cuda.max_memory_allocated(device) / 2**20
