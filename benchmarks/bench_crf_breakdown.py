@@ -11,14 +11,14 @@ one smoothness filtering (``separable``), the compatibility GEMM with the softma
 ``mean_field`` forward. Two probes measure the machine: a streaming copy of one ``(V, D)`` float32
 lattice buffer (``V`` = lattice vertices) and a gather of its rows in random order.
 
-From these, ``floor_s`` is a lower bound for the exact float32 forward on this machine: the build,
-plus per iteration the GEMM + softmax, the smoothness filtering and the lattice's unavoidable
+From these, ``floor_s`` bounds this implementation with a perfect lattice: the measured build, plus
+per iteration the measured GEMM + softmax and smoothness filtering and the lattice's unavoidable
 traffic at the measured copy speed (splat writes V x D, each of the two composed blur passes reads
-and writes V x D, the slice reads V x D, pixel values in and out: ``(6 V + 2 N) D`` floats), with
-no gather cost at all (``floor_excluding_build_s`` without the build). It bounds implementations
-that stream whole ``(V, D)`` buffers through memory; a cache-blocked one (channel chunks resident
-in cache) is not bounded by it. Medians over ``--repeats``; fresh process, peak ``VmHWM``; after
-timing the marginals are checked finite and normalised, and the float16 filtering against float32.
+and writes V x D, the slice reads V x D, pixel values in and out: ``(6 V + 2 N) D`` floats), with no
+gather cost at all (``floor_excluding_build_s`` without the build). It bounds implementations that
+stream whole ``(V, D)`` buffers through memory; a cache-blocked one (channel chunks resident in
+cache) is not bounded by it. Medians over ``--repeats``; fresh process, peak ``VmHWM``; after timing
+the marginals are checked finite and normalised, and the float16 filtering against float32.
 """
 
 from __future__ import annotations

@@ -3,11 +3,11 @@
 PyTorch's CPU tensors come from ``malloc``; glibc serves every block above 32 MiB with a fresh
 ``mmap`` and gives it back with ``munmap`` when the tensor dies. The mean-field CRF at KITTI size
 allocates and frees about 35 GB of such blocks per forward (lattice buffers, messages, marginals),
-and the kernel must zero every fresh page again: on this project's 2-core VM that was 20 of 28 s
-of a 375x1242x228 forward (``sys`` time, 8.6 M page faults). :func:`reuse_freed_memory` keeps
-freed memory in the process heap instead, so later blocks reuse it without page faults, at the
-price of a higher resident peak (fragmentation) that is not returned to the OS until exit.
-Measured numbers: ``docs/crf.md`` ("Freed memory and page faults").
+and the kernel must zero every fresh page again: on this project's 2-core VM a 375x1242x228 forward
+of 28.7 s wall spent 20.5 s of system time in 8.6 M page faults. :func:`reuse_freed_memory` keeps
+freed memory in the process heap instead, so later blocks reuse it without page faults, at the price
+of a higher resident peak (fragmentation) that is not returned to the OS until exit. Measured
+numbers: ``docs/crf.md`` ("Freed memory and page faults").
 """
 
 from __future__ import annotations
