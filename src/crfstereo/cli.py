@@ -431,7 +431,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--threads",
         type=_positive_int,
-        help="CPU threads for torch (default: torch's choice; 1 is faster on a busy machine)",
+        help="CPU threads for torch and the compiled kernels (default: the cores this process "
+        "may use, from its CPU affinity)",
     )
     parser.add_argument(
         "--reuse-memory",
@@ -679,10 +680,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.threads:
-        import torch
+    from crfstereo.runtime import set_num_threads
 
-        torch.set_num_threads(args.threads)
+    set_num_threads(args.threads)
     if args.reuse_memory:
         from crfstereo.runtime import reuse_freed_memory
 

@@ -1,4 +1,12 @@
-"""Process-wide runtime settings: how freed tensor memory is handled on Linux (glibc).
+"""Process-wide runtime settings: CPU threads for torch and the Numba kernels, and how freed
+tensor memory is handled on Linux (glibc).
+
+Threads: :func:`num_threads` is the one place every compiled (Numba) kernel reads its thread count
+from; :func:`set_num_threads` (``crfstereo --threads N``) sets it together with torch's pool. The
+default is the number of cores this process may run on (``os.sched_getaffinity``), never more:
+a container or ``taskset`` limited to 2 cores gets 2 threads even on a 64-core host.
+
+Memory:
 
 PyTorch's CPU tensors come from ``malloc``; glibc serves every block above 32 MiB with a fresh
 ``mmap`` and gives it back with ``munmap`` when the tensor dies. The mean-field CRF at KITTI size
@@ -13,10 +21,70 @@ numbers: ``docs/crf.md`` ("Freed memory and page faults").
 from __future__ import annotations
 
 import ctypes
+import os
 import platform
 import sys
 
-__all__ = ["reuse_freed_memory"]
+__all__ = [
+    "available_cores",
+    "numba_threads",
+    "num_threads",
+    "numba_available",
+    "reuse_freed_memory",
+    "set_num_threads",
+]
+
+_threads: int | None = None  # set by set_num_threads; None = available_cores()
+
+
+def available_cores() -> int:
+    """Cores this process may run on (its CPU affinity), at least 1."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def num_threads() -> int:
+    """Threads for CPU kernels: the value of :func:`set_num_threads`, else
+    :func:`available_cores`."""
+    return available_cores() if _threads is None else _threads
+
+
+def set_num_threads(threads: int | None) -> int:
+    """Use ``threads`` CPU threads in torch and in the Numba kernels (``None``: the cores this
+    process may use). Returns the count now in force. CLI: ``crfstereo --threads N``."""
+    global _threads
+    if threads is not None and (not isinstance(threads, int) or threads < 1):
+        raise ValueError(f"expected threads >= 1 or None, got {threads!r}")
+    _threads = threads
+    import torch
+
+    torch.set_num_threads(num_threads())
+    return num_threads()
+
+
+def numba_available() -> bool:
+    """Whether Numba imports (the compiled CPU kernels need it; the PyTorch paths do not)."""
+    try:
+        import numba  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def numba_threads() -> int:
+    """Set Numba's pool to :func:`num_threads` (capped at its size) and return the count.
+
+    Called by the kernel wrappers right before a parallel kernel runs, so the count always
+    follows :func:`set_num_threads` without a global set behind the caller's back.
+    """
+    import numba
+
+    threads = min(num_threads(), numba.config.NUMBA_NUM_THREADS)
+    numba.set_num_threads(threads)
+    return threads
+
 
 # <malloc.h>
 _M_TRIM_THRESHOLD = -1
