@@ -36,6 +36,7 @@ import copy
 import math
 import warnings
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor
@@ -43,7 +44,48 @@ from torch import Tensor
 from crfstereo.crf._checks import check_filter_values
 from crfstereo.errors import InputError
 
-__all__ = ["PermutohedralLattice", "permutohedral_filter"]
+__all__ = ["ENGINES", "PermutohedralLattice", "permutohedral_filter", "resolve_engine"]
+
+ENGINES = ("auto", "numba", "torch")
+_NUMBA_DTYPES = (torch.float32, torch.float64, torch.bfloat16)
+_warned_no_numba = False
+
+
+def resolve_engine(engine: str, device: torch.device, value_dtype: torch.dtype) -> str:
+    """The engine that runs a lattice: ``"numba"`` (compiled CPU kernels) or ``"torch"``.
+
+    ``"auto"`` takes Numba on the CPU when it imports and the buffers are float32, float64 or
+    bfloat16 (Numba has no float16), else PyTorch (CUDA, float16, or no Numba: a one-line
+    notice, once). ``"numba"`` insists and raises ``InputError`` where it cannot run.
+    """
+    global _warned_no_numba
+    if engine not in ENGINES:
+        raise InputError(f"expected a lattice engine in {ENGINES}, got {engine!r}")
+    if engine == "torch":
+        return "torch"
+    from crfstereo.runtime import numba_available
+
+    problem = None
+    if torch.device(device).type != "cpu":
+        problem = f"the features are on {device}"
+    elif value_dtype not in _NUMBA_DTYPES:
+        problem = f"its kernels have no {value_dtype} buffers (use torch.bfloat16 or float32)"
+    elif not numba_available():
+        problem = "numba does not import (pip install numba)"
+    if problem is None:
+        return "numba"
+    if engine == "numba":
+        raise InputError(
+            f"expected the lattice's numba engine to run here, but {problem}; fix by choosing "
+            "engine='torch' or 'auto'"
+        )
+    if problem.startswith("numba") and not _warned_no_numba:
+        _warned_no_numba = True
+        warnings.warn(
+            f"crfstereo: {problem}: the dense CRF uses the slower PyTorch lattice", stacklevel=3
+        )
+    return "torch"
+
 
 _MAX_CODE = 2**62
 # blur steps composed into one sparse pass (3 steps: at most 27 entries per row)
@@ -150,7 +192,13 @@ class PermutohedralLattice:
             accumulate in float32 inside ``embedding_bag``) at ~1e-3 relative error; inputs and
             outputs keep the features' dtype.
         max_chunk_elements: upper bound on ``V * channels`` for one pass of the blur; channels
-            are processed in chunks so that the lattice buffers stay below it.
+            are processed in chunks so that the lattice buffers stay below it (PyTorch engine).
+        engine: ``"auto"`` (default: the compiled Numba kernels on the CPU, PyTorch elsewhere,
+            see :func:`resolve_engine`), ``"numba"`` or ``"torch"``. Both build the same lattice
+            (the same vertices and weights; vertex numbering differs) and apply the same
+            operator, to float rounding; the PyTorch engine is the reference and the CUDA path.
+        block_channels: channels per pass of the Numba engine (its three ``(V, c)`` buffers
+            are reused by every filtering of the lattice).
 
     Example:
         >>> import torch
@@ -168,6 +216,8 @@ class PermutohedralLattice:
         symmetric: bool = True,
         value_dtype: torch.dtype | None = None,
         max_chunk_elements: int = 2**27,
+        engine: str = "auto",
+        block_channels: int = 32,
     ) -> None:
         if not isinstance(features, Tensor) or features.ndim != 4:
             raise InputError(
@@ -189,6 +239,13 @@ class PermutohedralLattice:
         if not self.value_dtype.is_floating_point:
             raise InputError(f"expected a floating-point value_dtype, got {self.value_dtype}")
         self.symmetric = bool(symmetric)
+        self.engine = resolve_engine(engine, features.device, self.value_dtype)
+        self._numba = None
+        if self.engine == "numba":
+            if block_channels < 1:
+                raise InputError(f"expected block_channels >= 1, got {block_channels}")
+            self._build_numba(features, block_channels)
+            return
         with warnings.catch_warnings():
             # torch's "sparse CSR is beta" / "invariant checks disabled" notices
             warnings.filterwarnings("ignore", message=".*[Ss]parse.*", category=UserWarning)
@@ -318,20 +375,55 @@ class PermutohedralLattice:
             splat_rows, torch.div(order, d + 1, rounding_mode="floor"), weight_values[order], M
         )
 
+        self._set_self_weight(weights)
+
+    def _set_self_weight(self, weights: Tensor) -> None:
+        """``self_weight`` and ``constant_response`` ``(B, N, 1)`` from the barycentric
+        ``weights`` ``(M, d + 1)`` (float64) of a built lattice."""
+        B, N, d = self.batch_size, self.height * self.width, self.dimension
+        M = B * N
         # Self weight: s_i^T B s_i * alpha assuming every intermediate vertex of the blur paths
         # exists; B between simplex vertices k, k' (|k - k'| = m) is 2^-m + 2^-(d+1-m), and
         # 1 + 2^-d on the diagonal (see docs/crf.md).
+        remainders = torch.arange(d + 1, device=weights.device)
         m = (remainders[:, None] - remainders[None, :]).abs().to(torch.float64)
         blur_between = torch.where(
             m == 0, torch.full_like(m, 1.0 + 2.0 ** (-d)), 2.0 ** (-m) + 2.0 ** (-(d + 1 - m))
         )
+        alpha = 1.0 / (1.0 + 2.0 ** (-d))
         self_weight = torch.einsum("mk,kl,ml->m", weights, blur_between, weights) * alpha
         # Where intermediate vertices are missing the true self weight is smaller; never let it
         # exceed the pixel's whole response to a constant field (its degree including self).
-        degree = self._apply(torch.ones(M, 1, dtype=dtype, device=device)).reshape(M)
-        self_weight = torch.minimum(self_weight.to(dtype), degree)
+        degree = self._apply(torch.ones(M, 1, dtype=self.dtype, device=self.device)).reshape(M)
+        self_weight = torch.minimum(self_weight.to(self.device, self.dtype), degree)
         self.self_weight = self_weight.reshape(B, N, 1)
         self.constant_response = degree.reshape(B, N, 1)  # filter of ones, self included
+
+    def _build_numba(self, features: Tensor, block_channels: int) -> None:
+        """The same lattice built by the compiled kernels (``engine="numba"``, CPU)."""
+        from crfstereo.crf._permutohedral_numba import NumbaLattice
+        from crfstereo.runtime import numba_threads
+
+        B, F, H, W = features.shape
+        # (B, F, H, W) -> (B*N, F), float64 so that the integer keys are reproducible
+        positions = features.permute(0, 2, 3, 1).reshape(B * H * W, F).to(torch.float64)
+        numba_threads()
+        try:
+            self._numba = NumbaLattice(
+                np.ascontiguousarray(positions.numpy()),
+                H * W,
+                symmetric=self.symmetric,
+                weight_dtype=np.float64 if self.dtype == torch.float64 else np.float32,
+                storage="bfloat16" if self.value_dtype == torch.bfloat16 else "native",
+                block_channels=block_channels,
+            )
+        except OverflowError as error:
+            raise InputError(
+                f"expected features spanning a lattice of fewer than 2^62 cells, got {error}; "
+                "fix by using wider kernel widths or cropping the image"
+            ) from None
+        self.num_vertices = self._numba.num_vertices
+        self._set_self_weight(torch.from_numpy(self._numba.barycentric))
 
     def _build_blur_operators(self, V: int) -> None:
         """Compose the ``d + 1`` blur steps into a few sparse passes (see ``docs/crf.md``).
@@ -419,6 +511,16 @@ class PermutohedralLattice:
         ``transpose`` applies the adjoint (only differs from the forward when not symmetric).
         """
         M, C = values.shape
+        if self._numba is not None:
+            from crfstereo.runtime import numba_threads
+
+            work = values.detach()
+            if work.dtype != self.dtype or not work.is_contiguous():
+                work = work.to(self.dtype).contiguous()
+            out = torch.empty(M, C, dtype=self.dtype)
+            numba_threads()
+            self._numba.apply(work.numpy(), out.numpy(), transpose=transpose)
+            return out.to(values.dtype)
         V = self.num_vertices
         chunk = max(1, min(C, self.max_chunk_elements // max(V, 1)))
         chunk = -(-C // -(-C // chunk))  # equal chunks: buffers of one size are reused
@@ -459,6 +561,11 @@ class PermutohedralLattice:
                 f"{self.height * self.width}), got {tuple(scale.shape)}"
             )
         other = copy.copy(self)
+        if self._numba is not None:
+            other._numba = self._numba.scaled(flat.detach().cpu().numpy())
+            other.self_weight = self.self_weight * flat.reshape(self.self_weight.shape) ** 2
+            other.constant_response = None
+            return other
         splat, slice_ = self._splat, self._slice
         other._splat = _SparseRows(
             splat.rows, splat.columns, splat.weights * flat[splat.columns], splat.num_columns

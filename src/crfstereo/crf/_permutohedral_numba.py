@@ -1,0 +1,488 @@
+"""Numba kernels of the permutohedral lattice (CPU engine of :mod:`crfstereo.crf.permutohedral`).
+
+Plain functions over contiguous NumPy buffers, compiled once per signature and cached on disk
+(``cache=True``); the caller (:class:`~crfstereo.crf.permutohedral.PermutohedralLattice` with
+``engine="numba"``) sets the thread count from :mod:`crfstereo.runtime` before each call. They
+compute exactly the operator the PyTorch engine defines (``docs/crf.md``), up to the order of
+floating-point sums:
+
+- :func:`embed`: per pixel, the enclosing simplex's ``d + 1`` vertex codes and barycentric
+  weights (the PyTorch build's arithmetic, in float64, pixel by pixel);
+- :func:`number_vertices`: a hash table of the codes, vertices numbered in order of first
+  appearance (pixel-major, remainder-minor), so the same input always gives the same lattice;
+- :func:`neighbour_table`: for every vertex and each of the ``d + 1`` lattice directions, the
+  vertex one step forward and one step back (``-1`` where the lattice has none);
+- :func:`splat_lists`: the vertex -> (pixel, weight) lists of the splat (CSR, pixel order);
+- :func:`splat`, :func:`blur_step`, :func:`slice_`: the filter over channels-last ``(V, c)``
+  blocks, parallel over vertices (splat, blur) or pixels (slice): no atomics, no allocation.
+
+Value buffers are float32, or bfloat16 stored as ``uint16`` (the top half of a float32, rounded
+to nearest even on store), with every sum accumulated in float32.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+from numba import njit, prange, types
+from numba.extending import overload
+
+_EMPTY = -1
+_BLOCK = 1024  # pixels or vertices per parallel task (scratch buffers are per block)
+
+
+# ---------------------------------------------------------------------------- bfloat16
+@njit(cache=True, inline="always")
+def _to_bfloat16(value):
+    bits = np.float32(value).view(np.uint32)
+    # round to nearest even on the 16 dropped bits (finite inputs only: lattice values are)
+    bits = bits + np.uint32(0x7FFF) + ((bits >> np.uint32(16)) & np.uint32(1))
+    return np.uint16(bits >> np.uint32(16))
+
+
+@njit(cache=True, inline="always")
+def _from_bfloat16(value):
+    return (np.uint32(value) << np.uint32(16)).view(np.float32)
+
+
+def _load(buffer, row, column):
+    """``buffer[row, column]`` in its accumulation dtype (bfloat16 -> float32)."""
+
+
+def _store(buffer, row, column, value):
+    """``buffer[row, column] = value`` (rounded to bfloat16 for a uint16 buffer)."""
+
+
+@overload(_load, inline="always")
+def _load_typed(buffer, row, column):
+    # chosen at compile time from the buffer's dtype
+    if buffer.dtype == types.uint16:
+        return lambda buffer, row, column: _from_bfloat16(buffer[row, column])
+    return lambda buffer, row, column: buffer[row, column]
+
+
+@overload(_store, inline="always")
+def _store_typed(buffer, row, column, value):
+    if buffer.dtype == types.uint16:
+
+        def store_bfloat16(buffer, row, column, value):
+            buffer[row, column] = _to_bfloat16(value)
+
+        return store_bfloat16
+
+    def store(buffer, row, column, value):
+        buffer[row, column] = value
+
+    return store
+
+
+# ---------------------------------------------------------------------------- build
+@njit(cache=True, parallel=True)
+def embed(positions, keys, weights):
+    """Simplex vertices and barycentric weights of every pixel.
+
+    Args:
+        positions: ``(M, d)`` float64 features (already divided by the widths).
+        keys: ``(M, d + 1, d)`` int64 output, vertex ``k``'s first ``d`` lattice coordinates.
+        weights: ``(M, d + 1)`` float64 output, the barycentric weight of vertex ``k``.
+    """
+    M, d = positions.shape
+    inverse_std = np.sqrt(2.0 / 3.0) * (d + 1)
+    for block in prange((M + _BLOCK - 1) // _BLOCK):
+        # scratch once per block of pixels, not per pixel
+        scaled = np.empty(d)
+        elevated = np.empty(d + 1)
+        rem0 = np.empty(d + 1)
+        residual = np.empty(d + 1)
+        rank = np.empty(d + 1, np.int64)
+        rem0_int = np.empty(d + 1, np.int64)
+        barycentric = np.empty(d + 2)
+        for pixel in range(block * _BLOCK, min(M, (block + 1) * _BLOCK)):
+            _embed_pixel(
+                positions,
+                pixel,
+                inverse_std,
+                scaled,
+                elevated,
+                rem0,
+                residual,
+                rank,
+                rem0_int,
+                barycentric,
+                keys,
+                weights,
+            )
+
+
+@njit(cache=True, inline="always")
+def _embed_pixel(
+    positions,
+    pixel,
+    inverse_std,
+    scaled,
+    elevated,
+    rem0,
+    residual,
+    rank,
+    rem0_int,
+    barycentric,
+    keys,
+    weights,
+):
+    d = positions.shape[1]
+    barycentric[:] = 0.0
+    for i in range(d):
+        scaled[i] = positions[pixel, i] * (inverse_std / np.sqrt((i + 1.0) * (i + 2.0)))
+    # elevated[i] = sum_{k >= i} scaled_k - i * scaled_{i-1}
+    tail = 0.0
+    for i in range(d - 1, -1, -1):
+        tail += scaled[i]
+        elevated[i] = tail
+    elevated[d] = 0.0
+    for i in range(1, d + 1):
+        elevated[i] -= i * scaled[i - 1]
+    total = 0.0
+    for i in range(d + 1):
+        down = np.floor(elevated[i] / (d + 1)) * (d + 1)
+        up = down + (d + 1)
+        rem0[i] = up if up - elevated[i] < elevated[i] - down else down
+        total += rem0[i]
+        residual[i] = elevated[i] - rem0[i]
+    coordinate_sum = np.int64(np.round(total / (d + 1)))
+    for i in range(d + 1):
+        count = 0
+        for j in range(d + 1):
+            if residual[j] > residual[i] or (residual[j] == residual[i] and j < i):
+                count += 1
+        rank[i] = count
+    for i in range(d + 1):
+        value = np.int64(np.round(rem0[i]))
+        r = rank[i]
+        if coordinate_sum > 0 and r >= d + 1 - coordinate_sum:
+            value -= d + 1
+            r -= d + 1
+        elif coordinate_sum < 0 and r < -coordinate_sum:
+            value += d + 1
+            r += d + 1
+        rem0_int[i] = value
+        rank[i] = r + coordinate_sum
+    for i in range(d + 1):
+        residual[i] = (elevated[i] - rem0_int[i]) / (d + 1)
+    for i in range(d + 1):
+        barycentric[d - rank[i]] += residual[i]
+    for i in range(d + 1):
+        barycentric[d - rank[i] + 1] -= residual[i]
+    barycentric[0] += 1.0 + barycentric[d + 1]
+    for k in range(d + 1):
+        weights[pixel, k] = barycentric[k]
+        for i in range(d):
+            keys[pixel, k, i] = rem0_int[i] + k - (d + 1) * (rank[i] > d - k)
+
+
+@njit(cache=True)
+def _hash(code, mask):
+    # splitmix64 finaliser: spreads the mixed-radix codes over the table
+    z = np.uint64(code) + np.uint64(0x9E3779B97F4A7C15)
+    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    z = z ^ (z >> np.uint64(31))
+    return np.int64(z & np.uint64(mask))
+
+
+@njit(cache=True)
+def _find(table_codes, table_vertices, code, mask):
+    slot = _hash(code, mask)
+    while True:
+        vertex = table_vertices[slot]
+        if vertex == _EMPTY or table_codes[slot] == code:
+            return vertex
+        slot = (slot + 1) & mask
+
+
+@njit(cache=True)
+def number_vertices(codes, table_codes, table_vertices, vertex_codes):
+    """Number the distinct ``codes`` ``(E,)`` in order of first appearance.
+
+    ``table_codes`` / ``table_vertices`` (capacity a power of two > ``E``, vertices ``-1``) are
+    the open-addressing hash table; ``vertex_codes`` ``(E,)`` receives each vertex's code.
+    Returns ``(vertex (E,) int32, V)``.
+    """
+    mask = table_codes.shape[0] - 1
+    vertex_of = np.empty(codes.shape[0], np.int32)
+    count = 0
+    for entry in range(codes.shape[0]):
+        code = codes[entry]
+        slot = _hash(code, mask)
+        while True:
+            vertex = table_vertices[slot]
+            if vertex == _EMPTY:
+                table_codes[slot] = code
+                table_vertices[slot] = count
+                vertex_codes[count] = code
+                vertex = count
+                count += 1
+                break
+            if table_codes[slot] == code:
+                break
+            slot = (slot + 1) & mask
+        vertex_of[entry] = vertex
+    return vertex_of, count
+
+
+@njit(cache=True, parallel=True)
+def neighbour_table(vertex_codes, table_codes, table_vertices, deltas, neighbours):
+    """``neighbours (V, d + 1, 2)`` int32: the vertex at code ``+ deltas[j]`` and ``- deltas[j]``
+    (``-1`` where absent) of every vertex ``(V,)``."""
+    mask = table_codes.shape[0] - 1
+    V = vertex_codes.shape[0]
+    for vertex in prange(V):
+        code = vertex_codes[vertex]
+        for j in range(deltas.shape[0]):
+            neighbours[vertex, j, 0] = _find(table_codes, table_vertices, code + deltas[j], mask)
+            neighbours[vertex, j, 1] = _find(table_codes, table_vertices, code - deltas[j], mask)
+
+
+@njit(cache=True)
+def splat_lists(vertex_of, num_vertices, points_per_pixel):
+    """CSR lists vertex -> entries (``entry = pixel * (d + 1) + k``), entries in pixel order.
+
+    Returns ``(rows (V + 1,) int64, entries (E,) int32)``.
+    """
+    rows = np.zeros(num_vertices + 1, np.int64)
+    for entry in range(vertex_of.shape[0]):
+        rows[vertex_of[entry] + 1] += 1
+    for vertex in range(num_vertices):
+        rows[vertex + 1] += rows[vertex]
+    fill = rows[:-1].copy()
+    entries = np.empty(vertex_of.shape[0], np.int32)
+    for entry in range(vertex_of.shape[0]):
+        vertex = vertex_of[entry]
+        entries[fill[vertex]] = entry
+        fill[vertex] += 1
+    return rows, entries
+
+
+# ---------------------------------------------------------------------------- filter
+@njit(cache=True, parallel=True)
+def splat(values, start, rows, entries, entry_weights, points_per_pixel, out):
+    """``out[v, c] = sum_(pixel, k) w * values[pixel, start + c]`` over vertex ``v``'s list.
+
+    ``values`` ``(M, C)`` pixel-major (float32 or float64, the accumulation type);
+    ``entry_weights`` ``(M * (d + 1),)`` of the same dtype; ``out`` ``(V, c)`` of the same dtype
+    or bfloat16 stored as uint16.
+    """
+    V, c = out.shape
+    for block in prange((V + _BLOCK - 1) // _BLOCK):
+        accumulator = np.empty(c, entry_weights.dtype)
+        for vertex in range(block * _BLOCK, min(V, (block + 1) * _BLOCK)):
+            accumulator[:] = 0.0
+            for index in range(rows[vertex], rows[vertex + 1]):
+                entry = entries[index]
+                pixel = entry // points_per_pixel
+                weight = entry_weights[entry]
+                for channel in range(c):
+                    accumulator[channel] += weight * values[pixel, start + channel]
+            for channel in range(c):
+                _store(out, vertex, channel, accumulator[channel])
+
+
+@njit(cache=True, parallel=True)
+def blur_step(source, neighbours, direction, half, out):
+    """One ``[1/2, 1, 1/2]`` step along ``direction``: ``out[v] = source[v] + (source[v + u] +
+    source[v - u]) / 2``, missing neighbours contributing 0. ``source``, ``out``: ``(V, c)``;
+    ``half`` is 0.5 in the accumulation dtype."""
+    V, c = out.shape
+    for vertex in prange(V):
+        forward = neighbours[vertex, direction, 0]
+        backward = neighbours[vertex, direction, 1]
+        for channel in range(c):
+            value = _load(source, vertex, channel)
+            neighbour_sum = half - half  # zero of the accumulation dtype
+            if forward >= 0:
+                neighbour_sum += _load(source, forward, channel)
+            if backward >= 0:
+                neighbour_sum += _load(source, backward, channel)
+            _store(out, vertex, channel, value + half * neighbour_sum)
+
+
+@njit(cache=True, parallel=True)
+def slice_(first, second, vertex_of, entry_weights, points_per_pixel, half, out, start):
+    """``out[pixel, start + c] = sum_k w * (first[v_k, c] (+ second[v_k, c]) / 2)``.
+
+    ``second`` with zero rows means one blurred buffer (``first``); otherwise the mean of both
+    (the symmetrised blur). ``entry_weights`` already hold the slice factor; ``half`` is 0.5 in
+    their dtype.
+    """
+    M = out.shape[0]
+    c = first.shape[1]
+    both = second.shape[0] > 0
+    for pixel in prange(M):
+        base = pixel * points_per_pixel
+        for channel in range(c):
+            out[pixel, start + channel] = 0.0
+        for k in range(points_per_pixel):
+            vertex = vertex_of[base + k]
+            weight = entry_weights[base + k]
+            if both:
+                weight = weight * half
+                for channel in range(c):
+                    out[pixel, start + channel] += weight * (
+                        _load(first, vertex, channel) + _load(second, vertex, channel)
+                    )
+            else:
+                for channel in range(c):
+                    out[pixel, start + channel] += weight * _load(first, vertex, channel)
+
+
+@njit(cache=True, parallel=True)
+def encode(keys, low, strides, pixels_per_image, image_stride, codes):
+    """Mixed-radix int64 code of every vertex key ``(M, d + 1, d)`` -> ``codes (M * (d + 1),)``,
+    the image index in the most significant place (images never share vertices)."""
+    M, points, d = keys.shape
+    for pixel in prange(M):
+        image = pixel // pixels_per_image
+        for k in range(points):
+            code = image * image_stride
+            for i in range(d):
+                code += (keys[pixel, k, i] - low[i]) * strides[i]
+            codes[pixel * points + k] = code
+
+
+# ---------------------------------------------------------------------------- engine
+class NumbaLattice:
+    """The lattice of one batch of feature maps, built and applied by the kernels above.
+
+    Built from ``positions`` ``(M, d)`` float64 (``M = B * N``, pixel-major, image-major);
+    :meth:`apply` filters ``(M, C)`` values in channel blocks of ``block_channels``.
+    ``weight_dtype`` (float32 or float64) is the accumulation dtype, ``storage`` the dtype of
+    the lattice buffers: the same, or ``"bfloat16"`` (float32 accumulation).
+    """
+
+    def __init__(
+        self,
+        positions: np.ndarray,
+        pixels_per_image: int,
+        *,
+        symmetric: bool,
+        weight_dtype: np.dtype,
+        storage: str,
+        block_channels: int,
+    ) -> None:
+        M, d = positions.shape
+        self.dimension = d
+        self.points = d + 1
+        self.symmetric = symmetric
+        self.weight_dtype = np.dtype(weight_dtype)
+        self.storage = storage
+        self.block_channels = int(block_channels)
+        keys = np.empty((M, d + 1, d), np.int64)
+        weights = np.empty((M, d + 1), np.float64)
+        embed(positions, keys, weights)
+        self.barycentric = weights  # (M, d+1) float64, vertex k has remainder k
+        # Mixed-radix codes with a margin of d+1 so that neighbours stay in range (as the
+        # PyTorch engine); the image index is the most significant digit.
+        low = keys.min(axis=(0, 1)) - (d + 1)
+        high = keys.max(axis=(0, 1)) + (d + 1)
+        strides = np.ones(d, np.int64)
+        total = 1
+        for i in range(d):
+            strides[i] = total
+            total *= int(high[i] - low[i] + 1)
+        images = M // pixels_per_image
+        if total * images >= 2**62:
+            raise OverflowError(total * images)
+        codes = np.empty(M * (d + 1), np.int64)
+        encode(keys, low, strides, pixels_per_image, total, codes)
+        del keys
+        capacity = 1 << max(4, int(codes.shape[0] * 2 - 1).bit_length())
+        table_codes = np.empty(capacity, np.int64)
+        table_vertices = np.full(capacity, _EMPTY, np.int32)
+        vertex_codes = np.empty(codes.shape[0], np.int64)
+        self.vertex_of, V = number_vertices(codes, table_codes, table_vertices, vertex_codes)
+        del codes
+        self.num_vertices = V
+        # u_j = (-1, ..., +d at j, ..., -1) restricted to the first d coordinates
+        deltas = np.empty(d + 1, np.int64)
+        for j in range(d + 1):
+            offset = np.full(d, -1, np.int64)
+            if j < d:
+                offset[j] = d
+            deltas[j] = int((offset * strides).sum())
+        self.neighbours = np.empty((V, d + 1, 2), np.int32)
+        neighbour_table(vertex_codes[:V], table_codes, table_vertices, deltas, self.neighbours)
+        del table_codes, table_vertices, vertex_codes
+        self.splat_rows, self.splat_entries = splat_lists(self.vertex_of, V, d + 1)
+        flat = weights.reshape(-1).astype(self.weight_dtype)
+        self.splat_weights = flat
+        self.slice_weights = flat * self.weight_dtype.type(1.0 / (1.0 + 2.0 ** (-d)))
+        self._buffers: list[np.ndarray] = []
+
+    def scaled(self, scale: np.ndarray) -> NumbaLattice:
+        """The filter ``diag(scale) K diag(scale)`` (``scale`` ``(M,)``), sharing the lattice."""
+        other = copy.copy(self)
+        per_entry = np.repeat(scale.astype(self.weight_dtype), self.points)
+        other.splat_weights = self.splat_weights * per_entry
+        other.slice_weights = self.slice_weights * per_entry
+        other._buffers = self._buffers  # the same workspace: one filtering at a time
+        return other
+
+    def _workspace(self, channels: int) -> list[np.ndarray]:
+        # three (V, c) buffers reused by every filtering of this lattice (fresh pages cost
+        # more than the arithmetic on them on this project's VM: docs/crf.md)
+        dtype = np.uint16 if self.storage == "bfloat16" else self.weight_dtype
+        shape = (self.num_vertices, channels)
+        if not self._buffers or self._buffers[0].shape != shape:
+            self._buffers[:] = [np.empty(shape, dtype) for _ in range(3)]
+        return self._buffers
+
+    def apply(self, values: np.ndarray, out: np.ndarray, *, transpose: bool = False) -> None:
+        """``out (M, C) = S^T B S values (M, C)``; ``transpose`` applies the adjoint (the
+        reverse blur order; only differs when not symmetric)."""
+        M, C = values.shape
+        blocks = -(-C // self.block_channels)
+        width = -(-C // blocks)  # equal blocks: one workspace size
+        directions = list(range(self.points))
+        half = self.weight_dtype.type(0.5)
+        workspace = self._workspace(width)
+        V = self.num_vertices
+        for start in range(0, C, width):
+            c = min(width, C - start)
+            # (V, width) storage seen as a contiguous (V, c) block
+            splatted, first, second = (b.reshape(-1)[: V * c].reshape(V, c) for b in workspace)
+            splat(
+                values,
+                start,
+                self.splat_rows,
+                self.splat_entries,
+                self.splat_weights,
+                self.points,
+                splatted,
+            )
+            orders = [directions[::-1] if transpose else directions]
+            if self.symmetric:
+                orders = [directions, directions[::-1]]
+            results: list[np.ndarray] = []
+            for order in orders:
+                # ping-pong between two buffers; the splat stays intact for the second order,
+                # whose first step writes the buffer that does not hold the first result
+                source = splatted
+                targets = [first, second]
+                if results:
+                    targets = [b for b in (first, second) if b is not results[0]] + [splatted]
+                for step, direction in enumerate(order):
+                    target = targets[step % 2]
+                    blur_step(source, self.neighbours, direction, half, target)
+                    source = target
+                results.append(source)
+            other = results[1] if len(results) == 2 else results[0][:0]
+            slice_(
+                results[0],
+                other,
+                self.vertex_of,
+                self.slice_weights,
+                self.points,
+                half,
+                out,
+                start,
+            )
