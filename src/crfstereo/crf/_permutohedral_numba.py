@@ -30,6 +30,7 @@ from numba.extending import overload
 
 _EMPTY = -1
 _BLOCK = 1024  # pixels or vertices per parallel task (scratch buffers are per block)
+_WORKSPACE_BYTES = 1 << 30  # default bound on a lattice's value buffers
 
 
 # ---------------------------------------------------------------------------- bfloat16
@@ -37,44 +38,44 @@ _BLOCK = 1024  # pixels or vertices per parallel task (scratch buffers are per b
 def _to_bfloat16(value):
     bits = np.float32(value).view(np.uint32)
     # round to nearest even on the 16 dropped bits (finite inputs only: lattice values are)
-    bits = bits + np.uint32(0x7FFF) + ((bits >> np.uint32(16)) & np.uint32(1))
+    bits = np.uint32(bits + np.uint32(0x7FFF) + ((bits >> np.uint32(16)) & np.uint32(1)))
     return np.uint16(bits >> np.uint32(16))
 
 
 @njit(cache=True, inline="always")
 def _from_bfloat16(value):
-    return (np.uint32(value) << np.uint32(16)).view(np.float32)
+    return np.uint32(np.uint32(value) << np.uint32(16)).view(np.float32)
 
 
-def _load(buffer, row, column):
-    """``buffer[row, column]`` in its accumulation dtype (bfloat16 -> float32)."""
+def _get(row, index):
+    """``row[index]`` in its accumulation dtype (bfloat16 stored as uint16 -> float32)."""
 
 
-def _store(buffer, row, column, value):
-    """``buffer[row, column] = value`` (rounded to bfloat16 for a uint16 buffer)."""
+def _put(row, index, value):
+    """``row[index] = value`` (rounded to bfloat16 for a uint16 row)."""
 
 
-@overload(_load, inline="always")
-def _load_typed(buffer, row, column):
+@overload(_get, inline="always")
+def _get_typed(row, index):
     # chosen at compile time from the buffer's dtype
-    if buffer.dtype == types.uint16:
-        return lambda buffer, row, column: _from_bfloat16(buffer[row, column])
-    return lambda buffer, row, column: buffer[row, column]
+    if row.dtype == types.uint16:
+        return lambda row, index: _from_bfloat16(row[index])
+    return lambda row, index: row[index]
 
 
-@overload(_store, inline="always")
-def _store_typed(buffer, row, column, value):
-    if buffer.dtype == types.uint16:
+@overload(_put, inline="always")
+def _put_typed(row, index, value):
+    if row.dtype == types.uint16:
 
-        def store_bfloat16(buffer, row, column, value):
-            buffer[row, column] = _to_bfloat16(value)
+        def put_bfloat16(row, index, value):
+            row[index] = _to_bfloat16(value)
 
-        return store_bfloat16
+        return put_bfloat16
 
-    def store(buffer, row, column, value):
-        buffer[row, column] = value
+    def put(row, index, value):
+        row[index] = value
 
-    return store
+    return put
 
 
 # ---------------------------------------------------------------------------- build
@@ -264,6 +265,8 @@ def splat_lists(vertex_of, num_vertices, points_per_pixel):
 
 
 # ---------------------------------------------------------------------------- filter
+# Inner loops run over 1-D row views (``buffer[row]``): LLVM then vectorises them without
+# aliasing or negative-index checks (2-3x faster than 2-D indexing, measured).
 @njit(cache=True, parallel=True)
 def splat(values, start, rows, entries, entry_weights, points_per_pixel, out):
     """``out[v, c] = sum_(pixel, k) w * values[pixel, start + c]`` over vertex ``v``'s list.
@@ -279,12 +282,13 @@ def splat(values, start, rows, entries, entry_weights, points_per_pixel, out):
             accumulator[:] = 0.0
             for index in range(rows[vertex], rows[vertex + 1]):
                 entry = entries[index]
-                pixel = entry // points_per_pixel
                 weight = entry_weights[entry]
+                source = values[entry // points_per_pixel, start : start + c]
                 for channel in range(c):
-                    accumulator[channel] += weight * values[pixel, start + channel]
+                    accumulator[channel] += weight * source[channel]
+            target = out[vertex]
             for channel in range(c):
-                _store(out, vertex, channel, accumulator[channel])
+                _put(target, channel, accumulator[channel])
 
 
 @njit(cache=True, parallel=True)
@@ -296,14 +300,38 @@ def blur_step(source, neighbours, direction, half, out):
     for vertex in prange(V):
         forward = neighbours[vertex, direction, 0]
         backward = neighbours[vertex, direction, 1]
-        for channel in range(c):
-            value = _load(source, vertex, channel)
-            neighbour_sum = half - half  # zero of the accumulation dtype
-            if forward >= 0:
-                neighbour_sum += _load(source, forward, channel)
-            if backward >= 0:
-                neighbour_sum += _load(source, backward, channel)
-            _store(out, vertex, channel, value + half * neighbour_sum)
+        centre = source[vertex]
+        target = out[vertex]
+        if forward >= 0 and backward >= 0:
+            ahead, behind = source[forward], source[backward]
+            for channel in range(c):
+                value = _get(ahead, channel) + _get(behind, channel)
+                _put(target, channel, _get(centre, channel) + half * value)
+        elif forward >= 0 or backward >= 0:
+            side = source[max(forward, backward)]
+            for channel in range(c):
+                _put(target, channel, _get(centre, channel) + half * _get(side, channel))
+        else:
+            target[:] = centre
+
+
+@njit(cache=True, inline="always")
+def _slice_pixel(first, second, vertex_of, entry_weights, points_per_pixel, half, pixel, acc):
+    # acc (c,) = sum_k w_k * blurred[v_k] for one pixel (mean of both buffers when symmetric)
+    acc[:] = 0.0
+    base = pixel * points_per_pixel
+    for k in range(points_per_pixel):
+        vertex = vertex_of[base + k]
+        weight = entry_weights[base + k]
+        row = first[vertex]
+        if second.shape[0] > 0:
+            weight = weight * half
+            other = second[vertex]
+            for channel in range(acc.shape[0]):
+                acc[channel] += weight * (_get(row, channel) + _get(other, channel))
+        else:
+            for channel in range(acc.shape[0]):
+                acc[channel] += weight * _get(row, channel)
 
 
 @njit(cache=True, parallel=True)
@@ -316,23 +344,51 @@ def slice_(first, second, vertex_of, entry_weights, points_per_pixel, half, out,
     """
     M = out.shape[0]
     c = first.shape[1]
-    both = second.shape[0] > 0
-    for pixel in prange(M):
-        base = pixel * points_per_pixel
-        for channel in range(c):
-            out[pixel, start + channel] = 0.0
-        for k in range(points_per_pixel):
-            vertex = vertex_of[base + k]
-            weight = entry_weights[base + k]
-            if both:
-                weight = weight * half
+    for block in prange((M + _BLOCK - 1) // _BLOCK):
+        acc = np.empty(c, entry_weights.dtype)
+        for pixel in range(block * _BLOCK, min(M, (block + 1) * _BLOCK)):
+            _slice_pixel(
+                first, second, vertex_of, entry_weights, points_per_pixel, half, pixel, acc
+            )
+            out[pixel, start : start + c] = acc
+
+
+@njit(cache=True, parallel=True)
+def slice_message(
+    first,
+    second,
+    vertex_of,
+    entry_weights,
+    points_per_pixel,
+    half,
+    out,
+    start,
+    q,
+    self_coefficient,
+    label_weight,
+    accumulate,
+):
+    """The mean-field message of one kernel, fused into the slice (inference only):
+    ``out[p, l] (+)= label_weight[l] * (slice[p, l] - self_coefficient[p] * q[p, l])`` for the
+    labels ``l = start ... start + c - 1``; ``out``, ``q`` ``(M, D)``."""
+    M = out.shape[0]
+    c = first.shape[1]
+    for block in prange((M + _BLOCK - 1) // _BLOCK):
+        acc = np.empty(c, entry_weights.dtype)
+        for pixel in range(block * _BLOCK, min(M, (block + 1) * _BLOCK)):
+            _slice_pixel(
+                first, second, vertex_of, entry_weights, points_per_pixel, half, pixel, acc
+            )
+            target = out[pixel, start : start + c]
+            marginal = q[pixel, start : start + c]
+            weights = label_weight[start : start + c]
+            own = self_coefficient[pixel]
+            if accumulate:
                 for channel in range(c):
-                    out[pixel, start + channel] += weight * (
-                        _load(first, vertex, channel) + _load(second, vertex, channel)
-                    )
+                    target[channel] += weights[channel] * (acc[channel] - own * marginal[channel])
             else:
                 for channel in range(c):
-                    out[pixel, start + channel] += weight * _load(first, vertex, channel)
+                    target[channel] = weights[channel] * (acc[channel] - own * marginal[channel])
 
 
 @njit(cache=True, parallel=True)
@@ -367,7 +423,7 @@ class NumbaLattice:
         symmetric: bool,
         weight_dtype: np.dtype,
         storage: str,
-        block_channels: int,
+        block_channels: int | None,
     ) -> None:
         M, d = positions.shape
         self.dimension = d
@@ -375,7 +431,7 @@ class NumbaLattice:
         self.symmetric = symmetric
         self.weight_dtype = np.dtype(weight_dtype)
         self.storage = storage
-        self.block_channels = int(block_channels)
+        self.block_channels = block_channels
         keys = np.empty((M, d + 1, d), np.int64)
         weights = np.empty((M, d + 1), np.float64)
         embed(positions, keys, weights)
@@ -427,21 +483,62 @@ class NumbaLattice:
         other._buffers = self._buffers  # the same workspace: one filtering at a time
         return other
 
+    def _storage_dtype(self) -> np.dtype:
+        return np.dtype(np.uint16) if self.storage == "bfloat16" else self.weight_dtype
+
+    def _block_width(self, channels: int) -> int:
+        """Channels per pass: ``block_channels``, or by default the fewest equal blocks whose
+        buffers stay within ``_WORKSPACE_BYTES`` (one pass over all channels amortises the
+        per-vertex index work; smaller blocks were measured slower, docs/crf.md)."""
+        if self.block_channels is not None:
+            width = max(1, min(channels, self.block_channels))
+        else:
+            per_channel = self.num_vertices * self._storage_dtype().itemsize * self._buffer_count
+            width = max(1, min(channels, _WORKSPACE_BYTES // max(per_channel, 1)))
+        blocks = -(-channels // width)
+        return -(-channels // blocks)  # equal blocks: one workspace size
+
+    @property
+    def _buffer_count(self) -> int:
+        # the symmetric blur keeps the splat for its second order: one buffer more
+        return 3 if self.symmetric else 2
+
     def _workspace(self, channels: int) -> list[np.ndarray]:
-        # three (V, c) buffers reused by every filtering of this lattice (fresh pages cost
-        # more than the arithmetic on them on this project's VM: docs/crf.md)
-        dtype = np.uint16 if self.storage == "bfloat16" else self.weight_dtype
+        # (V, c) buffers reused by every filtering of this lattice (fresh pages cost more than
+        # the arithmetic on them on this project's VM: docs/crf.md)
         shape = (self.num_vertices, channels)
         if not self._buffers or self._buffers[0].shape != shape:
-            self._buffers[:] = [np.empty(shape, dtype) for _ in range(3)]
+            self._buffers[:] = []  # free the old ones first
+            self._buffers[:] = [
+                np.empty(shape, self._storage_dtype()) for _ in range(self._buffer_count)
+            ]
         return self._buffers
 
-    def apply(self, values: np.ndarray, out: np.ndarray, *, transpose: bool = False) -> None:
+    def message(
+        self,
+        q: np.ndarray,
+        out: np.ndarray,
+        self_coefficient: np.ndarray,
+        label_weight: np.ndarray,
+        *,
+        accumulate: bool,
+    ) -> None:
+        """Mean-field message fused into the slice: ``out (M, D) (+)= label_weight * (K q -
+        self_coefficient * q)`` (``self_coefficient`` ``(M,)``, ``label_weight`` ``(D,)``)."""
+        self.apply(q, out, epilogue=(q, self_coefficient, label_weight, accumulate))
+
+    def apply(
+        self,
+        values: np.ndarray,
+        out: np.ndarray,
+        *,
+        transpose: bool = False,
+        epilogue: tuple | None = None,
+    ) -> None:
         """``out (M, C) = S^T B S values (M, C)``; ``transpose`` applies the adjoint (the
         reverse blur order; only differs when not symmetric)."""
         M, C = values.shape
-        blocks = -(-C // self.block_channels)
-        width = -(-C // blocks)  # equal blocks: one workspace size
+        width = self._block_width(C)
         directions = list(range(self.points))
         half = self.weight_dtype.type(0.5)
         workspace = self._workspace(width)
@@ -449,7 +546,9 @@ class NumbaLattice:
         for start in range(0, C, width):
             c = min(width, C - start)
             # (V, width) storage seen as a contiguous (V, c) block
-            splatted, first, second = (b.reshape(-1)[: V * c].reshape(V, c) for b in workspace)
+            views = [b.reshape(-1)[: V * c].reshape(V, c) for b in workspace]
+            splatted, first = views[0], views[1]
+            second = views[2] if self.symmetric else splatted
             splat(
                 values,
                 start,
@@ -476,13 +575,8 @@ class NumbaLattice:
                     source = target
                 results.append(source)
             other = results[1] if len(results) == 2 else results[0][:0]
-            slice_(
-                results[0],
-                other,
-                self.vertex_of,
-                self.slice_weights,
-                self.points,
-                half,
-                out,
-                start,
-            )
+            common = (results[0], other, self.vertex_of, self.slice_weights, self.points, half)
+            if epilogue is None:
+                slice_(*common, out, start)
+            else:
+                slice_message(*common, out, start, *epilogue)

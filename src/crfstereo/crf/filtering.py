@@ -14,7 +14,13 @@ itself, ``(B, N, 1)`` or a scalar) so that mean field can exclude the self-conne
 - ``"permutohedral-onepass"``: the same lattice blurred in one direction order (Krähenbühl's
   variant): slightly asymmetric, exact adjoint in the backward pass;
 - ``"permutohedral-fp16"``, ``"permutohedral-onepass-fp16"``: the same with float16 lattice
-  buffers (inputs and outputs keep their dtype): ~2x faster on CPU, ~1e-3 relative error.
+  buffers (inputs and outputs keep their dtype; PyTorch engine only, Numba has no float16);
+- ``"permutohedral-bf16"``, ``"permutohedral-onepass-bf16"``: bfloat16 lattice buffers with
+  float32 sums (~2e-3 relative error).
+
+The lattice filters run on an engine (``engine=`` of :func:`build_gaussian_filter`):
+``"auto"`` (compiled Numba kernels on the CPU, PyTorch on CUDA), ``"numba"`` or ``"torch"``
+(the reference), see :func:`crfstereo.crf.permutohedral.resolve_engine`.
 """
 
 from __future__ import annotations
@@ -27,11 +33,18 @@ import torch
 from torch import Tensor
 
 from crfstereo.crf.brute_force import BruteForceGaussian
-from crfstereo.crf.permutohedral import PermutohedralLattice
+from crfstereo.crf.permutohedral import ENGINES, PermutohedralLattice
 from crfstereo.crf.separable import SeparableGaussian
 from crfstereo.errors import InputError
 
-__all__ = ["FILTERS", "GaussianFilter", "build_gaussian_filter", "gaussian_filter"]
+__all__ = [
+    "ENGINES",
+    "FILTERS",
+    "LATTICE_FILTERS",
+    "GaussianFilter",
+    "build_gaussian_filter",
+    "gaussian_filter",
+]
 
 
 class GaussianFilter(Protocol):
@@ -53,16 +66,26 @@ FILTERS: dict[str, Callable[[Tensor], GaussianFilter]] = {
     "permutohedral-onepass-fp16": partial(
         PermutohedralLattice, symmetric=False, value_dtype=torch.float16
     ),
+    "permutohedral-bf16": partial(PermutohedralLattice, value_dtype=torch.bfloat16),
+    "permutohedral-onepass-bf16": partial(
+        PermutohedralLattice, symmetric=False, value_dtype=torch.bfloat16
+    ),
 }
+LATTICE_FILTERS = frozenset(name for name in FILTERS if name.startswith("permutohedral"))
 
 
-def build_gaussian_filter(name: str, features: Tensor) -> GaussianFilter:
-    """Build the filter ``name`` (see :data:`FILTERS`) from ``features`` ``(B, F, H, W)``."""
+def build_gaussian_filter(name: str, features: Tensor, *, engine: str = "auto") -> GaussianFilter:
+    """Build the filter ``name`` (see :data:`FILTERS`) from ``features`` ``(B, F, H, W)``;
+    ``engine`` (in :data:`ENGINES`) applies to the lattice filters."""
     if name not in FILTERS:
         raise InputError(
             f"expected a Gaussian filter name in {sorted(FILTERS)}, got {name!r}; fix by "
             "choosing one of them"
         )
+    if engine not in ENGINES:
+        raise InputError(f"expected a lattice engine in {ENGINES}, got {engine!r}")
+    if name in LATTICE_FILTERS:
+        return FILTERS[name](features, engine=engine)
     return FILTERS[name](features)
 
 

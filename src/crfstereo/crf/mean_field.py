@@ -144,6 +144,25 @@ class _Kernel:
         return message if self.scale is None else message * self.scale
 
 
+def _can_fuse(kernels: list, energy: Tensor) -> bool:
+    """Whether :func:`~crfstereo.crf._mean_field_numba.fused_mean_field` can run these
+    kernels: CPU float32/float64, symmetric normalisation, a Numba lattice or the separable
+    Gaussian for each, at least one Numba lattice."""
+    from crfstereo.crf.separable import SeparableGaussian
+
+    if energy.device.type != "cpu" or energy.dtype not in (torch.float32, torch.float64):
+        return False
+    lattices = 0
+    for kernel, _ in kernels:
+        if kernel.normalization != "symmetric":
+            return False
+        if kernel.fused is not None and getattr(kernel.fused, "_numba", None) is not None:
+            lattices += 1
+        elif not isinstance(kernel.gaussian, SeparableGaussian):
+            return False
+    return lattices > 0
+
+
 def _label_weight(weight, D: int, like: Tensor, name: str) -> Tensor | None:
     if weight is None:
         return None
@@ -211,6 +230,7 @@ def mean_field(
     normalization: str = "symmetric",
     self_connection: bool = False,
     checkpoint: bool | None = None,
+    engine: str = "auto",
 ) -> MeanFieldResult:
     """Mean-field inference of the dense CRF, in energy space (see the module docstring).
 
@@ -239,6 +259,10 @@ def mean_field(
             intermediates (``torch.utils.checkpoint``): memory ~ one volume per iteration
             instead of ~8, for ~1.5x the backward time. None (default): on when autograd is
             recording and ``B * N * D > 2^24``.
+        engine: the lattice filters' engine, ``"auto"`` (Numba kernels on the CPU, PyTorch on
+            CUDA), ``"numba"`` or ``"torch"``. Without autograd, with the Numba lattice and the
+            symmetric normalisation, each iteration runs fused in Numba (message, compatibility,
+            unary and softmax in a few passes, no fresh volumes; ``docs/crf.md``).
 
     Returns:
         :class:`MeanFieldResult` ``(q, logits)``, both ``(B, D, H, W)``.
@@ -284,11 +308,11 @@ def mean_field(
             features = appearance_features(
                 image.detach(), theta_alpha=theta_alpha, theta_beta=theta_beta
             )
-            gaussian = build_gaussian_filter(bilateral_filter, features)
+            gaussian = build_gaussian_filter(bilateral_filter, features, engine=engine)
             kernels.append((gaussian, weight_appearance))
         if weight_smoothness is not None and num_iterations > 0:
             features = smoothness_features(image.detach(), theta_gamma=theta_gamma)
-            gaussian = build_gaussian_filter(spatial_filter, features)
+            gaussian = build_gaussian_filter(spatial_filter, features, engine=engine)
             kernels.append((gaussian, weight_smoothness))
         kernels = [
             (_Kernel(gaussian, normalization, self_connection, energy), weight)
@@ -310,6 +334,13 @@ def mean_field(
 
     # Without autograd the iteration reuses its buffers in place (peak memory, not results).
     inplace = not torch.is_grad_enabled()
+    if inplace and matrix is not None and kernels and _can_fuse(kernels, energy):
+        from crfstereo.crf._mean_field_numba import fused_mean_field
+
+        q, logits = fused_mean_field(energy, invalid, kernels, matrix, num_iterations, fill)
+        q = q.reshape(B, H, W, D).permute(0, 3, 1, 2)  # (B, N, D) -> (B, D, H, W) views
+        logits = logits.reshape(B, H, W, D).permute(0, 3, 1, 2)
+        return MeanFieldResult(q, logits)
     if checkpoint is None:
         checkpoint = torch.is_grad_enabled() and B * N * D > _CHECKPOINT_ELEMENTS
 

@@ -197,8 +197,9 @@ class PermutohedralLattice:
             see :func:`resolve_engine`), ``"numba"`` or ``"torch"``. Both build the same lattice
             (the same vertices and weights; vertex numbering differs) and apply the same
             operator, to float rounding; the PyTorch engine is the reference and the CUDA path.
-        block_channels: channels per pass of the Numba engine (its three ``(V, c)`` buffers
-            are reused by every filtering of the lattice).
+        block_channels: channels per pass of the Numba engine; default: the fewest equal
+            blocks whose two (symmetric: three) ``(V, c)`` buffers fit in 1 GiB. The buffers
+            are reused by every filtering of the lattice.
 
     Example:
         >>> import torch
@@ -217,7 +218,7 @@ class PermutohedralLattice:
         value_dtype: torch.dtype | None = None,
         max_chunk_elements: int = 2**27,
         engine: str = "auto",
-        block_channels: int = 32,
+        block_channels: int | None = None,
     ) -> None:
         if not isinstance(features, Tensor) or features.ndim != 4:
             raise InputError(
@@ -242,7 +243,7 @@ class PermutohedralLattice:
         self.engine = resolve_engine(engine, features.device, self.value_dtype)
         self._numba = None
         if self.engine == "numba":
-            if block_channels < 1:
+            if block_channels is not None and block_channels < 1:
                 raise InputError(f"expected block_channels >= 1, got {block_channels}")
             self._build_numba(features, block_channels)
             return
@@ -399,7 +400,7 @@ class PermutohedralLattice:
         self.self_weight = self_weight.reshape(B, N, 1)
         self.constant_response = degree.reshape(B, N, 1)  # filter of ones, self included
 
-    def _build_numba(self, features: Tensor, block_channels: int) -> None:
+    def _build_numba(self, features: Tensor, block_channels: int | None) -> None:
         """The same lattice built by the compiled kernels (``engine="numba"``, CPU)."""
         from crfstereo.crf._permutohedral_numba import NumbaLattice
         from crfstereo.runtime import numba_threads
