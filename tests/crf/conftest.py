@@ -23,8 +23,12 @@ def crop():
 
 @pytest.fixture(autouse=True)
 def _single_thread():
-    """The CRF tests use tiny inputs: one thread avoids OpenMP oversubscription on busy CPUs."""
+    """The CRF tests use tiny inputs: one thread (torch and the Numba kernels) avoids
+    oversubscription on busy CPUs."""
+    from crfstereo import runtime
+
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)
+    runtime.set_num_threads(1)
     yield
+    runtime.set_num_threads(None)
     torch.set_num_threads(threads)

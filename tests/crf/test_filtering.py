@@ -68,8 +68,11 @@ def test_linearity_and_shapes(image, name):
     x, y = torch.rand(2, 1, 5, 24, 32, dtype=torch.float64)
     out = filter_.filter(2.0 * x - 3.0 * y)
     assert out.shape == (1, 5, 24, 32) and out.dtype == torch.float64
-    # float16 lattice buffers: each filtering rounds to ~2^-11 relative to its values
-    tolerance = {"atol": 5e-3 * float(out.abs().max()), "rtol": 0} if "fp16" in name else {}
+    # float16 / bfloat16 lattice buffers: each filtering rounds to ~2^-11 / 2^-8 relative to
+    # its values
+    tolerance = {}
+    if "fp16" in name or "bf16" in name:
+        tolerance = {"atol": (5e-3 if "fp16" in name else 2e-2) * float(out.abs().max()), "rtol": 0}
     torch.testing.assert_close(out, 2.0 * filter_.filter(x) - 3.0 * filter_.filter(y), **tolerance)
 
 
@@ -144,7 +147,9 @@ def test_lattice_follows_dtype_and_self_weight(image):
     lattice = PermutohedralLattice(features)
     out = lattice.filter(torch.rand(1, 300, 24, 32))  # many labels, chunked below
     assert out.dtype == torch.float32 and out.shape == (1, 300, 24, 32)
-    small = PermutohedralLattice(features, max_chunk_elements=lattice.num_vertices * 7)
+    small = PermutohedralLattice(
+        features, max_chunk_elements=lattice.num_vertices * 7, engine="torch"
+    )
     values = torch.rand(1, 30, 24, 32)
     torch.testing.assert_close(small.filter(values), lattice.filter(values))
     degree = lattice.filter(torch.ones(1, 1, 24, 32)).reshape(1, -1, 1)
@@ -186,7 +191,7 @@ def test_float16_lattice_buffers_match_float32_within_bound(image, symmetric):
 @pytest.mark.parametrize("symmetric", [True, False])
 def test_composed_blur_passes_equal_step_by_step_blur(image, symmetric):
     features = appearance_features(image, theta_alpha=6.0, theta_beta=20.0)  # float64
-    lattice = PermutohedralLattice(features, symmetric=symmetric)
+    lattice = PermutohedralLattice(features, symmetric=symmetric, engine="torch")
     torch.manual_seed(4)
     buffer = torch.rand(lattice.num_vertices, 3, dtype=torch.float64)
     if symmetric:

@@ -258,18 +258,27 @@ def test_checkpointed_backward_matches(crop):
         torch.testing.assert_close(plain, recomputed)
 
 
-@pytest.mark.parametrize("name", ["permutohedral-fp16", "permutohedral-onepass-fp16"])
-def test_float16_lattice_marginals_close_to_float32(crop, name):
+@pytest.mark.parametrize(
+    "name",
+    [
+        "permutohedral-fp16",
+        "permutohedral-onepass-fp16",
+        "permutohedral-bf16",
+        "permutohedral-onepass-bf16",
+    ],
+)
+def test_half_precision_lattice_marginals_close_to_float32(crop, name):
     torch.manual_seed(9)
     image = crop(60, 80, 20, 24).float()
     unary = torch.randn(1, 16, 20, 24) * 2
-    reference_name = name.removesuffix("-fp16")
+    reference_name = name.removesuffix("-fp16").removesuffix("-bf16")
     with torch.no_grad():
         expected = mean_field(unary, image, bilateral_filter=reference_name).q
         result = mean_field(unary, image, bilateral_filter=name).q
     assert result.dtype == torch.float32
     difference = (result - expected).abs().max()
-    assert 0 < difference < 1e-2
+    # bfloat16 keeps 8 significant bits against float16's 11
+    assert 0 < difference < (1e-2 if "fp16" in name else 5e-2)
     assert (result.argmax(1) == expected.argmax(1)).float().mean() > 0.99
 
 

@@ -80,16 +80,16 @@ def _put_typed(row, index, value):
 
 # ---------------------------------------------------------------------------- build
 @njit(cache=True, parallel=True)
-def embed(positions, keys, weights):
+def embed(positions, elevation_scale, keys, weights):
     """Simplex vertices and barycentric weights of every pixel.
 
     Args:
         positions: ``(M, d)`` float64 features (already divided by the widths).
+        elevation_scale: ``(d,)`` float64 embedding factors (those of the PyTorch engine).
         keys: ``(M, d + 1, d)`` int64 output, vertex ``k``'s first ``d`` lattice coordinates.
         weights: ``(M, d + 1)`` float64 output, the barycentric weight of vertex ``k``.
     """
     M, d = positions.shape
-    inverse_std = np.sqrt(2.0 / 3.0) * (d + 1)
     for block in prange((M + _BLOCK - 1) // _BLOCK):
         # scratch once per block of pixels, not per pixel
         scaled = np.empty(d)
@@ -103,7 +103,7 @@ def embed(positions, keys, weights):
             _embed_pixel(
                 positions,
                 pixel,
-                inverse_std,
+                elevation_scale,
                 scaled,
                 elevated,
                 rem0,
@@ -120,7 +120,7 @@ def embed(positions, keys, weights):
 def _embed_pixel(
     positions,
     pixel,
-    inverse_std,
+    elevation_scale,
     scaled,
     elevated,
     rem0,
@@ -134,7 +134,7 @@ def _embed_pixel(
     d = positions.shape[1]
     barycentric[:] = 0.0
     for i in range(d):
-        scaled[i] = positions[pixel, i] * (inverse_std / np.sqrt((i + 1.0) * (i + 2.0)))
+        scaled[i] = positions[pixel, i] * elevation_scale[i]
     # elevated[i] = sum_{k >= i} scaled_k - i * scaled_{i-1}
     tail = 0.0
     for i in range(d - 1, -1, -1):
@@ -409,7 +409,8 @@ def encode(keys, low, strides, pixels_per_image, image_stride, codes):
 class NumbaLattice:
     """The lattice of one batch of feature maps, built and applied by the kernels above.
 
-    Built from ``positions`` ``(M, d)`` float64 (``M = B * N``, pixel-major, image-major);
+    Built from ``positions`` ``(M, d)`` float64 (``M = B * N``, pixel-major, image-major) and
+    the embedding's ``elevation_scale`` ``(d,)``;
     :meth:`apply` filters ``(M, C)`` values in channel blocks of ``block_channels``.
     ``weight_dtype`` (float32 or float64) is the accumulation dtype, ``storage`` the dtype of
     the lattice buffers: the same, or ``"bfloat16"`` (float32 accumulation).
@@ -418,6 +419,7 @@ class NumbaLattice:
     def __init__(
         self,
         positions: np.ndarray,
+        elevation_scale: np.ndarray,
         pixels_per_image: int,
         *,
         symmetric: bool,
@@ -434,7 +436,7 @@ class NumbaLattice:
         self.block_channels = block_channels
         keys = np.empty((M, d + 1, d), np.int64)
         weights = np.empty((M, d + 1), np.float64)
-        embed(positions, keys, weights)
+        embed(positions, elevation_scale, keys, weights)
         self.barycentric = weights  # (M, d+1) float64, vertex k has remainder k
         # Mixed-radix codes with a margin of d+1 so that neighbours stay in range (as the
         # PyTorch engine); the image index is the most significant digit.

@@ -92,6 +92,15 @@ _MAX_CODE = 2**62
 _BLUR_GROUP = 3
 
 
+def _elevation_scale(d: int, device=None) -> Tensor:
+    """``(d,)`` float64 factors of the embedding, scaled so that the lattice blur approximates a
+    unit-variance Gaussian in feature units (Adams et al., sec. 3.1); both engines use these
+    exact values (``scalar / tensor`` rounds like ``scalar * tensor.reciprocal()`` in torch)."""
+    inverse_std = math.sqrt(2.0 / 3.0) * (d + 1)
+    index = torch.arange(d, device=device, dtype=torch.float64)
+    return inverse_std / torch.sqrt((index + 1) * (index + 2))
+
+
 class _SparseRows:
     """A sparse ``(R, K)`` matrix in CSR form, applied to dense ``(K, c)`` blocks.
 
@@ -265,10 +274,7 @@ class PermutohedralLattice:
 
         # Elevate onto the hyperplane sum(x) = 0 of R^(d+1), scaled so that the lattice blur
         # approximates a unit-variance Gaussian in feature units (Adams et al., sec. 3.1).
-        inverse_std = math.sqrt(2.0 / 3.0) * (d + 1)
-        index = torch.arange(d, device=device, dtype=torch.float64)
-        scale = inverse_std / torch.sqrt((index + 1) * (index + 2))
-        scaled = positions * scale  # (M, d)
+        scaled = positions * _elevation_scale(d, device)  # (M, d)
         # elevated[i] = sum_{k >= i} c_k - i * c_{i-1}
         tail_sums = torch.flip(torch.cumsum(torch.flip(scaled, [1]), 1), [1])  # (M, d)
         elevated = torch.zeros(M, d + 1, device=device, dtype=torch.float64)
@@ -412,6 +418,7 @@ class PermutohedralLattice:
         try:
             self._numba = NumbaLattice(
                 np.ascontiguousarray(positions.numpy()),
+                _elevation_scale(F).numpy(),
                 H * W,
                 symmetric=self.symmetric,
                 weight_dtype=np.float64 if self.dtype == torch.float64 else np.float32,

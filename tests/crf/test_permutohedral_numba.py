@@ -1,0 +1,186 @@
+"""The Numba engine of the permutohedral lattice against the PyTorch engine (the reference)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from crfstereo import runtime
+from crfstereo.crf.compatibility import ToeplitzCompatibility, paper_compatibility
+from crfstereo.crf.mean_field import appearance_features, mean_field, smoothness_features
+from crfstereo.crf.permutohedral import PermutohedralLattice, resolve_engine
+from crfstereo.errors import InputError
+
+pytest.importorskip("numba")
+
+
+def _features(crop, kind: str, dtype, batch: int = 1):
+    images = [crop(40 + 30 * b, 60 + 20 * b, 18, 22, dtype=dtype) for b in range(batch)]
+    image = torch.cat(images)
+    if kind == "appearance":
+        return appearance_features(image, theta_alpha=6.0, theta_beta=12.0)
+    return smoothness_features(image, theta_gamma=2.0)
+
+
+def _pair(features, **options):
+    return (
+        PermutohedralLattice(features, engine="numba", **options),
+        PermutohedralLattice(features, engine="torch", **options),
+    )
+
+
+@pytest.mark.parametrize("kind", ["appearance", "spatial"])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("symmetric", [True, False])
+@pytest.mark.parametrize("channels", [1, 7, 228])
+def test_numba_engine_equals_torch_engine(crop, kind, dtype, symmetric, channels):
+    features = _features(crop, kind, dtype, batch=2)
+    fast, reference = _pair(features, symmetric=symmetric)
+    assert fast.engine == "numba" and reference.engine == "torch"
+    assert fast.num_vertices == reference.num_vertices
+    tolerance = {"rtol": 1e-12, "atol": 1e-12} if dtype == torch.float64 else {}
+    torch.testing.assert_close(fast.self_weight, reference.self_weight, **tolerance)
+    torch.testing.assert_close(fast.constant_response, reference.constant_response, **tolerance)
+    torch.manual_seed(channels)
+    values = torch.rand(2, channels, 18, 22, dtype=dtype)
+    expected = reference.filter(values)
+    scale = float(expected.abs().max())
+    tolerance = {"rtol": 0, "atol": (1e-12 if dtype == torch.float64 else 2e-6) * scale}
+    torch.testing.assert_close(fast.filter(values), expected, **tolerance)
+    flat = values.permute(0, 2, 3, 1).reshape(-1, channels)
+    torch.testing.assert_close(
+        fast._apply(flat, transpose=True), reference._apply(flat, transpose=True), **tolerance
+    )
+
+
+def test_numba_engine_channel_blocks_do_not_change_the_result(crop):
+    features = _features(crop, "appearance", torch.float64)
+    values = torch.rand(1, 10, 18, 22, dtype=torch.float64)
+    whole = PermutohedralLattice(features, engine="numba").filter(values)
+    for block in (1, 3, 4):
+        blocked = PermutohedralLattice(features, engine="numba", block_channels=block)
+        assert torch.equal(blocked.filter(values), whole)
+
+
+def test_numba_engine_is_deterministic_and_thread_independent(crop):
+    features = _features(crop, "appearance", torch.float32, batch=2)
+    values = torch.rand(2, 9, 18, 22)
+    outputs = []
+    for threads in (1, 2, 1):
+        runtime.set_num_threads(threads)
+        lattice = PermutohedralLattice(features, engine="numba", symmetric=False)
+        outputs.append((lattice._numba.vertex_of.copy(), lattice.filter(values)))
+    for vertex_of, out in outputs[1:]:
+        assert np.array_equal(vertex_of, outputs[0][0])
+        assert torch.equal(out, outputs[0][1])
+
+
+def test_numba_engine_linearity_and_adjoint(crop):
+    features = _features(crop, "appearance", torch.float64)
+    symmetric = PermutohedralLattice(features, engine="numba")
+    onepass = PermutohedralLattice(features, engine="numba", symmetric=False)
+    torch.manual_seed(5)
+    x, y = torch.rand(2, 396, 3, dtype=torch.float64)
+    torch.testing.assert_close(
+        symmetric._apply(2 * x - 3 * y), 2 * symmetric._apply(x) - 3 * symmetric._apply(y)
+    )
+    torch.testing.assert_close(
+        (symmetric._apply(x) * y).sum(), (x * symmetric._apply(y)).sum(), rtol=1e-12, atol=0
+    )
+    torch.testing.assert_close(
+        (onepass._apply(x) * y).sum(),
+        (x * onepass._apply(y, transpose=True)).sum(),
+        rtol=1e-12,
+        atol=0,
+    )
+    assert (onepass._apply(y) - onepass._apply(y, transpose=True)).abs().max() > 1e-6
+
+
+@pytest.mark.parametrize("symmetric", [True, False])
+def test_numba_engine_gradcheck(crop, symmetric):
+    features = appearance_features(crop(50, 70, 5, 6), theta_alpha=3.0, theta_beta=30.0)
+    lattice = PermutohedralLattice(features, engine="numba", symmetric=symmetric)
+    values = torch.rand(1, 30, 2, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lattice.filter_pixels, (values,))
+
+
+def test_bfloat16_buffers_round_like_torch(crop):
+    from numba import njit
+
+    from crfstereo.crf._permutohedral_numba import _from_bfloat16, _to_bfloat16
+
+    @njit
+    def round_trip(values, bits, back):
+        for index in range(values.shape[0]):
+            bits[index] = _to_bfloat16(values[index])
+            back[index] = _from_bfloat16(bits[index])
+
+    values = np.concatenate(
+        [np.random.default_rng(0).standard_normal(10_000).astype(np.float32) * 100, [0, -0.0]]
+    ).astype(np.float32)
+    # ties: exactly half-way between two bfloat16 values round to the even one
+    values = np.concatenate([values, np.array([1 + 2**-8, 1 + 3 * 2**-8], np.float32)])
+    bits, back = np.empty(values.shape, np.uint16), np.empty(values.shape, np.float32)
+    round_trip(values, bits, back)
+    expected = torch.from_numpy(values).to(torch.bfloat16)
+    assert np.array_equal(bits, expected.view(torch.int16).numpy().view(np.uint16))
+    assert np.array_equal(back, expected.float().numpy())
+
+
+def _mean_field_inputs(crop, labels: int = 12, batch: int = 2):
+    torch.manual_seed(labels)
+    image = torch.cat([crop(40 + 25 * b, 50, 16, 20, dtype=torch.float64) for b in range(batch)])
+    unary = torch.randn(batch, labels, 16, 20, dtype=torch.float64) * 3
+    mask = torch.rand(batch, labels, 16, 20) > 0.2
+    return unary, image, mask
+
+
+@pytest.mark.parametrize("compatibility", ["paper", "toeplitz", "dense"])
+@pytest.mark.parametrize("masked", [False, True])
+@pytest.mark.parametrize("bilateral_filter", ["permutohedral", "permutohedral-onepass"])
+def test_fused_mean_field_equals_the_reference(crop, compatibility, masked, bilateral_filter):
+    unary, image, mask = _mean_field_inputs(crop)
+    D = unary.shape[1]
+    matrix = {
+        "paper": paper_compatibility(D, dtype=torch.float64),
+        "toeplitz": ToeplitzCompatibility(3).as_matrix(D).double(),
+        "dense": torch.randn(D, D, dtype=torch.float64) * 0.3,
+    }[compatibility]
+    options = dict(
+        compatibility=matrix,
+        match_mask=mask if masked else None,
+        bilateral_filter=bilateral_filter,
+        kernel_weights=(torch.linspace(2, 6, D, dtype=torch.float64), 3.0),
+    )
+    with torch.no_grad():
+        fused = mean_field(unary, image, engine="numba", **options)
+        reference = mean_field(unary, image, engine="torch", **options)
+    torch.testing.assert_close(fused.q, reference.q, rtol=0, atol=1e-10)
+    torch.testing.assert_close(fused.logits, reference.logits, rtol=1e-10, atol=1e-8)
+    if masked:
+        assert float(fused.q[~mask.expand_as(fused.q)].abs().max()) == 0.0
+
+
+def test_fused_mean_field_float32_close_to_the_reference(crop):
+    unary, image, mask = _mean_field_inputs(crop, labels=228, batch=1)
+    unary, image = unary.float(), image.float()
+    with torch.no_grad():
+        fused = mean_field(unary, image, engine="numba", match_mask=mask).q
+        reference = mean_field(unary, image, engine="torch", match_mask=mask).q
+    assert float((fused - reference).abs().max()) < 1e-4
+    assert float((fused.argmax(1) == reference.argmax(1)).float().mean()) > 0.999
+    assert torch.isfinite(fused).all()
+
+
+def test_engine_selection_and_errors(crop):
+    features = _features(crop, "appearance", torch.float32)
+    assert resolve_engine("auto", torch.device("cpu"), torch.float32) == "numba"
+    assert resolve_engine("auto", torch.device("cpu"), torch.float16) == "torch"
+    assert resolve_engine("auto", torch.device("cuda"), torch.float32) == "torch"
+    with pytest.raises(InputError, match="no torch.float16 buffers"):
+        PermutohedralLattice(features, engine="numba", value_dtype=torch.float16)
+    with pytest.raises(InputError, match="lattice engine in"):
+        PermutohedralLattice(features, engine="fast")
+    with pytest.raises(InputError, match="block_channels"):
+        PermutohedralLattice(features, engine="numba", block_channels=0)
