@@ -91,6 +91,11 @@ def _cmd_score(args: argparse.Namespace) -> int:
     return 0
 
 
+def _print_failures(failures, what: str) -> None:
+    for failure in failures:
+        print(f"crfstereo: {what} {failure.name}: {failure.reason}", file=sys.stderr)
+
+
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from crfstereo.data import build_dataset
     from crfstereo.evaluation import evaluate_predictions
@@ -103,18 +108,25 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             f"{row['name']}: bad1 {row['bad1']:.2f} %  bad3 {row['bad3']:.2f} %  "
             f"D1 {row['d1']:.2f} %  EPE {row['epe']:.3f} px"
         )
+    failed = report["failed"]
+    for failure in failed:
+        print(f"crfstereo: skipped pair {failure['name']}: {failure['reason']}", file=sys.stderr)
     mean = report["mean_over_images"]
-    print(
-        f"mean over {len(report['pairs'])} images: bad1 {mean['bad1']:.2f} %  "
-        f"bad3 {mean['bad3']:.2f} %  D1 {mean['d1']:.2f} %  EPE {mean['epe']:.3f} px"
-    )
+    if mean is not None:
+        print(
+            f"mean over {len(report['pairs'])} images: bad1 {mean['bad1']:.2f} %  "
+            f"bad3 {mean['bad3']:.2f} %  D1 {mean['d1']:.2f} %  EPE {mean['epe']:.3f} px"
+            + (f"  ({len(failed)} pairs failed, not counted)" if failed else "")
+        )
+    else:
+        print(f"no pair could be scored ({len(failed)} failed)")
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=2))
-    return 0
+    return 1 if failed else 0
 
 
 def _cmd_predict(args: argparse.Namespace) -> int:
-    from crfstereo.predict import PredictConfig, predict_files
+    from crfstereo.predict import PredictConfig
 
     config = PredictConfig(
         pipeline=args.pipeline,
@@ -124,14 +136,86 @@ def _cmd_predict(args: argparse.Namespace) -> int:
         post=args.post,
         device=args.device,
     )
+    if args.dataset is not None:
+        return _predict_dataset(args, config)
+    batch_only = [
+        option
+        for option, value in (
+            ("--output-dir", args.output_dir),
+            ("--root", args.root),
+            ("--split", args.split),
+            ("--format", args.format),
+            ("--shard", args.shard),
+        )
+        if value is not None
+    ]
+    if batch_only:
+        raise InputError(
+            f"{', '.join(batch_only)} need(s) --dataset NAME; for one pair pass LEFT RIGHT "
+            "--output OUT.pfm"
+        )
+    if args.left is None or args.right is None or args.output is None:
+        raise InputError(
+            "expected LEFT RIGHT --output OUT.pfm|png for one pair, or --dataset NAME --root DIR "
+            "--output-dir OUT for a whole dataset; see crfstereo predict --help"
+        )
+    from crfstereo.predict import DEFAULT_MAX_DISPARITY, predict_files
+
     disparity = predict_files(
         args.left, args.right, args.output, config=config, color_path=args.color
     )
     print(
         f"wrote {args.output} ({disparity.shape[1]}x{disparity.shape[0]}, pipeline "
-        f"{args.pipeline}, disparity {disparity.min():.2f}..{disparity.max():.2f} px)"
+        f"{args.pipeline}, disparity {disparity.min():.2f}..{disparity.max():.2f} px, "
+        f"{args.max_disparity or DEFAULT_MAX_DISPARITY} labels)"
     )
     return 0
+
+
+def _predict_dataset(args: argparse.Namespace, config) -> int:
+    import signal
+
+    from crfstereo.data import build_dataset
+    from crfstereo.predict import parse_shard, predict_dataset
+
+    single = [
+        option
+        for option, value in (
+            ("LEFT", args.left),
+            ("RIGHT", args.right),
+            ("--output", args.output),
+            ("--color", args.color),
+        )
+        if value is not None
+    ]
+    if single:
+        raise InputError(
+            f"{', '.join(single)} belong(s) to one-pair prediction; with --dataset the maps go to "
+            "--output-dir OUT (drop the others)"
+        )
+    if args.output_dir is None:
+        raise InputError("--dataset needs --output-dir OUT, the folder the maps go to")
+    shard = parse_shard(args.shard) if args.shard is not None else None
+    options = {"split": args.split} if args.split else {}
+    dataset = build_dataset(args.dataset, args.root, **options)
+
+    def stop(signum, frame):  # SIGTERM (timeout, torchrun, schedulers): unwind, drop temp files
+        raise SystemExit(128 + signum)
+
+    previous = signal.signal(signal.SIGTERM, stop)
+    try:
+        report = predict_dataset(
+            dataset,
+            args.output_dir,
+            config=config,
+            output_format=args.format or "auto",
+            shard=shard,
+        )
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    _print_failures(report.failed, "failed pair")
+    print(report.summary())
+    return 0 if report.ok else 1
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
@@ -212,11 +296,13 @@ def _cmd_table(args: argparse.Namespace) -> int:
         dispnet_weights=args.dispnet_weights,
     )
     print((Path(args.output) / "table.md").read_text(), end="")
+    _print_failures(result.failed, "skipped pair")
     print(
         f"wrote table.md, table.csv, table.json, report.html to {args.output}/ "
-        f"({len(result.pairs)} pairs)"
+        f"({len(result.pairs)} pairs"
+        + (f", {len(result.failed)} failed and not counted)" if result.failed else ")")
     )
-    return 0
+    return 1 if result.failed else 0
 
 
 def _cmd_plot(args: argparse.Namespace) -> int:
@@ -375,6 +461,7 @@ def _cmd_train_dispnet(args: argparse.Namespace) -> int:
 def _cmd_train_mccnn(args: argparse.Namespace) -> int:
     from crfstereo.cost.mccnn import MCCNNConfig
     from crfstereo.cost.patch_training import PatchTrainingConfig, train_mccnn
+    from crfstereo.devices import resolve_device
 
     config = PatchTrainingConfig(
         network=MCCNNConfig(num_layers=args.layers),
@@ -391,7 +478,7 @@ def _cmd_train_mccnn(args: argparse.Namespace) -> int:
         config=config,
         output=args.output,
         resume=args.resume,
-        device=args.device or "cpu",
+        device=resolve_device(args.device),
         max_steps=args.max_steps,
     )
     print(f"wrote {args.output} (sha256 {sha256}); use it with --weights {args.output}")
@@ -418,6 +505,14 @@ def _add_training_data_options(
     if validation:
         parser.add_argument("--val-split", default="val", help="validation split (default val)")
         parser.add_argument("--val-pairs", type=_positive_int, help="validate on at most N")
+
+
+def _add_device_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--device",
+        default="auto",
+        help="torch device: auto (default: cuda when available, else cpu), cpu, cuda, cuda:N, mps",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -474,18 +569,40 @@ def build_parser() -> argparse.ArgumentParser:
 
     predict = commands.add_parser(
         "predict",
-        help="compute a disparity map for a rectified stereo pair",
-        description="Writes a left-referenced disparity map (x_right = x_left - d): PFM float32 "
-        "or KITTI 16-bit PNG, chosen by the output suffix.",
+        help="disparity maps: one rectified pair, or every pair of a dataset",
+        description="One pair: LEFT RIGHT --output OUT.pfm|png writes a left-referenced disparity "
+        "map (x_right = x_left - d), PFM float32 or KITTI 16-bit PNG by the suffix. A dataset: "
+        "--dataset NAME --root DIR --output-dir OUT writes one map per pair (KITTI: "
+        "OUT/disp_0/000000_10.png, the submission layout; others: OUT/NAME.pfm with '/' as "
+        "'_'), skips maps already there (a rerun continues), writes each map under a temporary "
+        "name first, reports unreadable pairs at the end (exit status 1) and shares the pairs "
+        "between processes with --shard I/N or under torchrun (RANK/WORLD_SIZE; --device "
+        "cuda then uses cuda:LOCAL_RANK).",
     )
-    predict.add_argument("left", help="left image")
-    predict.add_argument("right", help="right image")
-    predict.add_argument("--output", required=True, help="OUT.pfm or OUT.png")
+    predict.add_argument("left", nargs="?", help="left image (one pair)")
+    predict.add_argument("right", nargs="?", help="right image (one pair)")
+    predict.add_argument("--output", help="OUT.pfm or OUT.png (one pair)")
+    predict.add_argument("--dataset", help="predict every pair of this dataset, e.g. kitti2015")
+    predict.add_argument("--root", help="dataset root folder (with --dataset)")
+    predict.add_argument("--split", help="split name (train, val, all) or a split file")
+    predict.add_argument("--output-dir", help="folder for the maps (with --dataset)")
+    predict.add_argument(
+        "--format",
+        choices=("auto", "kitti", "pfm"),
+        help="with --dataset: kitti (16-bit PNG, disp_0/000000_10.png; KITTI datasets only), "
+        "pfm (float32), auto (default: kitti for KITTI, else pfm)",
+    )
+    predict.add_argument(
+        "--shard",
+        metavar="I/N",
+        help="with --dataset: run the I-th of N shares of the name-sorted pairs (I from 0; "
+        "default: torchrun's RANK/WORLD_SIZE, else all)",
+    )
     predict.add_argument(
         "--max-disparity",
         type=_positive_int,
-        default=128,
-        help="number of disparity labels D, searching 0..D-1 (default 128)",
+        help="number of disparity labels D, searching 0..D-1 (default 128 for one pair; with "
+        "--dataset each pair's own: KITTI 228, FlyingThings3D 256, Middlebury ndisp, else 128)",
     )
     predict.add_argument(
         "--pipeline",
@@ -502,7 +619,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="MC-CNN post-processing (default on; ignored by pipelines without it)",
     )
     predict.add_argument("--color", metavar="OUT.png", help="also write a colour-mapped PNG")
-    predict.add_argument("--device", help="torch device (default: cuda if available, else cpu)")
+    _add_device_option(predict)
     predict.set_defaults(handler=_cmd_predict)
 
     demo = commands.add_parser(
@@ -589,7 +706,7 @@ def build_parser() -> argparse.ArgumentParser:
     train_mccnn.add_argument("--steps-per-epoch", type=_positive_int, default=1000)
     train_mccnn.add_argument("--checkpoint-every", type=_positive_int, default=500)
     train_mccnn.add_argument("--max-steps", type=_positive_int)
-    train_mccnn.add_argument("--device", help="torch device (default cpu)")
+    _add_device_option(train_mccnn)
     train_mccnn.add_argument("--output", default="mccnn-trained.safetensors")
     train_mccnn.add_argument("--resume", action="store_true")
     train_mccnn.set_defaults(handler=_cmd_train_mccnn)
@@ -639,7 +756,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--dispnet-weights", help="DispNetCorr1D weights file (default: the packaged network)"
     )
     table.add_argument("--preset", help="SGM / post-processing preset (default: by weights)")
-    table.add_argument("--device", help="torch device (default: cuda if available, else cpu)")
+    _add_device_option(table)
     table.set_defaults(handler=_cmd_table)
 
     plot = commands.add_parser(
@@ -695,7 +812,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except InputError as error:
         print(f"crfstereo: error: {error}", file=sys.stderr)
         return 2
-    except (FileNotFoundError, IsADirectoryError, PermissionError) as error:
+    except OSError as error:
+        if error.filename is None:
+            raise
         print(f"crfstereo: error: {error.strerror}: '{error.filename}'", file=sys.stderr)
         return 2
 

@@ -68,9 +68,11 @@ def score_files(
 
 def find_prediction(predictions: Path, name: str) -> Path:
     """The prediction file for sample ``name`` (e.g. ``kitti2015/000000_10``): the first of
-    ``DIR/NAME.ext``, ``DIR/NAME-with-slashes-as-underscores.ext``, ``DIR/BASENAME.ext``
-    with ``ext`` in ``.pfm``, ``.png``."""
-    stems = [name, name.replace("/", "_"), name.rsplit("/", 1)[-1]]
+    ``DIR/NAME.ext``, ``DIR/NAME-with-slashes-as-underscores.ext``, ``DIR/BASENAME.ext``,
+    ``DIR/disp_0/BASENAME.ext`` (KITTI's submission layout, as ``crfstereo predict --dataset``
+    writes it) with ``ext`` in ``.pfm``, ``.png``."""
+    basename = name.rsplit("/", 1)[-1]
+    stems = [name, name.replace("/", "_"), basename, f"disp_0/{basename}"]
     for stem in stems:
         for suffix in PREDICTION_SUFFIXES:
             candidate = predictions / f"{stem}{suffix}"
@@ -83,27 +85,46 @@ def find_prediction(predictions: Path, name: str) -> Path:
 def evaluate_predictions(dataset, predictions: str | Path) -> dict[str, object]:
     """Score a folder of predictions over every pair of ``dataset`` that has ground truth.
 
+    A pair that cannot be scored (unreadable images or ground truth, no prediction file, a
+    prediction of the wrong size) is listed under ``"failed"`` with the reason; the others are
+    scored and averaged.
+
     Returns:
         ``{"pairs": [{"name", "bad1", ..., "density", "num_pixels"}, ...],
-        "mean_over_images": {...}, "pixel_weighted": {...}}``.
+        "mean_over_images": {...} or None, "pixel_weighted": {...} or None,
+        "failed": [{"name", "reason"}, ...]}`` (the means are ``None`` when no pair could be
+        scored).
+
+    Raises:
+        InputError: no predictions folder, or a dataset without any ground truth.
     """
+    from crfstereo.data.iteration import PAIR_ERRORS, describe_error, iter_samples
     from crfstereo.metrics import aggregate_metrics, disparity_metrics
 
     predictions = Path(predictions)
     if not predictions.is_dir():
-        raise InputError(f"predictions folder '{predictions}' does not exist")
-    rows, all_metrics = [], []
-    for index in range(len(dataset)):
-        sample = dataset[index]
+        what = "is a file, not a folder" if predictions.exists() else "does not exist"
+        raise InputError(f"predictions folder '{predictions}' {what}")
+    rows, all_metrics, failed = [], [], []
+    with_ground_truth = 0
+    for name, sample, failure in iter_samples(dataset):
+        if failure is not None:
+            failed.append({"name": failure.name, "reason": failure.reason})
+            continue
         if sample.disparity is None:
             continue
-        predicted = read_prediction(find_prediction(predictions, sample.name))
-        truth = sample.disparity[0].numpy()
-        if predicted.shape != truth.shape:
-            raise InputError(
-                f"prediction for {sample.name!r} is {predicted.shape} (H, W), ground truth is "
-                f"{truth.shape}"
-            )
+        with_ground_truth += 1
+        try:
+            predicted = read_prediction(find_prediction(predictions, name))
+            truth = sample.disparity[0].numpy()
+            if predicted.shape != truth.shape:
+                raise InputError(
+                    f"prediction for {name!r} is {predicted.shape} (H, W), ground truth is "
+                    f"{truth.shape}"
+                )
+        except PAIR_ERRORS as error:
+            failed.append({"name": name, "reason": describe_error(error)})
+            continue
         metrics = disparity_metrics(
             predicted,
             truth,
@@ -111,14 +132,15 @@ def evaluate_predictions(dataset, predictions: str | Path) -> dict[str, object]:
             max_disparity=sample.max_disparity,
         )
         all_metrics.append(metrics)
-        rows.append({"name": sample.name, **asdict(metrics)})
-    if not rows:
+        rows.append({"name": name, **asdict(metrics)})
+    if not with_ground_truth and not failed:
         raise InputError("the dataset has no pairs with ground truth to evaluate against")
-    aggregate = aggregate_metrics(all_metrics)
+    aggregate = aggregate_metrics(all_metrics) if all_metrics else None
     return {
         "pairs": rows,
-        "mean_over_images": asdict(aggregate["mean_over_images"]),
-        "pixel_weighted": asdict(aggregate["pixel_weighted"]),
+        "mean_over_images": asdict(aggregate["mean_over_images"]) if aggregate else None,
+        "pixel_weighted": asdict(aggregate["pixel_weighted"]) if aggregate else None,
+        "failed": failed,
     }
 
 

@@ -32,6 +32,11 @@ def fill_invalid_along_rows(disparity: np.ndarray, valid: np.ndarray) -> np.ndar
     return np.where(valid, disparity, filled).astype(np.float32)
 
 
+def _num_disparities(max_disparity: int) -> int:
+    """SGBM's ``numDisparities``: ``max_disparity`` rounded up to a multiple of 16."""
+    return 16 * int(np.ceil(max_disparity / 16))
+
+
 def opencv_sgbm(
     left: np.ndarray, right: np.ndarray, max_disparity: int, *, block_size: int = 5
 ) -> np.ndarray:
@@ -48,7 +53,14 @@ def opencv_sgbm(
             "the opencv-sgbm pipeline needs OpenCV: pip install opencv-python-headless "
             "(or pip install 'crfstereo[dev]')"
         ) from error
-    num_disparities = 16 * int(np.ceil(max_disparity / 16))
+    num_disparities = _num_disparities(max_disparity)
+    if left.shape[1] <= num_disparities or left.shape != right.shape:
+        # OpenCV fails on such images, and crashes the process (segfault) on some of them.
+        raise InputError(
+            f"expected two images of one size with width > {num_disparities} for OpenCV "
+            f"StereoSGBM at max-disparity {max_disparity}, got {left.shape[:2]} and "
+            f"{right.shape[:2]} (H, W); fix by a smaller --max-disparity or larger images"
+        )
     matcher = cv2.StereoSGBM_create(
         minDisparity=0,
         numDisparities=num_disparities,
@@ -77,10 +89,26 @@ class OpenCVSGBM(nn.Module):
         super().__init__()
         self.block_size = block_size
 
+    def minimum_size(self, max_disparity: int):
+        """Width above ``numDisparities`` (``max_disparity`` rounded up to a multiple of 16):
+        found by trying, narrower images make OpenCV fail or crash."""
+        from crfstereo.pipeline import SizeLimit
+
+        count = _num_disparities(max_disparity)
+        return SizeLimit(
+            1,
+            count + 1,
+            f"OpenCV StereoSGBM searches numDisparities = max-disparity {max_disparity} rounded "
+            f"up to a multiple of 16 = {count} and needs a wider image; a smaller "
+            "--max-disparity lowers the limit",
+        )
+
     def forward(self, left: torch.Tensor, right: torch.Tensor, max_disparity: int) -> torch.Tensor:
         from crfstereo.pipeline import check_pair
 
-        check_pair(left, right, max_disparity)
+        check_pair(
+            left, right, max_disparity, minimum=self.minimum_size(max_disparity), pipeline=self.name
+        )
         outputs = []
         for left_image, right_image in zip(left, right, strict=True):
             # (3, H, W) in [0, 1] -> (H, W, 3) uint8

@@ -1,21 +1,44 @@
-"""Library entry points behind ``crfstereo predict`` and ``crfstereo demo``.
+"""Library entry points behind ``crfstereo predict`` (one pair, or a whole dataset).
 
 Images go in as files or arrays; a left-referenced disparity map (``docs/conventions.md``) comes
-out. The CLI only parses arguments and calls these functions.
+out. :func:`predict_dataset` writes one map per pair of a dataset: resumable (pairs already
+written are skipped), atomic (a map appears under its name only once complete), tolerant of bad
+pairs (reported at the end) and sharded over processes (``--shard I/N`` or ``torchrun``'s
+``RANK``/``WORLD_SIZE``). The CLI only parses arguments and calls these functions.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import os
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from crfstereo.errors import InputError
-from crfstereo.pipeline import StereoPipeline, build_pipeline, check_pair
+from crfstereo.pipeline import StereoPipeline, build_pipeline, check_pair, minimum_image_size
 
-__all__ = ["predict_disparity", "predict_files", "PredictConfig", "array_to_batch"]
+__all__ = [
+    "BatchReport",
+    "OUTPUT_FORMATS",
+    "PredictConfig",
+    "Shard",
+    "array_to_batch",
+    "output_path",
+    "parse_shard",
+    "predict_dataset",
+    "predict_disparity",
+    "predict_files",
+    "resolve_shard",
+    "shard_from_environment",
+    "write_atomically",
+]
+
+# Labels when neither the user nor the dataset gives a number.
+DEFAULT_MAX_DISPARITY = 128
 
 
 @dataclass(frozen=True)
@@ -24,19 +47,21 @@ class PredictConfig:
 
     Attributes:
         pipeline: pipeline name (``crfstereo.pipeline.PIPELINES``).
-        max_disparity: number of disparity labels ``D`` (disparities ``0 … D-1``).
+        max_disparity: number of disparity labels ``D`` (disparities ``0 … D-1``); ``None``:
+            each pair's own (the dataset's, e.g. KITTI 228), else 128.
         weights: MC-CNN weights name or path; ``None`` = the pipeline's default.
         preset: SGM / post-processing parameter set; ``None`` = the pipeline's default.
         post: MC-CNN post-processing on (default) or off.
-        device: ``"cpu"``, ``"cuda"``, ... ; ``None`` = CUDA when available, else CPU.
+        device: ``"auto"`` (CUDA when available, else CPU; also ``None``), ``"cpu"``,
+            ``"cuda"``, ``"cuda:N"``, ``"mps"`` (:func:`crfstereo.devices.resolve_device`).
     """
 
     pipeline: str = "sgm"
-    max_disparity: int = 128
+    max_disparity: int | None = None
     weights: str | None = None
     preset: str | None = None
     post: bool = True
-    device: str | None = None
+    device: str | None = "auto"
 
 
 def array_to_batch(image: np.ndarray) -> torch.Tensor:
@@ -59,10 +84,10 @@ def array_to_batch(image: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(array.transpose(2, 0, 1)))[None]
 
 
-def _device(name: str | None) -> torch.device:
-    if name is None:
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
+def _device(name: str | torch.device | None) -> torch.device:
+    from crfstereo.devices import resolve_device
+
+    return resolve_device(name)
 
 
 @torch.inference_mode()
@@ -80,7 +105,13 @@ def predict_disparity(
         InputError: bad shapes or ``max_disparity`` (see :func:`crfstereo.pipeline.check_pair`),
             or a pipeline that produced non-finite disparities.
     """
-    check_pair(left, right, max_disparity)
+    check_pair(
+        left,
+        right,
+        max_disparity,
+        minimum=minimum_image_size(pipeline, max_disparity),
+        pipeline=getattr(pipeline, "name", None),
+    )
     target = _device(device)
     pipeline = pipeline.to(target)
     disparity = pipeline(left.to(target), right.to(target), max_disparity).float().cpu()
@@ -108,6 +139,13 @@ def predict_files(
     output_path = Path(output_path)
     if output_path.suffix.lower() not in (".pfm", ".png"):
         raise InputError(f"expected an output path ending in .pfm or .png, got '{output_path}'")
+    if output_path.is_dir():
+        raise InputError(
+            f"--output '{output_path}' is a folder; expected a file name such as "
+            f"'{output_path / 'disparity.pfm'}' (for a whole dataset use --dataset with "
+            "--output-dir)"
+        )
+    _device(config.device)  # an unusable --device fails before the network is loaded
     # Build first: an unknown pipeline or weights name fails before any file is read.
     pipeline = build_pipeline(
         config.pipeline, weights=config.weights, preset=config.preset, post=config.post
@@ -119,13 +157,315 @@ def predict_files(
             f"left '{left_path}' is {tuple(left.shape[-2:])} (H, W) but right '{right_path}' is "
             f"{tuple(right.shape[-2:])}; a rectified pair has one size"
         )
-    disparity = predict_disparity(
-        pipeline, left, right, config.max_disparity, device=config.device
-    )[0, 0].numpy()
+    labels = config.max_disparity or DEFAULT_MAX_DISPARITY
+    disparity = predict_disparity(pipeline, left, right, labels, device=config.device)[0, 0].numpy()
     output_path.parent.mkdir(parents=True, exist_ok=True)
     write_disparity(output_path, disparity)
     if color_path is not None:
         from crfstereo.visualize import colorize_disparity, save_png
 
-        save_png(color_path, colorize_disparity(disparity, max_disparity=config.max_disparity))
+        save_png(color_path, colorize_disparity(disparity, max_disparity=labels))
     return disparity
+
+
+# --- a whole dataset ------------------------------------------------------------------------
+
+OUTPUT_FORMATS = ("auto", "kitti", "pfm")
+KITTI_PREFIXES = ("kitti2012/", "kitti2015/")
+# A KITTI 16-bit PNG stores d * 256 in 16 bits: disparities up to 255.996 px.
+KITTI_MAX_LABELS = 256
+
+
+@dataclass(frozen=True)
+class Shard:
+    """Shard ``index`` of ``count``: the pairs at positions ``index, index + count, ...`` of the
+    name-sorted list, so ``count`` shards partition a dataset deterministically."""
+
+    index: int = 0
+    count: int = 1
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.index < self.count:
+            raise InputError(
+                f"expected a shard I/N with 0 <= I < N (I counts from 0, like torchrun's RANK), "
+                f"got {self.index}/{self.count}; e.g. --shard 0/2 and --shard 1/2"
+            )
+
+    def select(self, names: Sequence[str]) -> list[str]:
+        """This shard's names of ``names``, taken from the sorted list."""
+        return sorted(names)[self.index :: self.count]
+
+    def __str__(self) -> str:
+        return f"{self.index}/{self.count}"
+
+
+def parse_shard(text: str) -> Shard:
+    """``"I/N"`` -> :class:`Shard` (``I`` counts from 0)."""
+    try:
+        index, count = (int(part) for part in text.split("/"))
+    except ValueError:
+        raise InputError(
+            f"expected --shard I/N with integers 0 <= I < N (e.g. 0/4), got {text!r}"
+        ) from None
+    return Shard(index, count)
+
+
+def shard_from_environment(
+    environ: Mapping[str, str] | None = None,
+) -> tuple[Shard | None, int | None]:
+    """``(Shard(RANK, WORLD_SIZE), LOCAL_RANK)`` from a ``torchrun`` environment, ``(None,
+    None)`` outside one. ``LOCAL_RANK`` is ``None`` when unset."""
+    environ = os.environ if environ is None else environ
+    if "WORLD_SIZE" not in environ and "RANK" not in environ:
+        return None, None
+    values = {key: environ.get(key) for key in ("RANK", "WORLD_SIZE", "LOCAL_RANK")}
+    try:
+        rank, world_size = int(values["RANK"] or ""), int(values["WORLD_SIZE"] or "")
+        local_rank = None if values["LOCAL_RANK"] is None else int(values["LOCAL_RANK"])
+    except ValueError:
+        shown = ", ".join(f"{key}={value!r}" for key, value in values.items())
+        raise InputError(
+            f"expected integer RANK, WORLD_SIZE (and LOCAL_RANK) as torchrun sets them, got "
+            f"{shown}; fix by launching with torchrun or unsetting them"
+        ) from None
+    if not 0 <= rank < world_size:
+        raise InputError(
+            f"expected 0 <= RANK < WORLD_SIZE from torchrun, got RANK={rank}, "
+            f"WORLD_SIZE={world_size}"
+        )
+    return Shard(rank, world_size), local_rank
+
+
+def resolve_shard(
+    shard: Shard | None, environ: Mapping[str, str] | None = None
+) -> tuple[Shard, int | None]:
+    """The shard to run (``shard``, else torchrun's, else ``0/1``) and ``LOCAL_RANK``.
+
+    Raises:
+        InputError: ``shard`` given under a torchrun world of several processes that says
+            otherwise.
+    """
+    from_environment, local_rank = shard_from_environment(environ)
+    if shard is None:
+        return from_environment or Shard(), local_rank
+    if from_environment is not None and from_environment.count > 1 and from_environment != shard:
+        raise InputError(
+            f"--shard {shard} disagrees with torchrun's RANK/WORLD_SIZE = {from_environment}; "
+            "fix by dropping --shard under torchrun (each process then takes its rank's share)"
+        )
+    return shard, local_rank
+
+
+def _is_kitti(names: Sequence[str]) -> bool:
+    return bool(names) and all(name.startswith(KITTI_PREFIXES) for name in names)
+
+
+def output_path(output_dir: str | Path, name: str, output_format: str) -> Path:
+    """Where the map of sample ``name`` goes.
+
+    ``"kitti"``: ``OUT/disp_0/000000_10.png`` (KITTI's submission layout, 2012 and 2015 alike);
+    ``"pfm"``: ``OUT/NAME.pfm`` with ``/`` in the name as ``_`` (e.g.
+    ``flyingthings3d_TRAIN_A_0000_0006.pfm``), which ``crfstereo evaluate`` finds.
+    """
+    if output_format == "kitti":
+        return Path(output_dir) / "disp_0" / f"{name.rsplit('/', 1)[-1]}.png"
+    if output_format == "pfm":
+        return Path(output_dir) / f"{name.replace('/', '_')}.pfm"
+    raise InputError(f"expected an output format 'kitti' or 'pfm', got {output_format!r}")
+
+
+def _temporary_prefix(path: Path) -> str:
+    return f".{path.name}."
+
+
+def write_atomically(path: str | Path, disparity: np.ndarray) -> None:
+    """Write a disparity map (:func:`crfstereo.io.write_disparity`, format from the suffix) to
+    a temporary name in the same folder, then rename it to ``path``: readers, and a rerun after
+    a kill, see either no file or the complete one. The temporary file is removed on any
+    failure, an interrupt included."""
+    from crfstereo.io import write_disparity
+
+    path = Path(path)
+    temporary = path.with_name(f"{_temporary_prefix(path)}{os.getpid()}.tmp{path.suffix}")
+    try:
+        write_disparity(temporary, disparity)
+        os.replace(temporary, path)
+    except BaseException:
+        temporary.unlink(missing_ok=True)
+        raise
+
+
+def _remove_stale_temporaries(path: Path) -> None:
+    """Temporary files of ``path`` left by a killed run (only this pair's, so other shards'
+    writes in the same folder are untouched)."""
+    for stale in path.parent.glob(f"{_temporary_prefix(path)}*.tmp{path.suffix}"):
+        stale.unlink(missing_ok=True)
+
+
+@dataclass
+class BatchReport:
+    """What :func:`predict_dataset` did on its shard.
+
+    Attributes:
+        shard: the shard that ran.
+        total: pairs in the shard.
+        written: names of the pairs written now, with ``seconds`` per pair (read, predict,
+            write).
+        skipped: names whose map already existed.
+        failed: the pairs that could not be read or predicted, with the reason.
+        output_dir, output_format: where and how the maps were written.
+        device: the device that ran the pipeline.
+    """
+
+    shard: Shard
+    total: int
+    output_dir: Path
+    output_format: str
+    device: str
+    written: list[str] = field(default_factory=list)
+    seconds: dict[str, float] = field(default_factory=dict)
+    skipped: list[str] = field(default_factory=list)
+    failed: list = field(default_factory=list)  # list[PairFailure]
+    elapsed: float = 0.0
+
+    @property
+    def ok(self) -> bool:
+        return not self.failed
+
+    def summary(self) -> str:
+        """One line: counts, shard, time, where."""
+        shard = f" (shard {self.shard})" if self.shard.count > 1 else ""
+        return (
+            f"{len(self.written)} written, {len(self.skipped)} already there, "
+            f"{len(self.failed)} failed of {self.total} pairs{shard} in {self.elapsed:.1f} s "
+            f"on {self.device} -> {self.output_dir}/"
+        )
+
+
+def _resolve_format(output_format: str, names: Sequence[str]) -> str:
+    if output_format not in OUTPUT_FORMATS:
+        raise InputError(f"expected --format {', '.join(OUTPUT_FORMATS)}, got {output_format!r}")
+    if output_format == "auto":
+        return "kitti" if _is_kitti(names) else "pfm"
+    if output_format == "kitti" and not _is_kitti(names):
+        example = names[0] if names else "none"
+        raise InputError(
+            "--format kitti writes KITTI's submission layout disp_0/NAME_10.png and needs the "
+            f"kitti2012 or kitti2015 dataset, got pairs named like {example!r}; fix by --format "
+            "pfm"
+        )
+    return output_format
+
+
+def predict_dataset(
+    dataset,
+    output_dir: str | Path,
+    *,
+    config: PredictConfig,
+    output_format: str = "auto",
+    shard: Shard | None = None,
+    progress: bool = True,
+    environ: Mapping[str, str] | None = None,
+) -> BatchReport:
+    """Write one disparity map per pair of ``dataset`` (this process's shard of it).
+
+    Pairs whose map already exists are skipped, so a rerun after a kill continues where it
+    stopped; maps are written by :func:`write_atomically`; a pair that cannot be read or is
+    refused by the pipeline (too small, ...) is recorded in the report's ``failed`` and the run
+    goes on.
+
+    Args:
+        dataset: any crfstereo dataset (e.g. ``build_dataset("kitti2015", root)``).
+        output_dir: the folder the maps go to (created).
+        config: pipeline, weights, labels (``None``: each pair's own), device. Under torchrun a
+            CUDA device without an index is ``cuda:LOCAL_RANK``.
+        output_format: ``"kitti"`` (16-bit PNG, ``disp_0/000000_10.png``; KITTI datasets only),
+            ``"pfm"`` (float32), or ``"auto"``: KITTI's layout for KITTI, PFM otherwise. See
+            :func:`output_path`.
+        shard: which share of the name-sorted pairs to run; ``None``: torchrun's
+            ``RANK``/``WORLD_SIZE`` from ``environ``, else all.
+        progress: show a progress bar (stderr).
+        environ: the environment to read torchrun's variables from (default ``os.environ``).
+
+    Returns:
+        :class:`BatchReport`.
+
+    Raises:
+        InputError: problems with the whole run (unknown pipeline, device, format, shard; an
+            empty dataset); never for a single bad pair.
+    """
+    import torch
+    from tqdm.auto import tqdm
+
+    from crfstereo.data.iteration import PAIR_ERRORS, PairFailure, describe_error, load_sample
+    from crfstereo.data.iteration import sample_names as names_of
+
+    started = time.perf_counter()
+    shard, local_rank = resolve_shard(shard, environ)
+    names = names_of(dataset)
+    if not names:
+        raise InputError("the dataset has no pairs to predict; check --root and --split")
+    output_format = _resolve_format(output_format, names)
+    if (
+        output_format == "kitti"
+        and config.max_disparity is not None
+        and config.max_disparity > KITTI_MAX_LABELS
+    ):
+        raise InputError(
+            f"KITTI 16-bit PNGs store disparities below 256 px, got --max-disparity "
+            f"{config.max_disparity}; fix by --max-disparity {KITTI_MAX_LABELS} or --format pfm"
+        )
+    device = _device_for_rank(config.device, local_rank)
+    pipeline = build_pipeline(
+        config.pipeline, weights=config.weights, preset=config.preset, post=config.post
+    ).to(device)
+    output_dir = Path(output_dir)
+    output_dir.mkdir(parents=True, exist_ok=True)
+    index_of = {name: index for index, name in enumerate(names)}
+    mine = shard.select(names)
+    report = BatchReport(
+        shard=shard,
+        total=len(mine),
+        output_dir=output_dir,
+        output_format=output_format,
+        device=str(device),
+    )
+    description = f"predict {shard}" if shard.count > 1 else "predict"
+    bar = tqdm(mine, desc=description, unit="pair", disable=not progress, dynamic_ncols=True)
+    for name in bar:
+        bar.set_postfix_str(name, refresh=False)
+        path = output_path(output_dir, name, output_format)
+        if path.is_file():
+            report.skipped.append(name)
+            continue
+        pair_started = time.perf_counter()
+        sample, failure = load_sample(dataset, index_of[name], name)
+        if failure is None:
+            try:
+                labels = config.max_disparity or sample.max_disparity or DEFAULT_MAX_DISPARITY
+                disparity = predict_disparity(
+                    pipeline, sample.left[None], sample.right[None], labels, device=device
+                )[0, 0].numpy()
+                path.parent.mkdir(parents=True, exist_ok=True)
+                _remove_stale_temporaries(path)
+                write_atomically(path, disparity)
+            except PAIR_ERRORS as error:
+                failure = PairFailure(name, describe_error(error))
+            except torch.OutOfMemoryError as error:
+                failure = PairFailure(name, f"out of memory on {device}: {describe_error(error)}")
+                if device.type == "cuda":
+                    torch.cuda.empty_cache()
+        if failure is not None:
+            report.failed.append(failure)
+            continue
+        report.written.append(name)
+        report.seconds[name] = time.perf_counter() - pair_started
+    bar.close()
+    report.elapsed = time.perf_counter() - started
+    return report
+
+
+def _device_for_rank(name: str | None, local_rank: int | None):
+    from crfstereo.devices import resolve_device
+
+    return resolve_device(name, local_rank=local_rank)

@@ -80,6 +80,22 @@ class MCCNNCostStage(nn.Module):
         self.matching_cost = cost
         self.both_views = both_views
 
+    def minimum_size(self, max_disparity: int):
+        """The smallest image: with the border fix, ``W > n`` (``n`` = half the patch, the
+        columns the fix rewrites from column ``W-1-n``); without it any size."""
+        from crfstereo.pipeline import SizeLimit
+
+        config = getattr(self.matching_cost.network, "config", None)
+        if not getattr(self.matching_cost, "border_fix", False) or config is None:
+            return SizeLimit()
+        patch, columns = config.patch_size, config.border_columns
+        return SizeLimit(
+            1,
+            columns + 1,
+            f"the MC-CNN cost's {patch}x{patch} patch: its border fix rewrites the last {columns} "
+            f"columns from the one before them, so W >= {columns + 1}",
+        )
+
     def forward(self, left: torch.Tensor, right: torch.Tensor, max_disparity: int) -> CostVolume:
         if not self.both_views:
             result = self.matching_cost(left, right, max_disparity)

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from crfstereo.data.iteration import PAIR_ERRORS, PairFailure, describe_error, iter_samples
 from crfstereo.errors import InputError
 from crfstereo.pipeline import available_pipelines, build_pipeline
 
@@ -64,6 +65,8 @@ class TableResult:
     rows: list[TableRow]
     means: list[dict[str, float]]
     pairs: list[dict[str, object]] = field(default_factory=list)
+    # Pairs left out (unreadable, or refused by a pipeline), with the reason.
+    failed: list[PairFailure] = field(default_factory=list)
 
 
 def _select_rows(pipelines: Sequence[str] | None) -> list[TableRow]:
@@ -114,10 +117,9 @@ def run_table(
     """
     from tqdm.auto import tqdm
 
-    from crfstereo.metrics import disparity_metrics
-    from crfstereo.predict import predict_disparity
-    from crfstereo.visualize import colorize_disparity, error_map, save_png
+    from crfstereo.devices import resolve_device
 
+    device = resolve_device(device)  # an unusable --device fails before any network loads
     rows = _select_rows(pipelines)
     if not rows:
         raise InputError("no table pipeline is available in this installation")
@@ -135,47 +137,29 @@ def run_table(
     }
     per_row: dict[str, list[dict[str, float]]] = {row.key: [] for row in rows}
     pairs: list[dict[str, object]] = []
-    indices = [i for i in range(len(dataset))]
-    bar = tqdm(total=len(indices) * len(rows), disable=not progress, desc="table", unit="run")
-    for index in indices:
-        sample = dataset[index]
-        if sample.disparity is None:
-            continue
-        labels = max_disparity or sample.max_disparity or 228
-        labels = min(labels, sample.left.shape[-1] - 1)
-        truth = sample.disparity[0].numpy()
-        valid = sample.valid_mask[0].numpy()
-        slug = _slug(sample.name)
-        save_png(images / f"{slug}_left.png", _to_rgb(sample.left))
-        pair_entry: dict[str, object] = {"name": sample.name, "max_disparity": labels, "rows": {}}
-        for row in rows:
-            bar.set_postfix_str(f"{sample.name} {row.key}")
-            start = time.perf_counter()
-            disparity = predict_disparity(
-                built[row.key], sample.left[None], sample.right[None], labels, device=device
-            )[0, 0].numpy()
-            seconds = time.perf_counter() - start
-            metrics = disparity_metrics(disparity, truth, valid, max_disparity=labels)
-            scores = {
-                "bad3": metrics.bad3,
-                "bad1": metrics.bad1,
-                "d1": metrics.d1,
-                "epe": metrics.epe,
-                "seconds": seconds,
-            }
-            per_row[row.key].append(scores)
-            pair_entry["rows"][row.key] = scores
-            save_png(
-                images / f"{slug}_{_slug(row.key)}_disparity.png",
-                colorize_disparity(disparity, max_disparity=labels),
-            )
-            save_png(
-                images / f"{slug}_{_slug(row.key)}_error.png", error_map(disparity, truth, valid)
-            )
-            bar.update(1)
-        pairs.append(pair_entry)
+    failed: list[PairFailure] = []
+    bar = tqdm(total=len(dataset), disable=not progress, desc="table", unit="pair")
+    for name, sample, failure in iter_samples(dataset):
+        if failure is None and sample.disparity is not None:
+            try:
+                pair_entry, maps = _run_pair(sample, rows, built, max_disparity, device, bar)
+            except PAIR_ERRORS as error:
+                failure = PairFailure(name, describe_error(error))
+            else:
+                # Scores and images are kept only when every row ran, so all rows average
+                # over the same pairs.
+                _save_pair_images(images, sample, rows, maps, int(pair_entry["max_disparity"]))
+                for row in rows:
+                    per_row[row.key].append(pair_entry["rows"][row.key])
+                pairs.append(pair_entry)
+        if failure is not None:
+            failed.append(failure)
+        bar.update(1)
     bar.close()
     if not pairs:
+        if failed:
+            reasons = "; ".join(f"{failure.name}: {failure.reason}" for failure in failed[:3])
+            raise InputError(f"no pair could be run ({len(failed)} failed: {reasons})")
         raise InputError("the dataset has no pairs with ground truth; the table needs them")
     means = [
         {
@@ -184,10 +168,56 @@ def run_table(
         }
         for row in rows
     ]
-    result = TableResult(rows=rows, means=means, pairs=pairs)
+    result = TableResult(rows=rows, means=means, pairs=pairs, failed=failed)
     _write_crf_figures(built.values(), images)
     _write_outputs(result, output)
     return result
+
+
+def _run_pair(sample, rows, built, max_disparity, device, bar):
+    """Every row on one pair -> ``(pair entry with scores, {row key: disparity})``."""
+    from crfstereo.metrics import disparity_metrics
+    from crfstereo.predict import predict_disparity
+
+    labels = max_disparity or sample.max_disparity or 228
+    labels = min(labels, sample.left.shape[-1] - 1)
+    truth = sample.disparity[0].numpy()
+    valid = sample.valid_mask[0].numpy()
+    pair_entry: dict[str, object] = {"name": sample.name, "max_disparity": labels, "rows": {}}
+    maps = {}
+    for row in rows:
+        bar.set_postfix_str(f"{sample.name} {row.key}")
+        start = time.perf_counter()
+        disparity = predict_disparity(
+            built[row.key], sample.left[None], sample.right[None], labels, device=device
+        )[0, 0].numpy()
+        seconds = time.perf_counter() - start
+        metrics = disparity_metrics(disparity, truth, valid, max_disparity=labels)
+        pair_entry["rows"][row.key] = {
+            "bad3": metrics.bad3,
+            "bad1": metrics.bad1,
+            "d1": metrics.d1,
+            "epe": metrics.epe,
+            "seconds": seconds,
+        }
+        maps[row.key] = disparity
+    return pair_entry, maps
+
+
+def _save_pair_images(images: Path, sample, rows, maps, labels: int) -> None:
+    from crfstereo.visualize import colorize_disparity, error_map, save_png
+
+    slug = _slug(sample.name)
+    truth = sample.disparity[0].numpy()
+    valid = sample.valid_mask[0].numpy()
+    save_png(images / f"{slug}_left.png", _to_rgb(sample.left))
+    for row in rows:
+        disparity = maps[row.key]
+        save_png(
+            images / f"{slug}_{_slug(row.key)}_disparity.png",
+            colorize_disparity(disparity, max_disparity=labels),
+        )
+        save_png(images / f"{slug}_{_slug(row.key)}_error.png", error_map(disparity, truth, valid))
 
 
 def _crf_of(pipeline) -> tuple[torch.nn.Module, str] | None:
@@ -229,7 +259,12 @@ def _write_outputs(result: TableResult, output: Path) -> None:
             writer.writerow({key: record[key] for key in CSV_COLUMNS})
     (output / "table.json").write_text(
         json.dumps(
-            {"rows": records, "pairs": result.pairs, "cli": [asdict(row) for row in result.rows]},
+            {
+                "rows": records,
+                "pairs": result.pairs,
+                "failed": [asdict(failure) for failure in result.failed],
+                "cli": [asdict(row) for row in result.rows],
+            },
             indent=2,
         )
     )
@@ -244,6 +279,9 @@ def _write_outputs(result: TableResult, output: Path) -> None:
             "| {pipeline} | {post} | {bad3:.2f} | {bad1:.2f} | {d1:.2f} | {epe:.3f} | "
             "{seconds:.1f} |".format(**record)
         )
+    if result.failed:
+        lines += ["", f"{len(result.failed)} pairs failed and are not counted:"]
+        lines += [f"- {failure.name}: {failure.reason}" for failure in result.failed]
     (output / "table.md").write_text("\n".join(lines) + "\n")
     _write_html(result, records, output)
 

@@ -117,6 +117,12 @@ class PairDataset(Dataset):
         """Pair names (without the dataset prefix), in item order."""
         return [pair.name for pair in self.pairs]
 
+    @property
+    def sample_names(self) -> list[str]:
+        """The names the samples will carry (``prefix/name``), in item order, without reading
+        any file."""
+        return [f"{self.prefix}/{pair.name}" for pair in self.pairs]
+
     def __len__(self) -> int:
         return len(self.pairs)
 

@@ -670,6 +670,11 @@ class SyntheticStereo(Dataset):
     def __len__(self) -> int:
         return self.num_samples
 
+    @property
+    def sample_names(self) -> list[str]:
+        """The names of the items, in order, without rendering them."""
+        return [f"synthetic/{self.seed}/{index:06d}" for index in range(self.num_samples)]
+
     def pair(self, index: int) -> SyntheticPair:
         """The NumPy :class:`SyntheticPair` behind item ``index`` (with right-view GT, scene)."""
         if not -self.num_samples <= index < self.num_samples:
