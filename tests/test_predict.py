@@ -82,7 +82,8 @@ def test_pfm_layout_for_other_datasets_and_evaluate_finds_it(tmp_path, capsys):
         dataset, tmp_path / "out", config=CENSUS, progress=False, environ=NO_TORCHRUN
     )
     assert report.ok and report.output_format == "pfm"
-    assert sorted(path.name for path in (tmp_path / "out").iterdir()) == ["pairs_a.pfm", "pairs_b.pfm"]
+    written = sorted(path.name for path in (tmp_path / "out").iterdir())
+    assert written == ["pairs_a.pfm", "pairs_b.pfm"]
     assert read_pfm(tmp_path / "out" / "pairs_a.pfm").shape == (24, 32)
     with pytest.raises(InputError, match="--format kitti .* needs the kitti2012 or kitti2015"):
         predict_dataset(dataset, tmp_path / "k", config=CENSUS, output_format="kitti")
@@ -287,7 +288,10 @@ def test_kitti_format_refuses_labels_a_png_cannot_hold(tmp_path):
         (["l.png", "r.png", "--dataset", "kitti2015", "--output-dir", "o"], "LEFT, RIGHT"),
         (["l.png"], "expected LEFT RIGHT --output"),
         (["--dataset", "nope", "--root", "R", "--output-dir", "o"], "unknown dataset"),
-        (["--dataset", "kitti2015", "--root", "R", "--output-dir", "o", "--shard", "3/2"], "0 <= I"),
+        (
+            ["--dataset", "kitti2015", "--root", "R", "--output-dir", "o", "--shard", "3/2"],
+            "0 <= I",
+        ),  # fmt: skip
     ],
 )
 def test_predict_cli_misuse_gives_one_line_errors(tmp_path, capsys, arguments, message):
