@@ -185,3 +185,66 @@ def test_shipped_dispnet_beats_a_constant_guess_on_synthetic_pairs():
         ours.append(disparity_metrics(disparity[0], truth, valid).bad3)
         constant.append(disparity_metrics(guess, truth, valid).bad3)
     assert sum(ours) < 0.75 * sum(constant), (ours, constant)
+
+
+# The smallest image each pipeline accepts (found by trying, see docs/conventions.md): MC-CNN's
+# border fix needs W >= 5 (4-layer network, 9x9 patch), OpenCV SGBM W > numDisparities (D rounded
+# up to a multiple of 16), census and DispNetCorr1D only W > D.
+SMALLEST = {
+    "wta": (1, 5),
+    "sgm": (1, 5),
+    "crf": (1, 5),
+    "crf-sgm": (1, 5),
+    "census": (1, 3),
+    "dispnet": (1, 3),
+    "opencv-sgbm": (1, 17),
+}
+
+
+def test_every_pipeline_has_a_stated_smallest_image():
+    assert sorted(SMALLEST) == sorted(available_pipelines())
+
+
+@pytest.mark.parametrize("post", [True, False])
+@pytest.mark.parametrize("name", available_pipelines())
+def test_smallest_image_runs_and_one_pixel_less_is_refused_in_user_terms(name, post):
+    """At D = 2 each pipeline runs on its stated minimum and refuses one column less with an
+    "expected images of at least ..." (or the max-disparity) message, never an internal one."""
+    height, width = SMALLEST[name]
+    pipeline = build_pipeline(name, post=post)
+    generator = torch.Generator().manual_seed(0)
+    left = torch.rand(1, 3, height, width, generator=generator)
+    with torch.no_grad():
+        disparity = pipeline(left, left.roll(-1, -1), 2)
+    assert disparity.shape == (1, 1, height, width) and torch.isfinite(disparity).all()
+    narrow = left[..., : width - 1]
+    expected = "max-disparity < image width" if width == 3 else "expected images of at least"
+    with pytest.raises(InputError, match=expected) as error:
+        pipeline(narrow, narrow, 2)
+    assert "num_columns" not in str(error.value)
+    if width > 3:
+        assert f"1 x {width} pixels (H x W) for the {name} pipeline" in str(error.value)
+
+
+def test_three_by_three_crf_pair_says_what_mccnn_needs():
+    pair = torch.rand(1, 3, 3, 3, generator=torch.Generator().manual_seed(0))
+    with pytest.raises(InputError) as error:
+        build_pipeline("crf")(pair, pair, 2)
+    message = str(error.value)
+    assert "at least 1 x 5 pixels (H x W) for the crf pipeline" in message
+    assert "9x9 patch" in message and "got 3 x 3" in message
+
+
+def test_middlebury_mccnn_needs_one_column_more():
+    pipeline = build_pipeline("wta", weights="mccnn-fast-middlebury")
+    assert pipeline.minimum_size(2).width == 6  # 5 layers: 11x11 patch, border fix of 5 columns
+
+
+def test_opencv_limit_follows_max_disparity():
+    if "opencv-sgbm" not in available_pipelines():
+        pytest.skip("opencv-python-headless is not installed (dev extra)")
+    pipeline = build_pipeline("opencv-sgbm")
+    assert [pipeline.minimum_size(d).width for d in (1, 16, 17, 32, 33)] == [17, 17, 33, 33, 49]
+    left = torch.rand(1, 3, 8, 32, generator=torch.Generator().manual_seed(0))
+    with pytest.raises(InputError, match="rounded up to a multiple of 16 = 32"):
+        pipeline(left, left, 17)  # OpenCV itself would fail (or crash) here

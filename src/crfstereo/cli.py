@@ -116,7 +116,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         print(
             f"mean over {len(report['pairs'])} images: bad1 {mean['bad1']:.2f} %  "
             f"bad3 {mean['bad3']:.2f} %  D1 {mean['d1']:.2f} %  EPE {mean['epe']:.3f} px"
-            + (f"  ({len(failed)} pairs failed, not counted)" if failed else "")
+            + (f"  ({len(failed)} failed, not counted)" if failed else "")
         )
     else:
         print(f"no pair could be scored ({len(failed)} failed)")
@@ -176,6 +176,7 @@ def _predict_dataset(args: argparse.Namespace, config) -> int:
     import signal
 
     from crfstereo.data import build_dataset
+    from crfstereo.devices import resolve_device
     from crfstereo.predict import parse_shard, predict_dataset
 
     single = [
@@ -196,6 +197,7 @@ def _predict_dataset(args: argparse.Namespace, config) -> int:
     if args.output_dir is None:
         raise InputError("--dataset needs --output-dir OUT, the folder the maps go to")
     shard = parse_shard(args.shard) if args.shard is not None else None
+    resolve_device(args.device)  # fail on an unusable --device before reading the dataset
     options = {"split": args.split} if args.split else {}
     dataset = build_dataset(args.dataset, args.root, **options)
 
@@ -280,8 +282,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 def _cmd_table(args: argparse.Namespace) -> int:
     from crfstereo.data import build_dataset
+    from crfstereo.devices import resolve_device
     from crfstereo.table import run_table
 
+    resolve_device(args.device)  # fail on an unusable --device before reading the dataset
     options = {"split": args.split} if args.split else {}
     dataset = build_dataset(args.dataset, args.root, **options)
     pipelines = args.pipelines.split(",") if args.pipelines else None

@@ -280,7 +280,7 @@ def _write_outputs(result: TableResult, output: Path) -> None:
             "{seconds:.1f} |".format(**record)
         )
     if result.failed:
-        lines += ["", f"{len(result.failed)} pairs failed and are not counted:"]
+        lines += ["", f"Failed and not counted ({len(result.failed)}):"]
         lines += [f"- {failure.name}: {failure.reason}" for failure in result.failed]
     (output / "table.md").write_text("\n".join(lines) + "\n")
     _write_html(result, records, output)
