@@ -214,3 +214,24 @@ def test_reuse_memory_flag_reaches_the_benchmark_children(capsys):
     assert result["reuse_memory"] is True and result["seconds"] > 0
     glibc = sys.platform.startswith("linux") and platform.libc_ver()[0] == "glibc"
     assert result["reuse_memory_applied"] is glibc
+
+
+def test_predict_default_max_disparity_on_a_narrow_pair_says_what_to_pass(tmp_path, capsys):
+    left, right = _pair_files(tmp_path)  # 48 columns, below the default 128 labels
+    code = main(["predict", str(left), str(right), "--output", str(tmp_path / "o.pfm"),
+                 "--pipeline", "census"])  # fmt: skip
+    error = capsys.readouterr().err
+    assert code == 2 and "default of 128 disparity labels" in error and "D < 48" in error
+
+
+@pytest.mark.parametrize(
+    ("output", "extra", "message"),
+    [("DIR", [], "is a folder"), ("o.pfm", ["--color", "c.jpg"], "colour map path ending in .png")],
+)
+def test_predict_output_paths_that_cannot_work(tmp_path, capsys, output, extra, message):
+    left, right = _pair_files(tmp_path)
+    output = str(tmp_path) if output == "DIR" else str(tmp_path / output)
+    code = main(["predict", str(left), str(right), "--output", output, "--pipeline", "census",
+                 "--max-disparity", "8", *extra])  # fmt: skip
+    error = capsys.readouterr().err
+    assert code == 2 and message in error and len(error.strip().splitlines()) == 1

@@ -299,3 +299,25 @@ def test_predict_cli_misuse_gives_one_line_errors(tmp_path, capsys, arguments, m
     code = main(["predict", *arguments, "--pipeline", "census"])
     error = capsys.readouterr().err
     assert code == 2 and message in error and len(error.strip().splitlines()) == 1, error
+
+
+def test_output_dir_that_is_a_file(tmp_path, capsys):
+    root = _kitti_tree(tmp_path / "kitti", count=1)
+    (tmp_path / "taken").write_text("x")
+    code = main(["predict", "--dataset", "kitti2015", "--root", str(root), "--output-dir",
+                 str(tmp_path / "taken" / "sub"), "--pipeline", "census"])  # fmt: skip
+    error = capsys.readouterr().err
+    assert code == 2 and "is a file" in error and len(error.strip().splitlines()) == 1
+
+
+def test_ctrl_c_is_one_line_and_a_rerun_continues(tmp_path, capsys, monkeypatch):
+    root = _kitti_tree(tmp_path / "kitti", count=1)
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(predict_module, "predict_dataset", interrupted)
+    code = main(["predict", "--dataset", "kitti2015", "--root", str(root), "--output-dir",
+                 str(tmp_path / "out"), "--pipeline", "census"])  # fmt: skip
+    error = capsys.readouterr().err
+    assert code == 130 and error.strip() == "crfstereo: interrupted"

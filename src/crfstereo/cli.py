@@ -813,6 +813,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             )
     try:
         return args.handler(args)
+    except KeyboardInterrupt:
+        # Ctrl-C: files are written atomically, so a rerun continues (predict --dataset).
+        print("crfstereo: interrupted", file=sys.stderr)
+        return 130
     except InputError as error:
         print(f"crfstereo: error: {error}", file=sys.stderr)
         return 2

@@ -137,14 +137,16 @@ def predict_files(
     from crfstereo.io import read_image, write_disparity
 
     output_path = Path(output_path)
-    if output_path.suffix.lower() not in (".pfm", ".png"):
-        raise InputError(f"expected an output path ending in .pfm or .png, got '{output_path}'")
     if output_path.is_dir():
         raise InputError(
             f"--output '{output_path}' is a folder; expected a file name such as "
             f"'{output_path / 'disparity.pfm'}' (for a whole dataset use --dataset with "
             "--output-dir)"
         )
+    if output_path.suffix.lower() not in (".pfm", ".png"):
+        raise InputError(f"expected an output path ending in .pfm or .png, got '{output_path}'")
+    if color_path is not None and Path(color_path).suffix.lower() != ".png":
+        raise InputError(f"expected a colour map path ending in .png, got '{color_path}'")
     _device(config.device)  # an unusable --device fails before the network is loaded
     # Build first: an unknown pipeline or weights name fails before any file is read.
     pipeline = build_pipeline(
@@ -158,6 +160,12 @@ def predict_files(
             f"{tuple(right.shape[-2:])}; a rectified pair has one size"
         )
     labels = config.max_disparity or DEFAULT_MAX_DISPARITY
+    if config.max_disparity is None and left.shape[-1] <= labels:
+        raise InputError(
+            f"the default of {labels} disparity labels needs images wider than {labels} pixels, "
+            f"got width {left.shape[-1]}; fix by --max-disparity D with D < {left.shape[-1]} "
+            "(the largest disparity you expect, plus one)"
+        )
     disparity = predict_disparity(pipeline, left, right, labels, device=config.device)[0, 0].numpy()
     output_path.parent.mkdir(parents=True, exist_ok=True)
     write_disparity(output_path, disparity)
@@ -337,7 +345,8 @@ class BatchReport:
         shard = f" (shard {self.shard})" if self.shard.count > 1 else ""
         return (
             f"{len(self.written)} written, {len(self.skipped)} already there, "
-            f"{len(self.failed)} failed of {self.total} pairs{shard} in {self.elapsed:.1f} s "
+            f"{len(self.failed)} failed of {_plural(self.total, 'pair')}{shard} in "
+            f"{self.elapsed:.1f} s "
             f"on {self.device} -> {self.output_dir}/"
         )
 
@@ -419,8 +428,7 @@ def predict_dataset(
     pipeline = build_pipeline(
         config.pipeline, weights=config.weights, preset=config.preset, post=config.post
     ).to(device)
-    output_dir = Path(output_dir)
-    output_dir.mkdir(parents=True, exist_ok=True)
+    output_dir = _output_folder(output_dir)
     index_of = {name: index for index, name in enumerate(names)}
     mine = shard.select(names)
     report = BatchReport(
@@ -463,6 +471,23 @@ def predict_dataset(
     bar.close()
     report.elapsed = time.perf_counter() - started
     return report
+
+
+def _output_folder(path: str | Path) -> Path:
+    """``path`` as a folder, created when missing; a file there is a user error."""
+    path = Path(path)
+    blocker = next((part for part in (path, *path.parents) if part.is_file()), None)
+    if blocker is not None:
+        raise InputError(
+            f"expected an output folder at '{path}', but '{blocker}' is a file; fix by choosing "
+            "another --output-dir (missing folders are created)"
+        )
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def _plural(count: int, word: str) -> str:
+    return f"{count} {word}{'' if count == 1 else 's'}"
 
 
 def _device_for_rank(name: str | None, local_rank: int | None):

@@ -124,6 +124,11 @@ def run_table(
     if not rows:
         raise InputError("no table pipeline is available in this installation")
     output = Path(output)
+    if output.is_file():
+        raise InputError(
+            f"expected an output folder at '{output}', got a file; fix by choosing another "
+            "--output (missing folders are created)"
+        )
     images = output / "images"
     images.mkdir(parents=True, exist_ok=True)
     built = {
