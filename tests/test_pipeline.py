@@ -187,7 +187,7 @@ def test_shipped_dispnet_beats_a_constant_guess_on_synthetic_pairs():
     assert sum(ours) < 0.75 * sum(constant), (ours, constant)
 
 
-# The smallest image each pipeline accepts (found by trying, see docs/conventions.md): MC-CNN's
+# The smallest image each pipeline accepts (found by trying, see docs/predict.md): MC-CNN's
 # border fix needs W >= 5 (4-layer network, 9x9 patch), OpenCV SGBM W > numDisparities (D rounded
 # up to a multiple of 16), census and DispNetCorr1D only W > D.
 SMALLEST = {

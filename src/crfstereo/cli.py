@@ -562,7 +562,9 @@ def build_parser() -> argparse.ArgumentParser:
         "evaluate",
         help="score a folder of predictions over a dataset",
         description="Score DIR/NAME.(pfm|png) predictions (NAME = the pair's name, its name with "
-        "'/' as '_', or its last component) over every pair of a dataset.",
+        "'/' as '_', or its last component; also DIR/disp_0/, KITTI's layout) over every pair of "
+        "a dataset. Pairs that cannot be scored (unreadable, no or a wrong-size prediction) are "
+        "listed at the end and left out of the means; the exit status is then 1.",
     )
     evaluate.add_argument("--dataset", required=True, help="dataset name, e.g. kitti2015")
     evaluate.add_argument("--root", required=True, help="dataset root folder")
@@ -606,7 +608,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--max-disparity",
         type=_positive_int,
         help="number of disparity labels D, searching 0..D-1 (default 128 for one pair; with "
-        "--dataset each pair's own: KITTI 228, FlyingThings3D 256, Middlebury ndisp, else 128)",
+        "--dataset each pair's own: KITTI 228, FlyingThings3D 256, Middlebury its reader's "
+        "(2014: ndisp), else 128)",
     )
     predict.add_argument(
         "--pipeline",
@@ -741,7 +744,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="the paper's Table 1 on a dataset: every pipeline, with and without post-processing",
         description="Runs MC-CNN-SGM, MC-CNN-CRF, MC-CNN-CRF-SGM (with and without "
         "post-processing), DispNetCorr1D, OpenCV StereoSGBM and the census baseline (those "
-        "installed) on the same pairs; writes table.md, table.csv, table.json, report.html.",
+        "installed) on the same pairs; writes table.md, table.csv, table.json, report.html. A "
+        "pair that cannot be read or that a row refuses is left out of every row, listed at the "
+        "end and in table.md/table.json; the exit status is then 1.",
     )
     table.add_argument("--dataset", required=True, help="dataset name, e.g. kitti2015, folder")
     table.add_argument("--root", help="dataset root folder (not needed for synthetic)")
