@@ -235,3 +235,13 @@ def test_predict_output_paths_that_cannot_work(tmp_path, capsys, output, extra, 
                  "--max-disparity", "8", *extra])  # fmt: skip
     error = capsys.readouterr().err
     assert code == 2 and message in error and len(error.strip().splitlines()) == 1
+
+
+def test_output_below_a_file_says_a_file_is_in_the_way(tmp_path, capsys):
+    left, right = _pair_files(tmp_path)
+    (tmp_path / "taken").write_text("x")
+    code = main(["predict", str(left), str(right), "--output", str(tmp_path / "taken" / "o.pfm"),
+                 "--pipeline", "census", "--max-disparity", "8"])  # fmt: skip
+    error = capsys.readouterr().err
+    assert code == 2 and "a file of that name (or above it) is in the way" in error
+    assert len(error.strip().splitlines()) == 1

@@ -12,7 +12,7 @@ def test_auto_and_none_pick_cuda_when_available_else_cpu():
     expected = "cuda" if torch.cuda.is_available() else "cpu"
     assert resolve_device("auto").type == expected
     assert resolve_device(None).type == expected
-    assert resolve_device("cpu") == torch.device("cpu")
+    assert resolve_device("cpu") == torch.device("cpu") == resolve_device(" CPU ")
     assert available_devices()[0] == "cpu"
 
 

@@ -825,6 +825,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     except InputError as error:
         print(f"crfstereo: error: {error}", file=sys.stderr)
         return 2
+    except (FileExistsError, NotADirectoryError) as error:
+        # mkdir where a file is in the way (e.g. --output FILE/x.pfm, --output FILE for a folder)
+        print(
+            f"crfstereo: error: cannot create the folder '{error.filename}': a file of that name "
+            "(or above it) is in the way; fix by choosing another output path",
+            file=sys.stderr,
+        )
+        return 2
     except OSError as error:
         if error.filename is None:
             raise

@@ -57,11 +57,13 @@ def resolve_device(
         InputError: an unknown device string, or a device that does not exist on this machine;
             the message lists the ones that do.
     """
-    if name is None or (isinstance(name, str) and name.strip().lower() == AUTO):
+    if isinstance(name, str):
+        name = name.strip().lower()  # "CPU", " cuda:0" as the user typed them
+    if name is None or name == AUTO:
         name = "cuda" if torch.cuda.is_available() else "cpu"
     exist = ", ".join(available_devices())
     try:
-        device = torch.device(name.strip() if isinstance(name, str) else name)
+        device = torch.device(name)
     except (RuntimeError, TypeError):
         raise InputError(
             f"expected --device auto, cpu, cuda, cuda:N or mps, got {str(name)!r}; devices that "
