@@ -321,3 +321,11 @@ def test_ctrl_c_is_one_line_and_a_rerun_continues(tmp_path, capsys, monkeypatch)
                  str(tmp_path / "out"), "--pipeline", "census"])  # fmt: skip
     error = capsys.readouterr().err
     assert code == 130 and error.strip() == "crfstereo: interrupted"
+
+
+def test_two_pairs_with_one_name_are_refused(tmp_path):
+    root = _folder_tree(tmp_path / "pairs", ["a"])
+    left, right = _texture(9)
+    Image.fromarray(left).save(root / "left" / "a.jpg")
+    with pytest.raises(InputError, match="several named pairs/a"):
+        predict_dataset(build_dataset("folder", root), tmp_path / "out", config=CENSUS)

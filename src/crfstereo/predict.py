@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import time
+from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -414,6 +415,13 @@ def predict_dataset(
     names = names_of(dataset)
     if not names:
         raise InputError("the dataset has no pairs to predict; check --root and --split")
+    repeated = sorted(name for name, count in Counter(names).items() if count > 1)
+    if repeated:
+        raise InputError(
+            f"expected one pair per name, got several named {', '.join(repeated[:3])} (e.g. "
+            "left/NAME.png and left/NAME.jpg); their maps would overwrite each other, fix by "
+            "renaming or removing one"
+        )
     output_format = _resolve_format(output_format, names)
     if (
         output_format == "kitti"
@@ -425,6 +433,8 @@ def predict_dataset(
             f"{config.max_disparity}; fix by --max-disparity {KITTI_MAX_LABELS} or --format pfm"
         )
     device = _device_for_rank(config.device, local_rank)
+    if device.type == "cuda":
+        torch.cuda.set_device(device)  # tensors made without an index land on this GPU too
     pipeline = build_pipeline(
         config.pipeline, weights=config.weights, preset=config.preset, post=config.post
     ).to(device)
