@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from crfstereo.devices import resolve_device
 from crfstereo.errors import InputError
 from crfstereo.pipeline import StereoPipeline, build_pipeline, check_pair, minimum_image_size
 from crfstereo.sharding import Shard, parse_shard, resolve_shard, shard_from_environment
@@ -87,8 +88,6 @@ def array_to_batch(image: np.ndarray) -> torch.Tensor:
 
 
 def _device(name: str | torch.device | None) -> torch.device:
-    from crfstereo.devices import resolve_device
-
     return resolve_device(name)
 
 
@@ -184,6 +183,8 @@ OUTPUT_FORMATS = ("auto", "kitti", "pfm")
 KITTI_PREFIXES = ("kitti2012/", "kitti2015/")
 # A KITTI 16-bit PNG stores d * 256 in 16 bits: disparities up to 255.996 px.
 KITTI_MAX_LABELS = 256
+# A GPU out of memory on one large pair is that pair's failure (torch < 2.5: the CUDA class).
+_OUT_OF_MEMORY = getattr(torch, "OutOfMemoryError", torch.cuda.OutOfMemoryError)
 
 
 def _is_kitti(names: Sequence[str]) -> bool:
@@ -268,8 +269,7 @@ class BatchReport:
         return (
             f"{len(self.written)} written, {len(self.skipped)} already there, "
             f"{len(self.failed)} failed of {_plural(self.total, 'pair')}{shard} in "
-            f"{self.elapsed:.1f} s "
-            f"on {self.device} -> {self.output_dir}/"
+            f"{self.elapsed:.1f} s on {self.device} -> {self.output_dir}/"
         )
 
 
@@ -325,7 +325,6 @@ def predict_dataset(
         InputError: problems with the whole run (unknown pipeline, device, format, shard; an
             empty dataset); never for a single bad pair.
     """
-    import torch
     from tqdm.auto import tqdm
 
     from crfstereo.data.iteration import PAIR_ERRORS, PairFailure, describe_error, load_sample
@@ -353,13 +352,13 @@ def predict_dataset(
             f"KITTI 16-bit PNGs store disparities below 256 px, got --max-disparity "
             f"{config.max_disparity}; fix by --max-disparity {KITTI_MAX_LABELS} or --format pfm"
         )
-    device = _device_for_rank(config.device, local_rank)
+    device = resolve_device(config.device, local_rank=local_rank)
+    output_dir = _output_folder(output_dir)
     if device.type == "cuda":
         torch.cuda.set_device(device)  # tensors made without an index land on this GPU too
     pipeline = build_pipeline(
         config.pipeline, weights=config.weights, preset=config.preset, post=config.post
     ).to(device)
-    output_dir = _output_folder(output_dir)
     index_of = {name: index for index, name in enumerate(names)}
     mine = shard.select(names)
     report = BatchReport(
@@ -390,7 +389,7 @@ def predict_dataset(
                 write_atomically(path, disparity)
             except PAIR_ERRORS as error:
                 failure = PairFailure(name, describe_error(error))
-            except torch.OutOfMemoryError as error:
+            except _OUT_OF_MEMORY as error:
                 failure = PairFailure(name, f"out of memory on {device}: {describe_error(error)}")
                 if device.type == "cuda":
                     torch.cuda.empty_cache()
@@ -419,9 +418,3 @@ def _output_folder(path: str | Path) -> Path:
 
 def _plural(count: int, word: str) -> str:
     return f"{count} {word}{'' if count == 1 else 's'}"
-
-
-def _device_for_rank(name: str | None, local_rank: int | None):
-    from crfstereo.devices import resolve_device
-
-    return resolve_device(name, local_rank=local_rank)
