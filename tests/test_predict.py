@@ -119,11 +119,16 @@ def test_a_pair_the_pipeline_refuses_is_reported_too(tmp_path):
 
 
 def test_rerun_writes_only_what_is_missing(tmp_path, monkeypatch):
-    dataset = build_dataset("kitti2015", _kitti_tree(tmp_path / "kitti", count=4))
+    """Run; delete two maps and corrupt one of those pairs' inputs; rerun: the other deleted map
+    is written again, the corrupt pair is reported, the maps still there are not touched."""
+    root = _kitti_tree(tmp_path / "kitti", count=4)
+    dataset = build_dataset("kitti2015", root)
     output = tmp_path / "out"
     first = predict_dataset(dataset, output, config=CENSUS, progress=False, environ=NO_TORCHRUN)
     assert len(first.written) == 4
     (output / "disp_0" / "000002_10.png").unlink()
+    (output / "disp_0" / "000003_10.png").unlink()
+    _corrupt(root / "training" / "image_2" / "000003_10.png")
     before = {path.name: path.stat().st_mtime_ns for path in (output / "disp_0").iterdir()}
     predicted = []
     original = predict_module.predict_disparity
@@ -134,8 +139,11 @@ def test_rerun_writes_only_what_is_missing(tmp_path, monkeypatch):
     )
     second = predict_dataset(dataset, output, config=CENSUS, progress=False, environ=NO_TORCHRUN)
     assert second.written == ["kitti2015/000002_10"] and len(predicted) == 1
-    assert sorted(second.skipped) == [f"kitti2015/{i:06d}_10" for i in (0, 1, 3)]
+    assert sorted(second.skipped) == ["kitti2015/000000_10", "kitti2015/000001_10"]
+    assert [failure.name for failure in second.failed] == ["kitti2015/000003_10"]
+    assert "image_2/000003_10.png" in second.failed[0].reason
     after = {path.name: path.stat().st_mtime_ns for path in (output / "disp_0").iterdir()}
+    assert sorted(after) == ["000000_10.png", "000001_10.png", "000002_10.png"]
     assert all(after[name] == stamp for name, stamp in before.items())  # untouched
 
 
