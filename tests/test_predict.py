@@ -67,9 +67,14 @@ def test_kitti_layout_round_trips_through_the_kitti_reader(tmp_path):
     disparity, valid = read_kitti_disparity(tmp_path / "out" / "disp_0" / "000001_10.png")
     assert disparity.shape == (24, 32) and valid.all()  # dense map, every pixel written
     assert (np.abs(disparity[4:-4, 10:-4] - SHIFT) < 0.5).mean() > 0.95
-    # 16-bit PNG, d * 256: the values are what the pipeline gave, to 1/256 px
+    # 16-bit PNG, d * 256: the values are what the pipeline gives, to half of 1/256 px
     image = Image.open(tmp_path / "out" / "disp_0" / "000001_10.png")
     assert image.mode in ("I;16", "I") and np.asarray(image).max() > 255
+    sample = dataset[1]
+    expected = predict_module.predict_disparity(
+        predict_module.build_pipeline("census"), sample.left[None], sample.right[None], 8
+    )[0, 0].numpy()
+    assert np.abs(disparity - np.maximum(expected, 1 / 256)).max() <= 0.5 / 256 + 1e-6
 
 
 def test_pfm_layout_for_other_datasets_and_evaluate_finds_it(tmp_path, capsys):
