@@ -21,7 +21,10 @@ def main() -> None:
     parser.add_argument("--no-backward", action="store_true")
     parser.add_argument("--no-peer", action="store_true", help="skip pydensecrf2")
     parser.add_argument("--device", default="cpu")
-    parser.add_argument("--bilateral-filter", default="permutohedral-onepass")
+    parser.add_argument("--bilateral-filter", default=None, help="default: the config's")
+    parser.add_argument("--config", default="paper", choices=["paper", "shipped"])
+    parser.add_argument("--engine", default="auto", choices=["auto", "numba", "torch"])
+    parser.add_argument("--threads", type=int, default=None, help="default: the cores we may use")
     parser.add_argument("--spatial-filter", default="separable")
     parser.add_argument("--compatibility", default="full", choices=["full", "toeplitz"])
     parser.add_argument("--output", type=Path, default=None, help="JSON file (default: stdout)")
@@ -40,6 +43,9 @@ def main() -> None:
         spatial_filter=args.spatial_filter,
         compatibility=args.compatibility,
         reuse_memory=args.reuse_memory,
+        config=args.config,
+        engine=args.engine,
+        threads=args.threads,
     )
     text = json.dumps(result, indent=2)
     if args.output is None:

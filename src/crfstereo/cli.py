@@ -258,8 +258,13 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             num_iterations=args.iterations,
             image=args.image,
             repeats=args.repeats,
+            backward=not args.no_backward,
             compare_pydensecrf=not args.no_peer,
             reuse_memory=args.reuse_memory,
+            config=args.config,
+            engine=args.engine,
+            bilateral_filter=args.bilateral_filter,
+            device=args.device,
         )
     else:
         from crfstereo.sgm.benchmark import benchmark_sgm
@@ -784,19 +789,56 @@ def build_parser() -> argparse.ArgumentParser:
 
     bench = commands.add_parser("bench", help="time the CRF or SGM and print JSON")
     bench_targets = bench.add_subparsers(dest="target", required=True, metavar="TARGET")
-    bench_crf = bench_targets.add_parser("crf", help="mean-field CRF vs pydensecrf2")
-    bench_crf.add_argument("--height", type=_positive_int, default=375)
-    bench_crf.add_argument("--width", type=_positive_int, default=1242)
-    bench_crf.add_argument("--labels", type=_positive_int, default=228)
-    bench_crf.add_argument("--iterations", type=_positive_int, default=5)
-    bench_crf.add_argument("--image", help="image driving the appearance kernel (resized)")
+    bench_crf = bench_targets.add_parser(
+        "crf",
+        help="mean-field CRF vs pydensecrf2",
+        description="Time mean-field inference (both kernels, seeded random unaries) against "
+        "pydensecrf2 on the same inputs, each in a fresh process (peak memory = its max RSS); "
+        "the forward includes building the lattice; correctness is checked after timing.",
+    )
+    bench_crf.add_argument("--height", type=_positive_int, default=375, help="image height")
+    bench_crf.add_argument("--width", type=_positive_int, default=1242, help="image width")
+    bench_crf.add_argument("--labels", type=_positive_int, default=228, help="labels D")
+    bench_crf.add_argument(
+        "--iterations", type=_positive_int, default=5, help="mean-field iterations"
+    )
+    bench_crf.add_argument(
+        "--image",
+        help="image driving the appearance kernel, resized (default: skimage's motorcycle)",
+    )
+    bench_crf.add_argument(
+        "--config",
+        choices=("paper", "shipped"),
+        default="paper",
+        help="widths and weights: the paper's, or the packaged calibrated CRF "
+        "(weights/crf-default.json); pydensecrf2 gets the same",
+    )
+    bench_crf.add_argument(
+        "--engine",
+        choices=("auto", "numba", "torch"),
+        default="auto",
+        help="lattice engine (auto: compiled Numba kernels on the CPU, PyTorch on CUDA)",
+    )
+    bench_crf.add_argument(
+        "--bilateral-filter",
+        help="appearance filter name (default: the configuration's: permutohedral-onepass "
+        "for paper, permutohedral for shipped)",
+    )
+    bench_crf.add_argument("--device", default="cpu", help="cpu or cuda")
+    bench_crf.add_argument(
+        "--no-backward",
+        action="store_true",
+        help="time the forward only (the backward, sum(q * r) to the unary, takes longer)",
+    )
     bench_sgm = bench_targets.add_parser("sgm", help="SGM vs libsgm")
     bench_sgm.add_argument("--height", type=_positive_int, default=375)
     bench_sgm.add_argument("--width", type=_positive_int, default=1242)
     bench_sgm.add_argument("--disparities", type=_positive_int, default=228)
     bench_sgm.add_argument("--directions", type=int, choices=(4, 8), default=8)
     for target in (bench_crf, bench_sgm):
-        target.add_argument("--repeats", type=_positive_int, default=3)
+        target.add_argument(
+            "--repeats", type=_positive_int, default=3, help="timed runs (median reported)"
+        )
         target.add_argument("--no-peer", action="store_true", help="skip the external peer")
         target.add_argument("--json", action="store_true", help="print JSON")
     bench.set_defaults(handler=_cmd_bench)

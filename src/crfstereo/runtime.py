@@ -74,7 +74,8 @@ def numba_available() -> bool:
 
 
 def numba_threads() -> int:
-    """Set Numba's pool to :func:`num_threads` (capped at its size) and return the count.
+    """Set Numba's pool to :func:`num_threads` (capped at its size), with dynamic scheduling
+    of parallel loops (chunks of one iteration), and return the count.
 
     Called by the kernel wrappers right before a parallel kernel runs, so the count always
     follows :func:`set_num_threads` without a global set behind the caller's back.
@@ -83,6 +84,10 @@ def numba_threads() -> int:
 
     threads = min(num_threads(), numba.config.NUMBA_NUM_THREADS)
     numba.set_num_threads(threads)
+    # Dynamic scheduling: the kernels' parallel loops run over blocks of rows, handed out one
+    # block at a time, so a thread that shares its core with another process does fewer blocks
+    # instead of holding up the loop's end (static halves would run at the slower core's pace).
+    numba.set_parallel_chunksize(1)
     return threads
 
 

@@ -237,11 +237,14 @@ def neighbour_table(vertex_codes, table_codes, table_vertices, deltas, neighbour
     (``-1`` where absent) of every vertex ``(V,)``."""
     mask = table_codes.shape[0] - 1
     V = vertex_codes.shape[0]
-    for vertex in prange(V):
-        code = vertex_codes[vertex]
-        for j in range(deltas.shape[0]):
-            neighbours[vertex, j, 0] = _find(table_codes, table_vertices, code + deltas[j], mask)
-            neighbours[vertex, j, 1] = _find(table_codes, table_vertices, code - deltas[j], mask)
+    for block in prange((V + _BLOCK - 1) // _BLOCK):
+        for vertex in range(block * _BLOCK, min(V, (block + 1) * _BLOCK)):
+            code = vertex_codes[vertex]
+            for j in range(deltas.shape[0]):
+                forward = _find(table_codes, table_vertices, code + deltas[j], mask)
+                backward = _find(table_codes, table_vertices, code - deltas[j], mask)
+                neighbours[vertex, j, 0] = forward
+                neighbours[vertex, j, 1] = backward
 
 
 @njit(cache=True)
@@ -265,7 +268,10 @@ def splat_lists(vertex_of, num_vertices, points_per_pixel):
 
 
 # ---------------------------------------------------------------------------- filter
-# Inner loops run over 1-D row views (``buffer[row]``): LLVM then vectorises them without
+# Every parallel loop runs over blocks of _BLOCK rows, handed out one at a time
+# (crfstereo.runtime.numba_threads sets Numba's chunk size to 1): a thread that the OS
+# deschedules on a busy machine holds up one block, not half the work. Inner loops run over
+# 1-D row views (``buffer[row]``): LLVM then vectorises them without
 # aliasing or negative-index checks (2-3x faster than 2-D indexing, measured).
 @njit(cache=True, parallel=True)
 def splat(values, start, rows, entries, entry_weights, points_per_pixel, out):
@@ -297,22 +303,23 @@ def blur_step(source, neighbours, direction, half, out):
     source[v - u]) / 2``, missing neighbours contributing 0. ``source``, ``out``: ``(V, c)``;
     ``half`` is 0.5 in the accumulation dtype."""
     V, c = out.shape
-    for vertex in prange(V):
-        forward = neighbours[vertex, direction, 0]
-        backward = neighbours[vertex, direction, 1]
-        centre = source[vertex]
-        target = out[vertex]
-        if forward >= 0 and backward >= 0:
-            ahead, behind = source[forward], source[backward]
-            for channel in range(c):
-                value = _get(ahead, channel) + _get(behind, channel)
-                _put(target, channel, _get(centre, channel) + half * value)
-        elif forward >= 0 or backward >= 0:
-            side = source[max(forward, backward)]
-            for channel in range(c):
-                _put(target, channel, _get(centre, channel) + half * _get(side, channel))
-        else:
-            target[:] = centre
+    for block in prange((V + _BLOCK - 1) // _BLOCK):
+        for vertex in range(block * _BLOCK, min(V, (block + 1) * _BLOCK)):
+            forward = neighbours[vertex, direction, 0]
+            backward = neighbours[vertex, direction, 1]
+            centre = source[vertex]
+            target = out[vertex]
+            if forward >= 0 and backward >= 0:
+                ahead, behind = source[forward], source[backward]
+                for channel in range(c):
+                    value = _get(ahead, channel) + _get(behind, channel)
+                    _put(target, channel, _get(centre, channel) + half * value)
+            elif forward >= 0 or backward >= 0:
+                side = source[max(forward, backward)]
+                for channel in range(c):
+                    _put(target, channel, _get(centre, channel) + half * _get(side, channel))
+            else:
+                target[:] = centre
 
 
 @njit(cache=True, inline="always")
@@ -396,13 +403,14 @@ def encode(keys, low, strides, pixels_per_image, image_stride, codes):
     """Mixed-radix int64 code of every vertex key ``(M, d + 1, d)`` -> ``codes (M * (d + 1),)``,
     the image index in the most significant place (images never share vertices)."""
     M, points, d = keys.shape
-    for pixel in prange(M):
-        image = pixel // pixels_per_image
-        for k in range(points):
-            code = image * image_stride
-            for i in range(d):
-                code += (keys[pixel, k, i] - low[i]) * strides[i]
-            codes[pixel * points + k] = code
+    for block in prange((M + _BLOCK - 1) // _BLOCK):
+        for pixel in range(block * _BLOCK, min(M, (block + 1) * _BLOCK)):
+            image = pixel // pixels_per_image
+            for k in range(points):
+                code = image * image_stride
+                for i in range(d):
+                    code += (keys[pixel, k, i] - low[i]) * strides[i]
+                codes[pixel * points + k] = code
 
 
 # ---------------------------------------------------------------------------- engine

@@ -29,6 +29,29 @@ from crfstereo.errors import InputError
 __all__ = ["benchmark_crf", "load_benchmark_image"]
 
 PAPER = {"theta_alpha": 18.65, "theta_beta": 4.39, "theta_gamma": 2.13, "w1": 18.68, "w2": 68.68}
+CONFIGS = ("paper", "shipped")
+
+
+def crf_settings(config: str) -> dict:
+    """Widths, weights, unary scale and bilateral filter of a benchmark configuration:
+    ``"paper"`` (the paper's calibrated values, unit unary scale, our default one-pass
+    lattice) or ``"shipped"`` (the packaged calibrated CRF, ``weights/crf-default.json``)."""
+    if config == "paper":
+        return dict(PAPER, unary_scale=1.0, bilateral_filter="permutohedral-onepass")
+    if config == "shipped":
+        from crfstereo.pipeline import load_crf_config
+
+        shipped = load_crf_config()
+        return {
+            "theta_alpha": shipped.theta_alpha,
+            "theta_beta": shipped.theta_beta,
+            "theta_gamma": shipped.theta_gamma,
+            "w1": shipped.appearance_weight,
+            "w2": shipped.smoothness_weight,
+            "unary_scale": shipped.unary_scale,
+            "bilateral_filter": shipped.bilateral_filter,
+        }
+    raise InputError(f"expected a benchmark config in {CONFIGS}, got {config!r}")
 
 
 def load_benchmark_image(image, height: int, width: int) -> np.ndarray:
@@ -58,9 +81,10 @@ def load_benchmark_image(image, height: int, width: int) -> np.ndarray:
     return np.ascontiguousarray(np.asarray(resized, dtype=np.uint8))
 
 
-def _unary(num_labels: int, height: int, width: int, seed: int) -> np.ndarray:
+def _unary(num_labels: int, height: int, width: int, seed: int, scale: float = 1.0) -> np.ndarray:
     rng = np.random.default_rng(seed)
-    return rng.standard_normal((num_labels, height, width), dtype=np.float32)
+    unary = rng.standard_normal((num_labels, height, width), dtype=np.float32)
+    return unary if scale == 1.0 else unary * np.float32(scale)
 
 
 def _peak_mb() -> float:
@@ -81,27 +105,43 @@ def _run_ours(task: dict) -> dict:
 
     from crfstereo.crf.compatibility import ToeplitzCompatibility, paper_compatibility
     from crfstereo.crf.mean_field import mean_field
+    from crfstereo.crf.permutohedral import resolve_engine
+    from crfstereo.runtime import numba_threads
 
     reuse_memory_applied = _apply_memory_setting(task)
-    if task["threads"]:
-        torch.set_num_threads(task["threads"])
+    from crfstereo.runtime import set_num_threads
+
+    set_num_threads(task["threads"])
     device = torch.device(task["device"])
+    settings = task["settings"]
     D, H, W = task["num_labels"], task["height"], task["width"]
-    unary = torch.from_numpy(_unary(D, H, W, task["seed"]))[None].to(device)
+    unary = torch.from_numpy(_unary(D, H, W, task["seed"], settings["unary_scale"]))[None]
+    unary = unary.to(device)
     image = torch.from_numpy(task["rgb"]).to(device).permute(2, 0, 1)[None].float() / 255.0
     if task["compatibility"] == "toeplitz":
-        compatibility = ToeplitzCompatibility(4).to(device)
+        compatibility = ToeplitzCompatibility(4).to(device).as_matrix(D)
     else:
         compatibility = paper_compatibility(D, device=device)
     kwargs = dict(
         num_iterations=task["num_iterations"],
-        theta_alpha=PAPER["theta_alpha"],
-        theta_beta=PAPER["theta_beta"],
-        theta_gamma=PAPER["theta_gamma"],
-        kernel_weights=(PAPER["w1"], PAPER["w2"]),
-        bilateral_filter=task["bilateral_filter"],
+        theta_alpha=settings["theta_alpha"],
+        theta_beta=settings["theta_beta"],
+        theta_gamma=settings["theta_gamma"],
+        kernel_weights=(settings["w1"], settings["w2"]),
+        bilateral_filter=task["bilateral_filter"] or settings["bilateral_filter"],
         spatial_filter=task["spatial_filter"],
+        engine=task["engine"],
     )
+    # First call on a tiny crop: Numba's compilation, or its load from the on-disk cache,
+    # timed apart from the steady state (with and without autograd: both code paths).
+    start = time.perf_counter()
+    tiny = (slice(None), slice(None), slice(0, min(H, 16)), slice(0, min(W, 16)))
+    with torch.no_grad():
+        mean_field(unary[tiny], image[tiny], compatibility=compatibility, **kwargs)
+    if task["backward"]:
+        small = unary[tiny].detach().clone().requires_grad_(True)
+        mean_field(small, image[tiny], compatibility=compatibility, **kwargs).q.sum().backward()
+    warmup_seconds = time.perf_counter() - start
 
     def synchronise():
         if device.type == "cuda":
@@ -138,6 +178,9 @@ def _run_ours(task: dict) -> dict:
         finite=bool(torch.isfinite(q).all()),
         threads=torch.get_num_threads(),
         reuse_memory_applied=reuse_memory_applied,
+        warmup_seconds=warmup_seconds,
+        engine_used=resolve_engine(task["engine"], device, torch.float32),
+        numba_threads=numba_threads() if task["engine"] != "torch" else None,
     )
     if device.type == "cuda":
         result["cuda_peak_mb"] = torch.cuda.max_memory_allocated(device) / 2**20
@@ -151,7 +194,8 @@ def _run_pydensecrf(task: dict) -> dict:
     from crfstereo.crf.compatibility import paper_compatibility
 
     D, H, W = task["num_labels"], task["height"], task["width"]
-    unary = _unary(D, H, W, task["seed"]).reshape(D, -1)
+    settings = task["settings"]
+    unary = _unary(D, H, W, task["seed"], settings["unary_scale"]).reshape(D, -1)
     mu = paper_compatibility(D).numpy()
     times = []
     q = None
@@ -161,13 +205,13 @@ def _run_pydensecrf(task: dict) -> dict:
         crf = densecrf.DenseCRF2D(W, H, D)
         crf.setUnaryEnergy(np.ascontiguousarray(unary))
         crf.addPairwiseGaussian(
-            sxy=PAPER["theta_gamma"], compat=np.ascontiguousarray(PAPER["w2"] * mu)
+            sxy=settings["theta_gamma"], compat=np.ascontiguousarray(settings["w2"] * mu)
         )
         crf.addPairwiseBilateral(
-            sxy=PAPER["theta_alpha"],
-            srgb=PAPER["theta_beta"],
+            sxy=settings["theta_alpha"],
+            srgb=settings["theta_beta"],
             rgbim=task["rgb"],
-            compat=np.ascontiguousarray(PAPER["w1"] * mu),
+            compat=np.ascontiguousarray(settings["w1"] * mu),
         )
         q = np.array(crf.inference(task["num_iterations"])).reshape(D, H, W)
         times.append(time.perf_counter() - start)
@@ -190,21 +234,24 @@ def _equivalence_check(task: dict, size: int = 64) -> dict:
     from crfstereo.crf.mean_field import mean_field
 
     D, H, W = task["num_labels"], task["height"], task["width"]
+    settings = task["settings"]
     top, left = max(0, (H - size) // 2), max(0, (W - size) // 2)
     h, w = min(size, H), min(size, W)
-    unary = _unary(D, H, W, task["seed"])[:, top : top + h, left : left + w].copy()
+    unary = _unary(D, H, W, task["seed"], settings["unary_scale"])[
+        :, top : top + h, left : left + w
+    ].copy()
     rgb = np.ascontiguousarray(task["rgb"][top : top + h, left : left + w])
     mu = paper_compatibility(D)
     crf = densecrf.DenseCRF2D(w, h, D)
     crf.setUnaryEnergy(np.ascontiguousarray(unary.reshape(D, -1)))
     crf.addPairwiseGaussian(
-        sxy=PAPER["theta_gamma"], compat=np.ascontiguousarray(PAPER["w2"] * mu.numpy())
+        sxy=settings["theta_gamma"], compat=np.ascontiguousarray(settings["w2"] * mu.numpy())
     )
     crf.addPairwiseBilateral(
-        sxy=PAPER["theta_alpha"],
-        srgb=PAPER["theta_beta"],
+        sxy=settings["theta_alpha"],
+        srgb=settings["theta_beta"],
         rgbim=rgb,
-        compat=np.ascontiguousarray(PAPER["w1"] * mu.numpy()),
+        compat=np.ascontiguousarray(settings["w1"] * mu.numpy()),
     )
     theirs = np.array(crf.inference(task["num_iterations"])).reshape(D, h, w)
     with torch.no_grad():
@@ -213,14 +260,15 @@ def _equivalence_check(task: dict, size: int = 64) -> dict:
                 torch.from_numpy(unary)[None],
                 torch.from_numpy(rgb).permute(2, 0, 1)[None].float() / 255.0,
                 num_iterations=task["num_iterations"],
-                theta_alpha=PAPER["theta_alpha"],
-                theta_beta=PAPER["theta_beta"],
-                theta_gamma=PAPER["theta_gamma"],
-                kernel_weights=(PAPER["w1"], PAPER["w2"]),
+                theta_alpha=settings["theta_alpha"],
+                theta_beta=settings["theta_beta"],
+                theta_gamma=settings["theta_gamma"],
+                kernel_weights=(settings["w1"], settings["w2"]),
                 compatibility=mu,
                 bilateral_filter="permutohedral-onepass",
                 spatial_filter="permutohedral-onepass",
                 self_connection=True,
+                engine=task["engine"],
             )
             .q[0]
             .numpy()
@@ -261,12 +309,20 @@ def benchmark_crf(
     seed: int = 0,
     device: str = "cpu",
     threads: int | None = None,
-    bilateral_filter: str = "permutohedral-onepass",
+    bilateral_filter: str | None = None,
     spatial_filter: str = "separable",
     compatibility: str = "full",
     reuse_memory: bool = False,
+    config: str = "paper",
+    engine: str = "auto",
 ) -> dict:
-    """Time ``mean_field`` (paper widths and weights, both kernels) and pydensecrf2.
+    """Time ``mean_field`` (both kernels) and pydensecrf2 on the same unaries and image.
+
+    ``config``: ``"paper"`` (the paper's widths and weights) or ``"shipped"`` (the packaged
+    calibrated CRF), see :func:`crf_settings`; pydensecrf2 gets the same widths, weights and
+    unaries. ``bilateral_filter`` overrides the configuration's lattice; ``engine`` is the
+    lattice engine (``"auto"``, ``"numba"``, ``"torch"``). ``warmup_seconds`` is the first call
+    on a 16x16 crop (Numba's compilation or its load from the disk cache), outside the timings.
 
     ``reuse_memory``: both children call :func:`crfstereo.runtime.reuse_freed_memory` first
     (``crfstereo --reuse-memory``); recorded as ``reuse_memory`` in the result.
@@ -283,8 +339,16 @@ def benchmark_crf(
         raise InputError(
             f"expected num_iterations >= 0 and repeats >= 1, got {num_iterations}, {repeats}"
         )
+    settings = crf_settings(config)
+    from crfstereo.crf.permutohedral import ENGINES
+
+    if engine not in ENGINES:
+        raise InputError(f"expected an engine in {ENGINES}, got {engine!r}")
     rgb = load_benchmark_image(image, height, width)
+    load_before = os.getloadavg()
     task = {
+        "settings": settings,
+        "engine": engine,
         "height": height,
         "width": width,
         "num_labels": num_labels,
@@ -312,16 +376,23 @@ def benchmark_crf(
         if image is None
         else str(image if isinstance(image, (str, Path)) else "array"),
         "device": device,
-        "bilateral_filter": bilateral_filter,
+        "config": config,
+        "settings": settings,
+        "engine": engine,
+        "bilateral_filter": bilateral_filter or settings["bilateral_filter"],
         "spatial_filter": spatial_filter,
         "compatibility": compatibility,
         "reuse_memory": reuse_memory,
         "reuse_memory_applied": ours["reuse_memory_applied"],
+        "warmup_seconds": ours["warmup_seconds"],
+        "engine_used": ours["engine_used"],
+        "numba_threads": ours["numba_threads"],
         "seconds": ours["seconds"],
         "all_seconds": ours["all_seconds"],
         "peak_mb": ours["peak_mb"],
         "threads": ours["threads"],
         "cpu_count": os.cpu_count(),
+        "load_average_before": load_before,
         "load_average": os.getloadavg(),
         "versions": _versions(),
     }
@@ -338,6 +409,7 @@ def benchmark_crf(
         check["grad_finite"] = report["backward_grad_finite"]
     if compare_pydensecrf:
         theirs = _in_child(_run_pydensecrf, task)
+        report["ratio_to_pydensecrf"] = ours["seconds"] / theirs["seconds"]
         report["pydensecrf"] = {
             "seconds": theirs["seconds"],
             "all_seconds": theirs["all_seconds"],

@@ -42,7 +42,7 @@ from crfstereo.crf.compatibility import (
     apply_compatibility,
     paper_compatibility,
 )
-from crfstereo.crf.filtering import FILTERS, build_gaussian_filter
+from crfstereo.crf.filtering import ENGINES, FILTERS, build_gaussian_filter
 from crfstereo.errors import InputError
 
 __all__ = [
@@ -394,6 +394,7 @@ class MeanFieldConfig:
     ``smoothness_weight`` initialise every entry of ``w1``, ``w2``; ``compatibility`` is
     ``"full"`` (a ``(D, D)`` matrix) or ``"toeplitz"`` (one prior over ``|i - j| <= max_offset``).
     Both start from the paper's ``mu``. The widths are fixed (not learned), as in the paper.
+    ``engine`` chooses the lattice's engine (``"auto"``: Numba on the CPU, PyTorch on CUDA).
     """
 
     num_iterations: int = 5
@@ -408,6 +409,7 @@ class MeanFieldConfig:
     bilateral_filter: str = "permutohedral-onepass"
     spatial_filter: str = "separable"
     normalization: str = "symmetric"
+    engine: str = "auto"
 
     def __post_init__(self) -> None:
         if self.compatibility not in ("full", "toeplitz"):
@@ -423,6 +425,8 @@ class MeanFieldConfig:
                 raise InputError(f"expected a filter name in {sorted(FILTERS)}, got {name!r}")
         if self.num_iterations < 0:
             raise InputError(f"expected num_iterations >= 0, got {self.num_iterations}")
+        if self.engine not in ENGINES:
+            raise InputError(f"expected a lattice engine in {ENGINES}, got {self.engine!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -503,6 +507,11 @@ class MeanFieldCRF(nn.Module):
         def compatibility(message: Tensor) -> Tensor:
             return self.compatibility(message.to(dtype))
 
+        if not torch.is_grad_enabled():
+            # inference: the (D, D) matrix lets mean_field fuse the compatibility (banded for
+            # the label-difference prior) with the unary and the softmax
+            compatibility = self.compatibility.as_matrix(self.num_labels).to(dtype)
+
         return mean_field(
             -self.unary_scale.to(dtype) * similarity,
             image,
@@ -516,4 +525,5 @@ class MeanFieldCRF(nn.Module):
             bilateral_filter=config.bilateral_filter,
             spatial_filter=config.spatial_filter,
             normalization=config.normalization,
+            engine=config.engine,
         )
