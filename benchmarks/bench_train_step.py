@@ -2,7 +2,7 @@
 
     python benchmarks/bench_train_step.py [--height 256 --width 512 --labels 228]
         [--stage crf|joint] [--compatibility full|toeplitz] [--repeats 3] [--threads N]
-        [--device cpu|cuda] [--reuse-memory] [--output result.json]
+        [--device cpu|cuda] [--engine auto|numba|torch] [--reuse-memory] [--output result.json]
 
 A step is forward (descriptors, cost volume, 5 mean-field iterations), the PL loss with the
 entropy penalty, backward and an Adagrad update, exactly as ``crfstereo train`` runs it
@@ -36,12 +36,11 @@ def _worker(args: argparse.Namespace) -> dict:
     from crfstereo.data.synthetic import make_synthetic_pair
     from crfstereo.losses import disparity_distribution_loss
     from crfstereo.pipeline import load_crf_config
-    from crfstereo.runtime import reuse_freed_memory
+    from crfstereo.runtime import reuse_freed_memory, set_num_threads
     from crfstereo.training.crf import StereoCRFNet
 
     reuse_memory = reuse_freed_memory() if args.reuse_memory else False
-    if args.threads is not None:
-        torch.set_num_threads(args.threads)
+    set_num_threads(args.threads)
     device = torch.device(args.device)
     pair = make_synthetic_pair(
         height=args.height, width=args.width, max_disparity=min(args.labels, 160), seed=0
@@ -52,7 +51,7 @@ def _worker(args: argparse.Namespace) -> dict:
     valid = torch.from_numpy(pair.nonoccluded_mask)[None, None].to(device)
     from dataclasses import replace
 
-    config = replace(load_crf_config(None), compatibility=args.compatibility)
+    config = replace(load_crf_config(None), compatibility=args.compatibility, engine=args.engine)
     model = StereoCRFNet(load_mccnn("mccnn-fast-kitti2012"), config, args.labels).to(device)
     for parameter in model.network.parameters():
         parameter.requires_grad_(args.stage == "joint")
@@ -105,6 +104,7 @@ def _worker(args: argparse.Namespace) -> dict:
         "shape": {"height": args.height, "width": args.width, "labels": args.labels},
         "stage": args.stage,
         "compatibility": args.compatibility,
+        "engine": args.engine,
         "trainable_parameters": sum(p.numel() for p in trainable),
         "device": str(device),
         "repeats": args.repeats,
@@ -128,7 +128,12 @@ def main() -> None:
     parser.add_argument("--compatibility", choices=["full", "toeplitz"], default="full")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--device", default="cpu")
-    parser.add_argument("--threads", type=int, help="torch.set_num_threads (default: torch's)")
+    parser.add_argument(
+        "--threads", type=int, help="torch and Numba threads (default: the cores we may use)"
+    )
+    parser.add_argument(
+        "--engine", choices=["auto", "numba", "torch"], default="auto", help="lattice engine"
+    )
     add_reuse_memory_argument(parser)
     run_benchmark(parser, _worker, __file__)
 
