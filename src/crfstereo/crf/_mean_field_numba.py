@@ -8,9 +8,10 @@ only a few times and allocates nothing:
    ``message = w1 * (n^-1/2 K n^-1/2 q - c1 q)`` (``_permutohedral_numba.slice_message``);
 2. smoothness message, the separable Gaussian with the normalisation, the self term and the
    label weights fused into its two passes: ``message += w2 * (...)`` (:func:`separable_message`);
-3. compatibility, unary and softmax in one pass per pixel (:func:`banded_logits_softmax` when
-   ``mu`` is banded, as the paper's and the label-difference priors are; otherwise one GEMM and
-   :func:`masked_softmax`). The logits are written over the message.
+3. compatibility, unary and mask in one pass per pixel (:func:`banded_logits` when ``mu`` is
+   banded, as the paper's and the label-difference priors are; otherwise one GEMM), written
+   over the message, then ``torch.softmax`` into ``q`` (its vectorised ``exp`` is 4x faster
+   than a Numba loop calling ``expf``: 0.12 against 0.52 CPU-s at 465750 x 228, measured).
 
 Every kernel computes exactly what the PyTorch path computes, in another summation order.
 """
@@ -78,35 +79,14 @@ def separable_message(
                     )
 
 
-@njit(cache=True)
-def _softmax_row(logits, invalid_row, masked, fill, q_row):
-    # masked fill, then q = exp(logits - max) / sum, as torch.softmax
-    D = logits.shape[0]
-    if masked:
-        for label in range(D):
-            if invalid_row[label]:
-                logits[label] = fill
-    largest = logits[0]
-    for label in range(1, D):
-        largest = max(largest, logits[label])
-    total = 0.0  # float64 accumulation of the normaliser
-    for label in range(D):
-        value = np.exp(logits[label] - largest)
-        q_row[label] = value
-        total += value
-    inverse = 1.0 / total
-    for label in range(D):
-        q_row[label] = q_row[label] * inverse
-
-
 @njit(cache=True, parallel=True)
-def banded_logits_softmax(message, energy, diagonals, invalid, masked, fill, q):
-    """``logits[p, l] = -energy[p, l] - sum_o diagonals[o, l] * message[p, l + o - K // 2]``
-    (written over ``message``), masked, then ``q = softmax(logits)``; all ``(M, D)``.
+def banded_logits(message, energy, diagonals, invalid, masked, fill):
+    """``logits[p, l] = -energy[p, l] - sum_o diagonals[o, l] * message[p, l + o - K // 2]``,
+    written over ``message`` ``(M, D)``, and ``fill`` where ``invalid`` (read only when
+    ``masked``).
 
     ``diagonals`` ``(K, D)``: ``diagonals[o, l] = mu[l, l + o - K // 2]`` (0 outside the
-    matrix), the band of ``mu`` by diagonal so that the inner loop runs over labels.
-    ``invalid`` ``(M, D)`` bool, read only when ``masked``.
+    matrix), the band of ``mu`` by diagonal so that the inner loops run over labels.
     """
     M, D = message.shape
     K = diagonals.shape[0]
@@ -125,18 +105,11 @@ def banded_logits_softmax(message, energy, diagonals, invalid, masked, fill, q):
                 shifted = padded[offset : offset + D]
                 for label in range(D):
                     target[label] -= coefficients[label] * shifted[label]
-            _softmax_row(target, invalid[min(pixel, last)], masked, fill, q[pixel])
-
-
-@njit(cache=True, parallel=True)
-def masked_softmax(logits, invalid, masked, fill, q):
-    """Mask ``logits`` ``(M, D)`` in place (``invalid`` ``(M, D)`` bool, read only when
-    ``masked``) and write ``q = softmax(logits)``."""
-    M = logits.shape[0]
-    last = invalid.shape[0] - 1
-    for block in prange((M + _BLOCK - 1) // _BLOCK):
-        for pixel in range(block * _BLOCK, min(M, (block + 1) * _BLOCK)):
-            _softmax_row(logits[pixel], invalid[min(pixel, last)], masked, fill, q[pixel])
+            if masked:
+                row_mask = invalid[min(pixel, last)]
+                for label in range(D):
+                    if row_mask[label]:
+                        target[label] = fill
 
 
 def band_of(matrix: Tensor, max_width: int = 33) -> np.ndarray | None:
@@ -182,8 +155,11 @@ def fused_mean_field(
     logits = torch.empty(M, D, dtype=dtype)
     scratch = None
     numba_threads()
+    mask_tensor = torch.from_numpy(mask) if masked else None
     torch.neg(torch.from_numpy(flat_energy), out=logits)
-    masked_softmax(logits.numpy(), mask, masked, fill, q.numpy())
+    if masked:
+        logits.masked_fill_(mask_tensor, fill)
+    torch.softmax(logits, dim=-1, out=q)
     band = band_of(matrix)
     if band is not None:
         band = band.astype(flat_energy.dtype)
@@ -222,12 +198,14 @@ def fused_mean_field(
                     index > 0,
                 )
         if band is not None:
-            banded_logits_softmax(message_np, flat_energy, band, mask, masked, fill, q_np)
-            continue
-        # -U - message mu^T as one GEMM into the spare buffer, then the masked softmax
-        torch.addmm(
-            torch.from_numpy(flat_energy), message, matrix.t(), beta=-1, alpha=-1, out=spare
-        )
-        message, spare = spare, message
-        masked_softmax(message.numpy(), mask, masked, fill, q_np)
+            banded_logits(message_np, flat_energy, band, mask, masked, fill)
+        else:
+            # -U - message mu^T as one GEMM into the spare buffer, then the mask
+            torch.addmm(
+                torch.from_numpy(flat_energy), message, matrix.t(), beta=-1, alpha=-1, out=spare
+            )
+            message, spare = spare, message
+            if masked:
+                message.masked_fill_(mask_tensor, fill)
+        torch.softmax(message, dim=-1, out=q)
     return q.reshape(B, N, D), message.reshape(B, N, D)
