@@ -1,12 +1,14 @@
-"""Does the float16 lattice change the CRF's results? ``crf`` pipeline, fp32 vs fp16 buffers.
+"""Does a lattice variant change the CRF's results? The shipped pipeline run twice per pair.
 
-For each dev validation pair (KITTI 2015 / 2012 and FlyingThings3D split "val", synthetic seed
-0), runs the shipped ``crf`` pipeline twice, once with its float32 appearance lattice (the
-symmetric ``permutohedral`` of the shipped CRF configs) and once with its float16-buffer twin,
-and prints bad3 / bad1 (all valid pixels) of both, the share of pixels whose disparity changed
-by more than 0.5 px, and both times.
+``--compare fp16`` (default): float32 appearance lattice (the symmetric ``permutohedral`` of the
+shipped CRF configs) vs its float16-buffer twin. ``--compare engine``: the PyTorch lattice and
+mean field (``engine="torch"``, the reference) vs the compiled Numba kernels (``"numba"``, the
+CPU default). For each dev validation pair (KITTI 2015 / 2012 and FlyingThings3D split "val",
+synthetic seed 0) prints bad3 / bad1 (all valid pixels) of both, the share of pixels whose
+disparity changed by more than 0.5 px, and both times (the whole pipeline: cost, CRF, read-out).
 
-    python tools/fp16_lattice_check.py [--post] [--threads 1] [--output runs/fp16-check.json]
+    python tools/lattice_variant_check.py [--compare fp16|engine] [--pipeline crf|crf-sgm] [--post]
+        [--threads 1] [--output runs/fp16-check.json]
 """
 
 from __future__ import annotations
@@ -42,13 +44,20 @@ def _datasets():
     )
 
 
-def _predict(sample, labels: int, post: bool, lattice: str) -> tuple[torch.Tensor, float]:
-    pipeline = build_pipeline("crf", post=post)
-    if lattice == "fp16":  # the same lattice with float16 buffers (label-count copies inherit it)
-        for module in pipeline.modules():
-            if isinstance(module, MeanFieldCRF):
+VARIANTS = {"fp16": ("fp32", "fp16"), "engine": ("torch", "numba")}
+
+
+def _predict(
+    sample, labels: int, post: bool, variant: str, pipeline_name: str
+) -> tuple[torch.Tensor, float]:
+    pipeline = build_pipeline(pipeline_name, post=post)
+    for module in pipeline.modules():  # label-count copies inherit the config
+        if isinstance(module, MeanFieldCRF):
+            if variant == "fp16":  # the same lattice with float16 buffers
                 name = module.config.bilateral_filter
                 module.config = replace(module.config, bilateral_filter=name + "-fp16")
+            elif variant in ("torch", "numba"):
+                module.config = replace(module.config, engine=variant)
     start = time.perf_counter()
     with torch.no_grad():
         disparity = pipeline(sample.left[None], sample.right[None], labels)[0]
@@ -58,31 +67,43 @@ def _predict(sample, labels: int, post: bool, lattice: str) -> tuple[torch.Tenso
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--post", action="store_true", help="with MC-CNN post-processing")
+    parser.add_argument("--compare", choices=sorted(VARIANTS), default="fp16")
+    parser.add_argument("--pipeline", choices=["crf", "crf-sgm"], default="crf")
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--output", type=Path, default=None)
     args = parser.parse_args()
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    from crfstereo.runtime import set_num_threads
+
+    set_num_threads(args.threads)
+    first, second = VARIANTS[args.compare]
     rows = []
     for dataset, labels in _datasets():
         for index in range(len(dataset)):
             sample = dataset[index]
             row = {"pair": sample.name, "labels": labels}
             predictions = {}
-            for lattice in ("fp32", "fp16"):
-                disparity, seconds = _predict(sample, labels, args.post, lattice)
+            for lattice in (first, second):
+                disparity, seconds = _predict(sample, labels, args.post, lattice, args.pipeline)
                 metrics = disparity_metrics(
                     disparity, sample.disparity, sample.valid_mask, max_disparity=labels
                 )
                 predictions[lattice] = disparity
                 row[lattice] = {"bad3": metrics.bad3, "bad1": metrics.bad1, "seconds": seconds}
-            changed = (predictions["fp32"] - predictions["fp16"]).abs() > 0.5
+            changed = (predictions[first] - predictions[second]).abs() > 0.5
             row["changed_over_half_px_percent"] = 100.0 * float(changed.float().mean())
             print(json.dumps(row), flush=True)
             rows.append(row)
     if args.output is not None:
         args.output.parent.mkdir(parents=True, exist_ok=True)
-        args.output.write_text(json.dumps({"post": args.post, "rows": rows}, indent=2) + "\n")
+        record = {
+            "post": args.post,
+            "compare": args.compare,
+            "pipeline": args.pipeline,
+            "threads": torch.get_num_threads(),
+            "load_average_at_end": os.getloadavg(),
+            "rows": rows,
+        }
+        args.output.write_text(json.dumps(record, indent=2) + "\n")
 
 
 if __name__ == "__main__":
