@@ -30,6 +30,7 @@ from crfstereo.stages import (
     MCCNNCostStage,
     MCCNNPostProcessing,
     WinnerTakeAll,
+    needs_crf_volumes,
 )
 
 __all__ = [
@@ -246,20 +247,47 @@ def _crf_weights(weights: str | None) -> str | None:
     return weights
 
 
-def _build_crf_sgm(*, weights: str | None = None, preset: str | None = None, post: bool = True):
+# The sub-pixel read-out of the crf pipelines without --subpixel (see crfstereo.readout and
+# docs/crf.md "Sub-pixel read-outs"): crf -> "parabola" on -log Q; crf-sgm -> MC-CNN's parabola on
+# SGM's aggregated -Q with post-processing, the integer WTA without.
+DEFAULT_CRF_SUBPIXEL: dict[str, str | None] = {"crf": "parabola", "crf-sgm": None}
+DEFAULT_SUBPIXEL_RADIUS = 1
+
+
+def _build_crf_sgm(
+    *,
+    weights: str | None = None,
+    preset: str | None = None,
+    post: bool = True,
+    subpixel: str | None = None,
+    subpixel_radius: int = DEFAULT_SUBPIXEL_RADIUS,
+):
     weights = _crf_weights(weights)
-    readout = MCCNNPostProcessing(preset or default_preset(weights), post=post)
+    subpixel = subpixel or DEFAULT_CRF_SUBPIXEL["crf-sgm"]
+    readout = MCCNNPostProcessing(
+        preset or default_preset(weights), post=post, subpixel=subpixel, radius=subpixel_radius
+    )
     # -Q lies in MC-CNN's cost range, so the preset's SGM penalties keep their scale.
     cost, regularizer = _crf_parts(
-        weights, both_views=readout.needs_right_view, output="negative_q"
+        weights,
+        both_views=readout.needs_right_view,
+        output="negative_q",
+        keep=needs_crf_volumes(subpixel),
     )
     return StereoPipeline(cost=cost, regularizer=regularizer, readout=readout, name="crf-sgm")
 
 
-def _crf_parts(weights: str | None, *, both_views: bool = False, output: str = "negative_log_q"):
+def _crf_parts(
+    weights: str | None,
+    *,
+    both_views: bool = False,
+    output: str = "negative_log_q",
+    keep: bool = False,
+):
     """``(cost stage, CRF regularizer)``: from an MC-CNN + CRF file written by
     ``crfstereo train`` (``weights`` names one), else the MC-CNN ``weights`` with the packaged
-    calibrated CRF settings."""
+    calibrated CRF settings. ``keep``: the regulariser also passes on the matching cost and
+    ``Q`` (for the sub-pixel read-outs that use them)."""
     from crfstereo.cost.weights import resolve_weights
     from crfstereo.training.crf import is_stereo_crf_file, load_stereo_crf
 
@@ -269,21 +297,38 @@ def _crf_parts(weights: str | None, *, both_views: bool = False, output: str = "
 
         model = load_stereo_crf(path)
         cost = MCCNNCostStage(MCCNNCost(model.network, border_fix=True), both_views=both_views)
-        return cost, CRFRegularizer(_TrainedCRF(model.crf, str(weights)), output=output)
+        crf = _TrainedCRF(model.crf, str(weights))
+        return cost, CRFRegularizer(crf, output=output, keep=keep)
     crf = _LazyCRF(load_crf_config())
-    return _mccnn_cost(weights, both_views=both_views), CRFRegularizer(crf, output=output)
+    cost = _mccnn_cost(weights, both_views=both_views)
+    return cost, CRFRegularizer(crf, output=output, keep=keep)
 
 
-def _build_crf(*, weights: str | None = None, preset: str | None = None, post: bool = True):
+def _build_crf(
+    *,
+    weights: str | None = None,
+    preset: str | None = None,
+    post: bool = True,
+    subpixel: str | None = None,
+    subpixel_radius: int = DEFAULT_SUBPIXEL_RADIUS,
+):
     weights = _crf_weights(weights)
+    subpixel = subpixel or DEFAULT_CRF_SUBPIXEL["crf"]
+    keep = needs_crf_volumes(subpixel)
     if not post:
-        cost, regularizer = _crf_parts(weights)
-        readout = WinnerTakeAll(subpixel=True)
+        cost, regularizer = _crf_parts(weights, keep=keep)
+        readout = WinnerTakeAll(subpixel=subpixel, radius=subpixel_radius)
     else:
-        # MC-CNN's post-processing without SGM, on -log Q (whose parabola fit is the subpixel
-        # step): left-right check and fills (KITTI presets), subpixel, median, bilateral.
-        readout = MCCNNPostProcessing(preset or default_preset(weights), post=True, sgm=False)
-        cost, regularizer = _crf_parts(weights, both_views=readout.needs_right_view)
+        # MC-CNN's post-processing without SGM, on -log Q: left-right check and fills (KITTI
+        # presets), the sub-pixel read-out, median, bilateral.
+        readout = MCCNNPostProcessing(
+            preset or default_preset(weights),
+            post=True,
+            sgm=False,
+            subpixel=subpixel,
+            radius=subpixel_radius,
+        )
+        cost, regularizer = _crf_parts(weights, both_views=readout.needs_right_view, keep=keep)
     return StereoPipeline(cost=cost, regularizer=regularizer, readout=readout, name="crf")
 
 
@@ -378,8 +423,18 @@ def available_pipelines() -> list[str]:
     return [name for name in pipeline_names() if PIPELINES[name].available()]
 
 
+# Pipelines that take a sub-pixel read-out (``build_pipeline(..., subpixel=...)``).
+SUBPIXEL_PIPELINES = ("crf", "crf-sgm")
+
+
 def build_pipeline(
-    name: str, *, weights: str | None = None, preset: str | None = None, post: bool = True
+    name: str,
+    *,
+    weights: str | None = None,
+    preset: str | None = None,
+    post: bool = True,
+    subpixel: str | None = None,
+    subpixel_radius: int | None = None,
 ) -> nn.Module:
     """Build a named pipeline (see :data:`PIPELINES`).
 
@@ -388,11 +443,33 @@ def build_pipeline(
         weights: MC-CNN weights name or ``.safetensors`` path (pipelines with an MC-CNN cost).
         preset: parameter set name for SGM and post-processing.
         post: MC-CNN post-processing on or off (pipelines without it ignore the flag).
+        subpixel: the CRF pipelines' sub-pixel read-out, one of
+            :data:`crfstereo.readout.SUBPIXEL_METHODS` (default :data:`DEFAULT_CRF_SUBPIXEL`);
+            other pipelines refuse it.
+        subpixel_radius: window half-width in labels of ``subpixel="expectation"``.
     """
     if name not in PIPELINES:
         raise InputError(
             f"unknown pipeline {name!r}; valid pipelines: {', '.join(pipeline_names())}"
         )
-    pipeline = PIPELINES[name].build(weights=weights, preset=preset, post=post)
+    options = {}
+    if subpixel is not None or subpixel_radius is not None:
+        if name not in SUBPIXEL_PIPELINES:
+            raise InputError(
+                f"pipeline {name!r} has no choice of sub-pixel read-out; --subpixel applies to "
+                f"{', '.join(SUBPIXEL_PIPELINES)}"
+            )
+        from crfstereo.readout import SUBPIXEL_METHODS
+
+        if subpixel is not None and subpixel not in SUBPIXEL_METHODS:
+            raise InputError(
+                f"unknown sub-pixel read-out {subpixel!r}; valid: {', '.join(SUBPIXEL_METHODS)}"
+            )
+        if subpixel_radius is not None and subpixel_radius < 0:
+            raise InputError(f"expected a sub-pixel radius >= 0 labels, got {subpixel_radius}")
+        options = {"subpixel": subpixel}
+        if subpixel_radius is not None:
+            options["subpixel_radius"] = subpixel_radius
+    pipeline = PIPELINES[name].build(weights=weights, preset=preset, post=post, **options)
     pipeline.eval()
     return pipeline

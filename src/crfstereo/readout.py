@@ -1,6 +1,20 @@
 """Disparity read-out from a cost volume or label scores, honouring the match mask.
 
-Subpixel refinement is MC-CNN's rule, :func:`crfstereo.postprocess.subpixel_enhancement`.
+Integer read-out: :func:`winner_take_all` (lowest cost) and :func:`argmax_disparity` (highest
+score). Sub-pixel refinement of an integer map, :func:`refine_subpixel`, by one of
+:data:`SUBPIXEL_METHODS`:
+
+- ``"parabola"``: MC-CNN's rule, :func:`crfstereo.postprocess.subpixel_enhancement`, on the volume
+  the read-out sees (``-log Q`` after the dense CRF, SGM's aggregated ``-Q`` in MC-CNN–CRF–SGM);
+- ``"cost-parabola"``: the same parabola on the *matching cost before regularisation* (MC-CNN's
+  ``-dot``) at the integer the regulariser chose: the prior picks the label, the data refine it;
+- ``"expectation"``: the mean of the CRF marginals ``Q`` over the labels ``d - k .. d + k``
+  around the integer ``d`` (a soft-argmax restricted to a window, :func:`local_expectation`);
+- ``"q-parabola"``: the parabola on ``-Q`` itself;
+- ``"none"``: the integer map.
+
+A parabola on the CRF's logits equals the parabola on ``-log Q`` (``log Q`` is the logits minus a
+per-pixel constant, and the fit ignores constants), so it is not a separate method.
 
 See ``docs/conventions.md``: volumes are ``(B, D, H, W)``, label ``d`` is disparity ``d`` pixels,
 ``match_mask`` (bool, broadcastable, True = a match exists) marks the entries that may be chosen.
@@ -12,7 +26,16 @@ import torch
 
 from crfstereo.errors import InputError
 
-__all__ = ["winner_take_all", "argmax_disparity", "check_volume"]
+__all__ = [
+    "SUBPIXEL_METHODS",
+    "argmax_disparity",
+    "check_volume",
+    "local_expectation",
+    "refine_subpixel",
+    "winner_take_all",
+]
+
+SUBPIXEL_METHODS = ("parabola", "cost-parabola", "expectation", "q-parabola", "none")
 
 
 def check_volume(volume: torch.Tensor, match_mask: torch.Tensor | None, *, what: str) -> None:
@@ -64,3 +87,103 @@ def argmax_disparity(score: torch.Tensor, match_mask: torch.Tensor | None = None
     check_volume(score, match_mask, what="score")
     masked = _masked(score, match_mask, float("-inf"))
     return masked.argmax(dim=1, keepdim=True).to(score.dtype)
+
+
+def local_expectation(
+    disparity: torch.Tensor,
+    probability: torch.Tensor,
+    match_mask: torch.Tensor | None = None,
+    *,
+    radius: int = 1,
+) -> torch.Tensor:
+    """Mean label of ``probability`` restricted to ``[d - radius, d + radius]`` around ``d``.
+
+    ``sum_l l p(l) / sum_l p(l)`` over the window's labels inside ``[0, D - 1]`` that have a
+    match; a pixel whose window holds no probability keeps ``d``. With ``radius = 0`` this is
+    ``d`` itself; a large radius is the plain soft-argmax (which a second mode drags away).
+
+    Args:
+        disparity: ``(B, 1, H, W)`` integer-valued disparities (e.g. the CRF's argmax).
+        probability: ``(B, D, H, W)`` non-negative **scores** per label (the CRF marginals ``Q``).
+        match_mask: bool broadcastable to ``probability``, or ``None``.
+        radius: ``k >= 0``, the half-width of the window in labels.
+
+    Returns:
+        ``(B, 1, H, W)`` float disparities in the probability's dtype.
+
+    Example:
+        >>> q = torch.tensor([0.0, 0.1, 0.6, 0.3, 0.0]).view(1, 5, 1, 1)
+        >>> round(local_expectation(torch.full((1, 1, 1, 1), 2.0), q).item(), 3)
+        2.2
+    """
+    check_volume(probability, match_mask, what="probability")
+    if radius < 0:
+        raise InputError(f"expected a window radius >= 0 labels, got {radius}")
+    B, D, H, W = probability.shape
+    if disparity.shape != (B, 1, H, W):
+        raise InputError(
+            f"expected disparity of shape {(B, 1, H, W)} for probability "
+            f"{tuple(probability.shape)}, got {tuple(disparity.shape)}"
+        )
+    centre = disparity.to(torch.long)
+    offsets = torch.arange(-radius, radius + 1, device=probability.device).view(1, -1, 1, 1)
+    labels = centre + offsets  # (B, 2k+1, H, W)
+    inside = (labels >= 0) & (labels < D)
+    index = labels.clamp(0, D - 1)
+    weight = probability.gather(1, index) * inside
+    if match_mask is not None:
+        weight = weight * match_mask.expand(B, D, H, W).gather(1, index)
+    total = weight.sum(dim=1, keepdim=True)
+    mean = (weight * labels.to(probability.dtype)).sum(dim=1, keepdim=True)
+    usable = total > 0
+    safe_total = torch.where(usable, total, torch.ones_like(total))
+    return torch.where(usable, mean / safe_total, disparity.to(probability.dtype))
+
+
+def refine_subpixel(
+    disparity: torch.Tensor,
+    method: str,
+    *,
+    cost: torch.Tensor,
+    match_mask: torch.Tensor | None = None,
+    data_cost: torch.Tensor | None = None,
+    marginals: torch.Tensor | None = None,
+    radius: int = 1,
+) -> torch.Tensor:
+    """Refine an integer disparity map by ``method`` (one of :data:`SUBPIXEL_METHODS`).
+
+    Args:
+        disparity: ``(B, 1, H, W)`` integer-valued disparities.
+        method: see the module docstring.
+        cost: ``(B, D, H, W)`` the **cost** the integers were read from (``"parabola"``).
+        match_mask: bool broadcastable to the volumes, or ``None``.
+        data_cost: ``(B, D, H, W)`` the matching **cost** before regularisation
+            (``"cost-parabola"``).
+        marginals: ``(B, D, H, W)`` the CRF marginals ``Q`` (``"expectation"``, ``"q-parabola"``).
+        radius: half-width in labels of the ``"expectation"`` window.
+
+    Returns:
+        ``(B, 1, H, W)`` float disparities.
+    """
+    from crfstereo.postprocess.subpixel import subpixel_enhancement
+
+    if method not in SUBPIXEL_METHODS:
+        raise InputError(
+            f"unknown sub-pixel method {method!r}; valid methods: {', '.join(SUBPIXEL_METHODS)}"
+        )
+    needs = {"cost-parabola": ("data_cost", data_cost), "expectation": ("marginals", marginals)}
+    needs["q-parabola"] = ("marginals", marginals)
+    if method in needs and needs[method][1] is None:
+        raise InputError(
+            f"sub-pixel method {method!r} needs {needs[method][0]}, got None; it applies to a "
+            "dense CRF's output (the crf and crf-sgm pipelines)"
+        )
+    if method == "none":
+        return disparity.to(cost.dtype)
+    if method == "parabola":
+        return subpixel_enhancement(disparity, cost, match_mask)
+    if method == "cost-parabola":
+        return subpixel_enhancement(disparity, data_cost, match_mask)
+    if method == "q-parabola":
+        return subpixel_enhancement(disparity, -marginals, match_mask)
+    return local_expectation(disparity, marginals, match_mask, radius=radius)

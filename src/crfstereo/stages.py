@@ -17,7 +17,7 @@ from torch import nn
 
 from crfstereo.cost.classical import census_cost
 from crfstereo.postprocess.subpixel import subpixel_enhancement
-from crfstereo.readout import winner_take_all
+from crfstereo.readout import SUBPIXEL_METHODS, refine_subpixel, winner_take_all
 
 __all__ = [
     "CostVolume",
@@ -39,12 +39,18 @@ class CostVolume:
         right_cost: the right-referenced volume ``(B, D, H, W)`` when a stage needs it (the
             left-right check), else ``None``.
         right_match_mask: its mask (True where ``x + d <= W - 1``).
+        data_cost: the left matching **cost** before a regulariser changed ``cost`` (kept by
+            :class:`CRFRegularizer` when a sub-pixel read-out needs it), else ``None``.
+        marginals: the dense CRF's left marginals ``Q`` ``(B, D, H, W)`` (a score, higher is
+            better) when a read-out needs them, else ``None``.
     """
 
     cost: torch.Tensor
     match_mask: torch.Tensor
     right_cost: torch.Tensor | None = None
     right_match_mask: torch.Tensor | None = None
+    data_cost: torch.Tensor | None = None
+    marginals: torch.Tensor | None = None
 
     @property
     def max_disparity(self) -> int:
@@ -105,44 +111,89 @@ class CRFRegularizer(nn.Module):
     Args:
         crf: a :class:`crfstereo.crf.MeanFieldCRF` (its ``num_labels`` must match the volume).
         output: ``"negative_log_q"`` or ``"negative_q"``.
+        keep: also return the left matching cost (``data_cost``) and marginals ``Q``
+            (``marginals``) in the :class:`CostVolume`, for a sub-pixel read-out that uses them
+            (``"cost-parabola"``, ``"expectation"``, ``"q-parabola"``); costs one more volume.
     """
 
     OUTPUTS = ("negative_log_q", "negative_q")
 
-    def __init__(self, crf: nn.Module, *, output: str = "negative_log_q") -> None:
+    def __init__(self, crf: nn.Module, *, output: str = "negative_log_q", keep: bool = False):
         super().__init__()
         if output not in self.OUTPUTS:
             raise ValueError(f"expected output in {self.OUTPUTS}, got {output!r}")
         self.crf = crf
         self.output = output
+        self.keep = keep
 
     def _regularize(self, cost: torch.Tensor, image: torch.Tensor, mask: torch.Tensor):
         result = self.crf(-cost, image, mask)
         log_q = torch.log_softmax(result.logits, dim=1)
+        q = log_q.exp().contiguous()
         if self.output == "negative_q":
-            return (-log_q.exp()).contiguous()
-        return (-log_q).clamp(max=69.0).contiguous()  # 69 ≈ -log(1e-30)
+            return -q, q
+        return (-log_q).clamp(max=69.0).contiguous(), q  # 69 ≈ -log(1e-30)
 
     def forward(self, volume: CostVolume, left: torch.Tensor, right: torch.Tensor) -> CostVolume:
-        cost = self._regularize(volume.cost, left, volume.match_mask)
+        cost, q = self._regularize(volume.cost, left, volume.match_mask)
         right_cost = None
         if volume.right_cost is not None:
-            right_cost = self._regularize(volume.right_cost, right, volume.right_match_mask)
-        return volume.with_cost(cost, right_cost)
+            right_cost, _ = self._regularize(volume.right_cost, right, volume.right_match_mask)
+        if not self.keep:
+            return volume.with_cost(cost, right_cost)
+        return replace(
+            volume, cost=cost, right_cost=right_cost, data_cost=volume.cost, marginals=q
+        )
+
+
+def _check_subpixel(method: str | None) -> None:
+    if method is not None and method not in SUBPIXEL_METHODS:
+        raise ValueError(
+            f"unknown sub-pixel method {method!r}; valid methods: {', '.join(SUBPIXEL_METHODS)}"
+        )
+
+
+def needs_crf_volumes(method: str | None) -> bool:
+    """Whether the read-out ``method`` needs :class:`CostVolume`'s ``data_cost``/``marginals``."""
+    return method in ("cost-parabola", "expectation", "q-parabola")
 
 
 class WinnerTakeAll(nn.Module):
-    """Read-out: winner-take-all on the cost, optionally with parabola subpixel refinement."""
+    """Read-out: winner-take-all on the cost, optionally with sub-pixel refinement.
 
-    def __init__(self, *, subpixel: bool = True) -> None:
+    Args:
+        subpixel: True (MC-CNN's parabola on the cost), False (integers), or a method of
+            :data:`crfstereo.readout.SUBPIXEL_METHODS` (those reading a CRF's volumes need a
+            :class:`CRFRegularizer` with ``keep=True`` before this stage).
+        radius: window half-width in labels of the ``"expectation"`` method.
+    """
+
+    def __init__(self, *, subpixel: bool | str = True, radius: int = 1) -> None:
         super().__init__()
+        if not isinstance(subpixel, bool):
+            _check_subpixel(subpixel)
         self.subpixel = subpixel
+        self.radius = radius
 
     def forward(self, volume: CostVolume, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
         disparity = winner_take_all(volume.cost, volume.match_mask)
-        if self.subpixel:
-            disparity = subpixel_enhancement(disparity, volume.cost, volume.match_mask)
-        return disparity
+        if self.subpixel is True:
+            return subpixel_enhancement(disparity, volume.cost, volume.match_mask)
+        if self.subpixel is False:
+            return disparity
+        return _refine(disparity, self.subpixel, volume, volume.cost, self.radius)
+
+
+def _refine(disparity, method: str, volume: CostVolume, cost, radius: int) -> torch.Tensor:
+    return refine_subpixel(
+        disparity,
+        method,
+        cost=cost,
+        match_mask=volume.match_mask,
+        data_cost=volume.data_cost,
+        marginals=volume.marginals,
+        radius=radius,
+    )
 
 
 class MCCNNPostProcessing(nn.Module):
@@ -156,15 +207,30 @@ class MCCNNPostProcessing(nn.Module):
         preset: a :class:`crfstereo.postprocess.PostProcessingPreset` or its name.
         post: MC-CNN's post-processing on or off.
         sgm: run SGM (False: the post-processing alone, e.g. after the dense CRF).
+        subpixel: ``None`` (MC-CNN's parabola with post-processing, integers without), or a
+            method of :data:`crfstereo.readout.SUBPIXEL_METHODS` for the subpixel step (with
+            ``post=False``: applied to the WTA map).
+        radius: window half-width in labels of the ``"expectation"`` method.
     """
 
-    def __init__(self, preset, *, post: bool = True, sgm: bool = True) -> None:
+    def __init__(
+        self,
+        preset,
+        *,
+        post: bool = True,
+        sgm: bool = True,
+        subpixel: str | None = None,
+        radius: int = 1,
+    ) -> None:
         super().__init__()
         from crfstereo.postprocess.presets import get_preset
 
+        _check_subpixel(subpixel)
         self.preset = get_preset(preset) if isinstance(preset, str) else preset
         self.post = post
         self.sgm = sgm
+        self.subpixel = subpixel
+        self.radius = radius
 
     @property
     def needs_right_view(self) -> bool:
@@ -173,6 +239,12 @@ class MCCNNPostProcessing(nn.Module):
     def forward(self, volume: CostVolume, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
         from crfstereo.cost.mccnn import normalize_grey
         from crfstereo.postprocess.chain import mccnn_stereo_method
+
+        refine = None
+        if self.subpixel is not None:
+
+            def refine(disparity, cost, match_mask):
+                return _refine(disparity, self.subpixel, volume, cost, self.radius)
 
         result = mccnn_stereo_method(
             volume.cost,
@@ -184,5 +256,8 @@ class MCCNNPostProcessing(nn.Module):
             preset=self.preset,
             post=self.post,
             sgm=self.sgm,
+            subpixel=refine,
         )
+        if not self.post and refine is not None:
+            return refine(result.disparity, result.cost_left, volume.match_mask)
         return result.disparity

@@ -7,6 +7,7 @@ presets: KITTI) -> subpixel enhancement -> 5x5 median -> thresholded Gaussian.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import NamedTuple
 
 import torch
@@ -93,6 +94,8 @@ def mccnn_stereo_method(
     post: bool = True,
     num_threads: int | None = None,
     sgm: bool = True,
+    subpixel: Callable[[torch.Tensor, torch.Tensor, torch.Tensor | None], torch.Tensor]
+    | None = None,
 ) -> MCCNNStereoResult:
     """MC-CNN's regularisation and post-processing on given cost volumes.
 
@@ -109,6 +112,9 @@ def mccnn_stereo_method(
         num_threads: torch threads for SGM (``None``: torch's setting).
         sgm: False skips SGM (e.g. after a dense CRF: MC-CNN–CRF with post-processing), keeping
             every other stage.
+        subpixel: ``(disparity, final cost, match mask) -> refined disparity`` replacing MC-CNN's
+            parabola (:func:`subpixel_enhancement`) in the subpixel step, e.g. a read-out of a
+            dense CRF's output (:func:`crfstereo.readout.refine_subpixel`); ``None``: the parabola.
 
     Returns:
         :class:`MCCNNStereoResult`.
@@ -162,7 +168,8 @@ def mccnn_stereo_method(
         disparity = fill_occlusions(disparity, labels)
         disparity = fill_mismatches(disparity, labels)
         filled = disparity
-    subpixel = subpixel_enhancement(disparity, final_left, match_mask_left)
+    refine = subpixel_enhancement if subpixel is None else subpixel
+    subpixel = refine(disparity, final_left, match_mask_left)
     median = median_filter(subpixel, kernel_size=5)
     final = thresholded_gaussian_filter(median, sigma=preset.blur_sigma, threshold=preset.blur_t)
     return MCCNNStereoResult(
