@@ -3,7 +3,15 @@ import json
 import pytest
 
 from crfstereo import calibration
-from crfstereo.calibration import calibrate_crf, calibration_pairs, crf_bad3
+from crfstereo.calibration import (
+    OBJECTIVES,
+    calibrate_crf,
+    calibration_pairs,
+    crf_bad3,
+    crf_errors,
+    crf_objective,
+)
+from crfstereo.errors import InputError
 from crfstereo.cost.classical import census_cost
 from crfstereo.crf.mean_field import MeanFieldConfig
 from crfstereo.data.synthetic import SyntheticStereo
@@ -28,11 +36,41 @@ def test_calibration_does_not_get_worse_and_logs_every_evaluation(pairs, tmp_pat
     result = calibrate_crf(pairs, base_config=BASE, max_evaluations=8, log_path=log,
                            progress=False)  # fmt: skip
     assert result.objective <= result.initial_objective
-    assert result.objective == pytest.approx(crf_bad3(result.config, pairs))
+    value, errors = crf_objective(result.config, pairs)  # default: bad1 + bad3
+    assert result.objective == pytest.approx(value)
+    assert value == pytest.approx(errors["bad1"] + errors["bad3"])
     lines = [json.loads(line) for line in log.read_text().splitlines()]
     assert len(lines) == result.num_evaluations and lines[0]["theta_alpha"] == pytest.approx(
         BASE.theta_alpha
     )
+    assert lines[0]["objective_name"] == "bad1+bad3" and lines[0]["subpixel"] == "cost-parabola"
+    assert lines[0]["objective"] == pytest.approx(lines[0]["bad1"] + lines[0]["bad3"])
+
+
+@pytest.mark.parametrize("objective", list(OBJECTIVES))
+def test_each_objective_is_its_error(pairs, objective):
+    value, errors = crf_objective(BASE, pairs, objective)
+    expected = errors["bad1"] + errors["bad3"] if objective == "bad1+bad3" else errors[objective]
+    assert value == pytest.approx(expected)
+    assert 0 <= errors["bad3"] <= errors["bad1"] <= 100 and errors["epe"] >= 0
+
+
+def test_bad3_of_the_integer_argmax_is_the_papers_objective(pairs):
+    assert crf_objective(BASE, pairs, "bad3", subpixel="none")[0] == crf_bad3(BASE, pairs)
+    integer = crf_errors(BASE, pairs, subpixel="none")
+    refined = crf_errors(BASE, pairs, subpixel="cost-parabola")
+    assert refined["epe"] != integer["epe"]  # the read-out changes what is scored
+
+
+def test_unknown_objective_and_a_log_of_another_objective_are_refused(pairs, tmp_path):
+    with pytest.raises(InputError, match="expected one of: bad3, bad1, bad1\\+bad3, epe"):
+        crf_objective(BASE, pairs, "bad2")
+    log = tmp_path / "calibration.jsonl"
+    calibrate_crf(pairs, base_config=BASE, max_evaluations=2, log_path=log, progress=False,
+                  objective="bad3")  # fmt: skip
+    with pytest.raises(InputError, match="holds objective 'bad3'.*pass another --log"):
+        calibrate_crf(pairs, base_config=BASE, max_evaluations=2, log_path=log, progress=False,
+                      objective="epe")  # fmt: skip
 
 
 def test_resume_replays_the_log_without_new_evaluations(pairs, tmp_path, monkeypatch):
@@ -40,8 +78,10 @@ def test_resume_replays_the_log_without_new_evaluations(pairs, tmp_path, monkeyp
     first = calibrate_crf(pairs, base_config=BASE, max_evaluations=6, log_path=log,
                           progress=False)  # fmt: skip
     calls = []
-    original = calibration.crf_bad3
-    monkeypatch.setattr(calibration, "crf_bad3", lambda *a: calls.append(1) or original(*a))
+    original = calibration.crf_objective
+    monkeypatch.setattr(
+        calibration, "crf_objective", lambda *a, **k: calls.append(1) or original(*a, **k)
+    )
     again = calibrate_crf(pairs, base_config=BASE, max_evaluations=6, log_path=log,
                           progress=False)  # fmt: skip
     assert calls == [] and again.config == first.config

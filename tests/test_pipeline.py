@@ -185,3 +185,31 @@ def test_shipped_dispnet_beats_a_constant_guess_on_synthetic_pairs():
         ours.append(disparity_metrics(disparity[0], truth, valid).bad3)
         constant.append(disparity_metrics(guess, truth, valid).bad3)
     assert sum(ours) < 0.75 * sum(constant), (ours, constant)
+
+
+@pytest.mark.parametrize("post", [True, False])
+@pytest.mark.parametrize("name", ["crf", "crf-sgm"])
+@pytest.mark.parametrize("subpixel", ["cost-parabola", "expectation", "none"])
+def test_crf_pipelines_take_each_subpixel_readout(name, post, subpixel, synthetic_sample):
+    """Every read-out runs through both CRF pipelines; the integer read-out stays integer and
+    the others refine it by at most one label."""
+    sample = synthetic_sample
+    with torch.no_grad():
+        integer = build_pipeline(name, post=False, subpixel="none")(
+            sample.left[None], sample.right[None], 16
+        )
+        disparity = build_pipeline(name, post=post, subpixel=subpixel)(
+            sample.left[None], sample.right[None], 16
+        )
+    assert disparity.shape == (1, 1, 64, 96) and torch.isfinite(disparity).all()
+    assert torch.equal(integer, integer.round())
+    if not post:
+        assert (disparity - integer).abs().max() <= 1
+        assert (subpixel == "none") == torch.equal(disparity, integer)
+
+
+def test_subpixel_readout_is_refused_by_pipelines_without_a_crf():
+    with pytest.raises(InputError, match="applies to crf, crf-sgm"):
+        build_pipeline("sgm", subpixel="cost-parabola")
+    with pytest.raises(InputError, match="valid: parabola, cost-parabola"):
+        build_pipeline("crf", subpixel="cubic")

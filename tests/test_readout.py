@@ -3,7 +3,12 @@ import torch
 
 from crfstereo.errors import InputError
 from crfstereo.postprocess.subpixel import subpixel_enhancement
-from crfstereo.readout import argmax_disparity, winner_take_all
+from crfstereo.readout import (
+    argmax_disparity,
+    local_expectation,
+    refine_subpixel,
+    winner_take_all,
+)
 
 
 def test_winner_take_all_matches_python_loop():
@@ -52,3 +57,110 @@ def test_readout_rejects_bad_shapes():
         winner_take_all(torch.rand(5, 4, 4))
     with pytest.raises(InputError, match="bool match_mask"):
         winner_take_all(torch.rand(1, 5, 4, 4), torch.ones(1, 5, 1, 4))
+
+
+def test_local_expectation_is_the_mean_of_the_window_labels():
+    q = torch.tensor([0.05, 0.1, 0.5, 0.3, 0.05]).view(1, 5, 1, 1)
+    d = torch.full((1, 1, 1, 1), 2.0)
+    expected = (1 * 0.1 + 2 * 0.5 + 3 * 0.3) / 0.9
+    assert local_expectation(d, q, radius=1).item() == pytest.approx(expected)
+    assert local_expectation(d, q, radius=0).item() == 2.0
+    full = sum(label * value for label, value in enumerate(q.flatten().tolist()))
+    assert local_expectation(d, q, radius=4).item() == pytest.approx(full)
+
+
+def test_local_expectation_skips_labels_without_match_and_outside_the_range():
+    q = torch.tensor([0.4, 0.6, 0.0]).view(1, 3, 1, 1)
+    d = torch.zeros(1, 1, 1, 1)
+    assert local_expectation(d, q, radius=1).item() == pytest.approx(0.6)  # label -1 ignored
+    mask = torch.tensor([True, False, True]).view(1, 3, 1, 1)
+    assert local_expectation(d, q, mask, radius=1).item() == 0.0
+    empty = torch.zeros(1, 3, 1, 1)
+    assert local_expectation(torch.ones(1, 1, 1, 1), empty).item() == 1.0  # no mass: keeps d
+
+
+def test_local_expectation_recovers_the_centre_of_a_sampled_gaussian():
+    labels = torch.arange(40, dtype=torch.float64).view(1, 40, 1, 1)
+    centre = torch.tensor([7.3, 12.5, 20.9], dtype=torch.float64).view(1, 1, 1, 3)
+    q = torch.softmax(-((labels - centre) ** 2) / (2 * 1.2**2), dim=1)
+    refined = local_expectation(argmax_disparity(q), q, radius=4)
+    assert torch.allclose(refined, centre, atol=0.02)
+    # The parabola on -log Q of a Gaussian is exact (log Q is a parabola in the label).
+    parabola = refine_subpixel(argmax_disparity(q), "parabola", cost=-q.log())
+    assert torch.allclose(parabola, centre, atol=1e-9)
+
+
+def test_refine_subpixel_names_what_a_method_needs():
+    cost = torch.rand(1, 6, 2, 3)
+    d = winner_take_all(cost)
+    with pytest.raises(InputError, match="valid methods: parabola, cost-parabola"):
+        refine_subpixel(d, "spline", cost=cost)
+    with pytest.raises(InputError, match="needs data_cost"):
+        refine_subpixel(d, "cost-parabola", cost=cost)
+    with pytest.raises(InputError, match="needs marginals"):
+        refine_subpixel(d, "expectation", cost=cost)
+    with pytest.raises(InputError, match="radius >= 0"):
+        local_expectation(d, cost, radius=-1)
+    assert torch.equal(refine_subpixel(d, "none", cost=cost), d)
+    data = torch.rand(1, 6, 2, 3)
+    assert torch.equal(
+        refine_subpixel(d, "cost-parabola", cost=cost, data_cost=data),
+        subpixel_enhancement(d, data),
+    )
+
+
+# Mean |error| (px) of each read-out alone on a synthetic pair of slanted planes (trained CRF,
+# 64 x 128, 32 labels, seed 7), over the non-occluded pixels whose integer label is within 1 px
+# of the truth. Measured: integer 0.307, parabola on -log Q 0.274, parabola on -Q 0.292,
+# expectation (k = 1) 0.281, cost parabola 0.126 (docs/crf.md "Sub-pixel read-outs").
+SYNTHETIC_BOUNDS = {
+    "none": 0.34,
+    "parabola": 0.31,
+    "q-parabola": 0.33,
+    "expectation": 0.31,
+    "cost-parabola": 0.16,
+}
+
+
+def test_subpixel_readouts_of_the_crf_on_slanted_planes():
+    from crfstereo.data.synthetic import make_synthetic_pair
+    from crfstereo.pipeline import build_pipeline
+
+    pair = make_synthetic_pair(
+        height=64, width=128, max_disparity=32, num_objects=2, seed=7, slant_probability=1.0
+    )
+    left = torch.from_numpy(pair.left).permute(2, 0, 1)[None]
+    right = torch.from_numpy(pair.right).permute(2, 0, 1)[None]
+    pipeline = build_pipeline("crf", post=False, subpixel="expectation")
+    with torch.inference_mode():
+        volume = pipeline.cost_volume(left, right, 32)
+    truth = torch.from_numpy(pair.disparity)
+    integer = winner_take_all(volume.cost, volume.match_mask)
+    selected = torch.from_numpy(pair.nonoccluded_mask) & ((integer[0, 0] - truth).abs() < 1)
+    assert selected.float().mean() > 0.8
+    errors = {}
+    for method, bound in SYNTHETIC_BOUNDS.items():
+        refined = refine_subpixel(
+            integer,
+            method,
+            cost=volume.cost,
+            match_mask=volume.match_mask,
+            data_cost=volume.data_cost,
+            marginals=volume.marginals,
+        )
+        errors[method] = (refined[0, 0] - truth)[selected].abs().mean().item()
+        assert errors[method] < bound, (method, errors)
+    # The matching cost carries the sub-pixel information the CRF's peaked Q has lost.
+    assert errors["cost-parabola"] < 0.5 * errors["none"]
+    with torch.inference_mode():
+        expectation = pipeline(left, right, 32)
+    assert torch.equal(
+        expectation,
+        refine_subpixel(
+            integer,
+            "expectation",
+            cost=volume.cost,
+            match_mask=volume.match_mask,
+            marginals=volume.marginals,
+        ),
+    )

@@ -272,10 +272,12 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         log_path=args.log,
         output=args.output,
         calibrate_unary_scale=args.calibrate_unary_scale,
+        objective=args.objective,
+        subpixel=args.subpixel,
     )
     config = result.config
     print(
-        f"bad3 {result.initial_objective:.2f} % -> {result.objective:.2f} % after "
+        f"{args.objective} {result.initial_objective:.3g} -> {result.objective:.3g} after "
         f"{result.num_evaluations} evaluations: theta_alpha {config.theta_alpha:.3g}, "
         f"theta_beta {config.theta_beta:.3g}, theta_gamma {config.theta_gamma:.3g}, "
         f"w1 {config.appearance_weight:.3g}, w2 {config.smoothness_weight:.3g}, "
@@ -527,9 +529,10 @@ def build_parser() -> argparse.ArgumentParser:
     calibrate = commands.add_parser(
         "calibrate",
         help="Nelder-Mead calibration of the CRF widths and kernel weights on training pairs",
-        description="Minimises the mean 3-pixel error of the CRF's argmax over N training pairs "
-        "(the paper: 20) over theta_alpha, theta_beta, theta_gamma, w1, w2. Every evaluation is "
-        "logged to --log; running again with the same log resumes.",
+        description="Minimises an error of the CRF's argmax, refined by a sub-pixel read-out, "
+        "over N training pairs (the paper: 20, on the 3-pixel error) over theta_alpha, "
+        "theta_beta, theta_gamma, w1, w2. Every evaluation is logged to --log; running again "
+        "with the same log (and objective) resumes.",
     )
     _add_training_data_options(calibrate, split=None, validation=False)
     calibrate.add_argument("--num-pairs", type=_positive_int, default=20)
@@ -541,6 +544,19 @@ def build_parser() -> argparse.ArgumentParser:
     calibrate.add_argument("--max-evaluations", type=_positive_int, default=200)
     calibrate.add_argument(
         "--calibrate-unary-scale", action="store_true", help="also search s (a sixth value)"
+    )
+    calibrate.add_argument(
+        "--objective",
+        choices=("bad3", "bad1", "bad1+bad3", "epe"),
+        default="bad1+bad3",
+        help="what to minimise, means over the pairs (default %(default)s: bad3 alone, the "
+        "paper's, lets the 1-pixel error grow)",
+    )
+    calibrate.add_argument(
+        "--subpixel",
+        choices=("cost-parabola", "parabola", "expectation", "q-parabola", "none"),
+        default="cost-parabola",
+        help="sub-pixel read-out of the scored disparities (default %(default)s)",
     )
     calibrate.add_argument("--log", default="calibration.jsonl", help="evaluation log (resume)")
     calibrate.add_argument("--output", default="crf.json", help="calibrated CRF config JSON")

@@ -141,9 +141,7 @@ class CRFRegularizer(nn.Module):
             right_cost, _ = self._regularize(volume.right_cost, right, volume.right_match_mask)
         if not self.keep:
             return volume.with_cost(cost, right_cost)
-        return replace(
-            volume, cost=cost, right_cost=right_cost, data_cost=volume.cost, marginals=q
-        )
+        return replace(volume, cost=cost, right_cost=right_cost, data_cost=volume.cost, marginals=q)
 
 
 def _check_subpixel(method: str | None) -> None:
