@@ -11,10 +11,10 @@ from crfstereo.calibration import (
     crf_errors,
     crf_objective,
 )
-from crfstereo.errors import InputError
 from crfstereo.cost.classical import census_cost
 from crfstereo.crf.mean_field import MeanFieldConfig
 from crfstereo.data.synthetic import SyntheticStereo
+from crfstereo.errors import InputError
 
 
 def _census_similarity(left, right, max_disparity):

@@ -6,10 +6,10 @@ The paper (DESIGN.md section 3) calibrates five values — ``theta_alpha``, ``th
 positive) with SciPy's optimiser over precomputed MC-CNN similarity volumes, on one of
 :data:`OBJECTIVES` (default ``"bad1+bad3"``: the paper's bad3 alone chose wide kernels that let the
 1-pixel error grow, docs/crf.md). The disparity scored is the CRF's argmax refined by a sub-pixel
-read-out (:func:`crfstereo.readout.refine_subpixel`, default the parabola on the matching cost). Every evaluation is
-appended to a JSON-lines log; a resumed run replays the logged evaluations (Nelder–Mead is
-deterministic given its start), so an interrupted calibration continues where it stopped at the
-cost of no CRF evaluation already made.
+read-out (:func:`crfstereo.readout.refine_subpixel`, default the parabola on the matching cost).
+Every evaluation is appended to a JSON-lines log; a resumed run replays the logged evaluations
+(Nelder–Mead is deterministic given its start), so an interrupted calibration continues where it
+stopped at the cost of no CRF evaluation already made.
 """
 
 from __future__ import annotations
