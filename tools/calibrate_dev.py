@@ -18,7 +18,7 @@ from pathlib import Path
 
 import torch
 
-from crfstereo.calibration import calibrate_crf, calibration_pairs
+from crfstereo.calibration import OBJECTIVES, calibrate_crf, calibration_pairs
 from crfstereo.cost import MCCNNCost, load_mccnn
 from crfstereo.crf import MeanFieldConfig
 from crfstereo.data import build_dataset
@@ -95,6 +95,9 @@ def main() -> None:
     parser.add_argument("--crop", type=int, nargs=2, default=(256, 512), help="max H W")
     parser.add_argument("--synthetic", type=int, default=4, help="synthetic pairs")
     parser.add_argument("--threads", type=int, default=None, help="torch threads")
+    parser.add_argument("--objective", choices=list(OBJECTIVES), default="bad1+bad3")
+    parser.add_argument("--subpixel", default="cost-parabola", help="read-out of the scored maps")
+    parser.add_argument("--start", help="start from this CRF config JSON (default: the paper's)")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -119,17 +122,26 @@ def main() -> None:
         )
     print("pairs:", [pair.name for pair in pairs], flush=True)
     Path(args.log).parent.mkdir(parents=True, exist_ok=True)
+    if args.start:
+        from crfstereo.pipeline import load_crf_config
+
+        base = load_crf_config(args.start)
+    else:
+        base = MeanFieldConfig(unary_scale=args.unary_scale)
     result = calibrate_crf(
         pairs,
-        base_config=MeanFieldConfig(unary_scale=args.unary_scale),
+        base_config=base,
         max_evaluations=args.max_evaluations,
         log_path=args.log,
         calibrate_unary_scale=args.calibrate_unary_scale,
+        objective=args.objective,
+        subpixel=args.subpixel,
     )
     payload = {
         "config": result.config.to_dict(),
         "objective": result.objective,
-        "objective_name": "mean bad3 (percent) of the CRF argmax over the pairs",
+        "objective_name": f"{args.objective}: {OBJECTIVES[args.objective]} over the pairs of the "
+        f"CRF argmax refined by {args.subpixel!r}",
         "initial_objective": result.initial_objective,
         "num_evaluations": result.num_evaluations,
         "pairs": [pair.name for pair in pairs],

@@ -85,9 +85,11 @@ def evaluate_predictions(dataset, predictions: str | Path) -> dict[str, object]:
 
     Returns:
         ``{"pairs": [{"name", "bad1", ..., "density", "num_pixels"}, ...],
-        "mean_over_images": {...}, "pixel_weighted": {...}}``.
+        "mean_over_images": {...}, "pixel_weighted": {...}}``; for a dataset with
+        ``eth3d_metrics`` (ETH3D) each pair also carries ``"eth3d"``
+        (:func:`crfstereo.metrics.eth3d_metrics`) and the result ``"eth3d_mean_over_images"``.
     """
-    from crfstereo.metrics import aggregate_metrics, disparity_metrics
+    from crfstereo.metrics import aggregate_metrics, disparity_metrics, eth3d_metrics
 
     predictions = Path(predictions)
     if not predictions.is_dir():
@@ -112,13 +114,38 @@ def evaluate_predictions(dataset, predictions: str | Path) -> dict[str, object]:
         )
         all_metrics.append(metrics)
         rows.append({"name": sample.name, **asdict(metrics)})
+        if getattr(dataset, "eth3d_metrics", False):
+            rows[-1]["eth3d"] = eth3d_metrics(
+                predicted,
+                truth,
+                sample.valid_mask[0].numpy(),
+                nonoccluded_mask=None
+                if sample.nonoccluded_mask is None
+                else sample.nonoccluded_mask[0].numpy(),
+                max_disparity=sample.max_disparity,
+            )
     if not rows:
         raise InputError("the dataset has no pairs with ground truth to evaluate against")
     aggregate = aggregate_metrics(all_metrics)
-    return {
+    result = {
         "pairs": rows,
         "mean_over_images": asdict(aggregate["mean_over_images"]),
         "pixel_weighted": asdict(aggregate["pixel_weighted"]),
+    }
+    if getattr(dataset, "eth3d_metrics", False):
+        result["eth3d_mean_over_images"] = _mean_nested([row["eth3d"] for row in rows])
+    return result
+
+
+def _mean_nested(entries: list[dict[str, dict[str, float]]]) -> dict[str, dict[str, float]]:
+    """Per region and key, the mean over the entries that have that region."""
+    regions = {region for entry in entries for region in entry}
+    return {
+        region: {
+            key: float(np.mean([entry[region][key] for entry in entries if region in entry]))
+            for key in next(entry[region] for entry in entries if region in entry)
+        }
+        for region in sorted(regions)
     }
 
 

@@ -43,6 +43,7 @@ __all__ = [
     "aggregate_metrics",
     "disparity_metrics",
     "disparity_metrics_by_region",
+    "eth3d_metrics",
     "metrics_by_disparity",
 ]
 
@@ -309,3 +310,54 @@ def aggregate_metrics(metrics: Sequence[DisparityMetrics]) -> dict[str, Disparit
             **weighted, num_pixels=num_pixels, num_finite=num_finite
         ),
     }
+
+
+# ETH3D two-view benchmark: its thresholds (px) and region names.
+ETH3D_THRESHOLDS = (0.5, 1.0, 2.0, 4.0)
+
+
+def eth3d_metrics(
+    prediction: np.ndarray | torch.Tensor,
+    ground_truth: np.ndarray | torch.Tensor,
+    valid_mask: np.ndarray | torch.Tensor,
+    *,
+    nonoccluded_mask: np.ndarray | torch.Tensor | None = None,
+    max_disparity: float | None = None,
+) -> dict[str, dict[str, float]]:
+    """ETH3D's two-view metrics: ``bad0.5``, ``bad1``, ``bad2``, ``bad4`` (percent of evaluated
+    pixels with ``|Δ| >`` that many px) and ``avgerr`` (mean ``|Δ|``, px), over all pixels with
+    ground truth (``"all"``) and, given the mask, over the non-occluded ones (``"noc"``).
+
+    Non-finite predictions count as bad and are left out of ``avgerr`` (the module's rule).
+    Arguments as in :func:`disparity_metrics`.
+
+    Returns:
+        ``{"all": {"bad0.5", "bad1", "bad2", "bad4", "avgerr"}, "noc": {...}}`` (``"noc"`` only
+        with ``nonoccluded_mask``).
+
+    Example:
+        >>> truth = np.array([[1.0, 2.0, 3.0, 4.0]])
+        >>> scores = eth3d_metrics(truth + [[0.2, 0.7, 1.5, 5.0]], truth, truth > 0)
+        >>> scores["all"]["bad0.5"], scores["all"]["bad4"], scores["all"]["avgerr"]
+        (75.0, 25.0, 1.85)
+    """
+    regions = {"all": None} if nonoccluded_mask is None else {"all": None, "noc": nonoccluded_mask}
+    scores = {}
+    for name, region in regions.items():
+        predicted, truth = _evaluated_errors(
+            prediction,
+            ground_truth,
+            valid_mask,
+            region_mask=region,
+            region_name="nonoccluded_mask",
+            max_disparity=max_disparity,
+        )
+        finite = np.isfinite(predicted)
+        error = np.full(predicted.shape, np.inf)
+        error[finite] = np.abs(predicted[finite] - truth[finite])
+        entry = {
+            f"bad{tau:g}": 100.0 * int((error > tau).sum()) / error.size for tau in ETH3D_THRESHOLDS
+        }
+        entry["avgerr"] = float(error[finite].mean()) if finite.any() else math.nan
+        scores[name] = entry
+    return scores

@@ -163,6 +163,17 @@ def run_table(
                 "epe": metrics.epe,
                 "seconds": seconds,
             }
+            if getattr(dataset, "eth3d_metrics", False):  # ETH3D's own metrics, per pair
+                from crfstereo.metrics import eth3d_metrics
+
+                nonoccluded = sample.nonoccluded_mask
+                scores["eth3d"] = eth3d_metrics(
+                    disparity,
+                    truth,
+                    valid,
+                    nonoccluded_mask=None if nonoccluded is None else nonoccluded[0].numpy(),
+                    max_disparity=labels,
+                )
             per_row[row.key].append(scores)
             pair_entry["rows"][row.key] = scores
             save_png(

@@ -20,6 +20,7 @@ NAMES = [
     "middlebury2003",
     "middlebury2005",
     "middlebury2006",
+    "eth3d",
     "folder",
     "synthetic",
 ]

@@ -4,6 +4,7 @@
 (name ``"synthetic"``) so that this package imports without it.
 """
 
+from crfstereo.data.eth3d import ETH3D
 from crfstereo.data.flyingthings import FlyingThings3D
 from crfstereo.data.folder import PairDataset, PairFiles, StereoFolder
 from crfstereo.data.kitti import KITTI2012, KITTI2015
@@ -21,6 +22,7 @@ from crfstereo.data.transforms import center_crop, crop, random_crop
 
 __all__ = [
     "DATASETS",
+    "ETH3D",
     "FlyingThings3D",
     "KITTI2012",
     "KITTI2015",

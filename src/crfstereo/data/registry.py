@@ -14,6 +14,7 @@ from functools import partial
 
 from torch.utils.data import Dataset
 
+from crfstereo.data.eth3d import ETH3D
 from crfstereo.data.flyingthings import FlyingThings3D
 from crfstereo.data.folder import StereoFolder
 from crfstereo.data.kitti import KITTI2012, KITTI2015
@@ -45,6 +46,7 @@ DATASETS: dict[str, Callable[..., Dataset]] = {
     "middlebury2003": partial(MiddleburyClassic, year=2003),
     "middlebury2005": partial(MiddleburyClassic, year=2005),
     "middlebury2006": partial(MiddleburyClassic, year=2006),
+    "eth3d": ETH3D,
     "folder": StereoFolder,
     "synthetic": _synthetic,
 }
