@@ -108,6 +108,12 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         f"mean over {len(report['pairs'])} images: bad1 {mean['bad1']:.2f} %  "
         f"bad3 {mean['bad3']:.2f} %  D1 {mean['d1']:.2f} %  EPE {mean['epe']:.3f} px"
     )
+    for region, values in report.get("eth3d_mean_over_images", {}).items():
+        print(
+            f"ETH3D {region}: "
+            + "  ".join(f"{key} {value:.2f}" for key, value in values.items() if key != "avgerr")
+            + f"  avgerr {values['avgerr']:.3f} px"
+        )
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=2))
     return 0

@@ -135,3 +135,18 @@ def test_evaluate_adds_eth3d_metrics(tmp_path):
     assert pair["bad1"] == 0 and pair["eth3d"]["all"]["bad0.5"] == 100
     assert pair["eth3d"]["noc"]["avgerr"] == pytest.approx(0.75, abs=1e-5)
     assert result["eth3d_mean_over_images"]["all"]["bad0.5"] == 100
+
+
+def test_cli_evaluate_prints_eth3d_metrics(tmp_path, capsys):
+    from crfstereo.cli import main
+
+    disparity, _ = make_scene(tmp_path / "two_view_training" / "playground_1l")
+    predictions = tmp_path / "predictions"
+    predictions.mkdir()
+    write_pfm(predictions / "playground_1l.pfm", np.where(np.isfinite(disparity), disparity, 0))
+    code = main(["evaluate", "--dataset", "eth3d", "--root", str(tmp_path), "--predictions",
+                 str(predictions)])  # fmt: skip
+    output = capsys.readouterr().out
+    assert code == 0
+    assert "ETH3D all: bad0.5 0.00  bad1 0.00  bad2 0.00  bad4 0.00  avgerr 0.000 px" in output
+    assert "ETH3D noc:" in output
