@@ -189,7 +189,7 @@ def test_shipped_dispnet_beats_a_constant_guess_on_synthetic_pairs():
 
 @pytest.mark.parametrize("post", [True, False])
 @pytest.mark.parametrize("name", ["crf", "crf-sgm"])
-@pytest.mark.parametrize("subpixel", ["cost-parabola", "expectation", "none"])
+@pytest.mark.parametrize("subpixel", ["cost-parabola", "expectation", "sgm-window", "none"])
 def test_crf_pipelines_take_each_subpixel_readout(name, post, subpixel, synthetic_sample):
     """Every read-out runs through both CRF pipelines; the integer read-out stays integer and
     the others refine it by at most one label."""
@@ -204,7 +204,8 @@ def test_crf_pipelines_take_each_subpixel_readout(name, post, subpixel, syntheti
     assert disparity.shape == (1, 1, 64, 96) and torch.isfinite(disparity).all()
     assert torch.equal(integer, integer.round())
     if not post:
-        assert (disparity - integer).abs().max() <= 1
+        window = 2 if subpixel == "sgm-window" else 1  # its label may move by one, then +-1
+        assert (disparity - integer).abs().max() <= window
         assert (subpixel == "none") == torch.equal(disparity, integer)
 
 

@@ -7,6 +7,7 @@ from crfstereo.readout import (
     argmax_disparity,
     local_expectation,
     refine_subpixel,
+    window_argmin,
     winner_take_all,
 )
 
@@ -164,3 +165,26 @@ def test_subpixel_readouts_of_the_crf_on_slanted_planes():
             marginals=volume.marginals,
         ),
     )
+
+
+def test_window_argmin_picks_the_lowest_cost_near_the_label():
+    cost = torch.tensor([0.0, 5.0, 3.0, 4.0, 2.0, 1.0]).view(1, 6, 1, 1)
+    d = torch.full((1, 1, 1, 1), 3.0)
+    assert window_argmin(d, cost, radius=0).item() == 3
+    assert window_argmin(d, cost, radius=1).item() == 4  # 0 and 5 lie outside the window
+    assert window_argmin(d, cost, radius=2).item() == 5
+    mask = torch.tensor([True, True, True, True, False, True]).view(1, 6, 1, 1)
+    assert window_argmin(d, cost, mask, radius=1).item() == 2
+    lonely = torch.zeros(1, 6, 1, 1, dtype=torch.bool)
+    assert window_argmin(d, cost, lonely, radius=1).item() == 3  # no match in the window
+
+
+def test_sgm_window_refines_on_the_aggregated_cost():
+    labels = torch.arange(12, dtype=torch.float64).view(1, 12, 1, 1)
+    aggregated = (labels - 6.3) ** 2
+    d = torch.full((1, 1, 1, 1), 5.0)  # the CRF's label, one off
+    cost = torch.rand(1, 12, 1, 1, dtype=torch.float64)
+    refined = refine_subpixel(d, "sgm-window", cost=cost, aggregated_cost=aggregated)
+    assert refined.item() == pytest.approx(6.3)
+    with pytest.raises(InputError, match="needs aggregated_cost"):
+        refine_subpixel(d, "sgm-window", cost=cost)

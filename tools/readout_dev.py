@@ -2,7 +2,8 @@
 
 For each pair the expensive parts run once and are cached (default ``/tmp/crfstereo-readout``,
 never the repository): the MC-CNN cost of both views, the dense CRF's ``log Q`` of both views and
-SGM's aggregation of ``-Q`` (MC-CNN–CRF–SGM). Every read-out of ``crfstereo.readout`` is then
+SGM's aggregation of ``-Q`` (MC-CNN–CRF–SGM) and of the MC-CNN cost (the ``"sgm-window"``
+read-out, left view). Every read-out of ``crfstereo.readout`` is then
 scored from the cache for ``crf`` and ``crf-sgm``, with and without MC-CNN's post-processing, and
 with post-processing after each of its last three steps (subpixel, 5x5 median, thresholded
 Gaussian) to see what the filters do to bad1. The volumes are exactly those the pipelines build
@@ -54,6 +55,8 @@ READOUTS = [
     ("expectation k=1", "expectation", 1),
     ("expectation k=2", "expectation", 2),
     ("expectation k=3", "expectation", 3),
+    ("sgm-window k=1", "sgm-window", 1),
+    ("sgm-window k=2", "sgm-window", 2),
 ]
 
 
@@ -104,6 +107,23 @@ def _volumes(sample, labels: int, weights: str | None, preset_name: str, cache: 
     return entry
 
 
+def _sgm_of_cost(v, sample, preset_name: str, path: Path):
+    if path.is_file():
+        return torch.load(path, weights_only=True)
+    preset = get_preset(preset_name)
+    aggregated = semi_global_matching(
+        v["cost"],
+        penalties=preset.sgm_penalties(),
+        match_mask=v["match_mask"],
+        left_grey=normalize_grey(sample.left[None]),
+        right_grey=normalize_grey(sample.right[None]),
+        directions=4,
+        reference="left",
+    ).contiguous()
+    torch.save(aggregated, path)
+    return aggregated
+
+
 def _score(disparity, truth, valid, labels):
     m = disparity_metrics(disparity[0, 0].numpy(), truth, valid, max_disparity=labels)
     return {"bad1": m.bad1, "bad3": m.bad3, "epe": m.epe}
@@ -111,6 +131,8 @@ def _score(disparity, truth, valid, labels):
 
 def evaluate_pair(sample, labels, weights, preset_name, cache):
     v = _volumes(sample, labels, weights, preset_name, cache)
+    stem = sample.name.replace("/", "_") + f"_{labels}_{weights or 'default'}"
+    aggregated = _sgm_of_cost(v, sample, preset_name, cache / f"{stem}_sgmraw.pt")
     truth = sample.disparity[0].numpy()
     valid = sample.valid_mask[0].numpy()
     greys = normalize_grey(sample.left[None]), normalize_grey(sample.right[None])
@@ -136,6 +158,7 @@ def evaluate_pair(sample, labels, weights, preset_name, cache):
                     match_mask=match_mask,
                     data_cost=v["cost"],
                     marginals=q,
+                    aggregated_cost=aggregated,
                     radius=radius,
                 )
 

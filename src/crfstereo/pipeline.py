@@ -317,7 +317,9 @@ def _build_crf(
     keep = needs_crf_volumes(subpixel)
     if not post:
         cost, regularizer = _crf_parts(weights, keep=keep)
-        readout = WinnerTakeAll(subpixel=subpixel, radius=subpixel_radius)
+        readout = WinnerTakeAll(
+            subpixel=subpixel, radius=subpixel_radius, preset=preset or default_preset(weights)
+        )
     else:
         # MC-CNN's post-processing without SGM, on -log Q: left-right check and fills (KITTI
         # presets), the sub-pixel read-out, median, bilateral.

@@ -11,6 +11,10 @@ score). Sub-pixel refinement of an integer map, :func:`refine_subpixel`, by one 
 - ``"expectation"``: the mean of the CRF marginals ``Q`` over the labels ``d - k .. d + k``
   around the integer ``d`` (a soft-argmax restricted to a window, :func:`local_expectation`);
 - ``"q-parabola"``: the parabola on ``-Q`` itself;
+- ``"sgm-window"``: the lowest label of MC-CNN's SGM-aggregated matching cost within
+  ``d - k .. d + k`` (:func:`window_argmin`), then the parabola on that aggregated cost: the CRF
+  picks the neighbourhood, SGM's aggregation of the data picks the label and its fraction (one
+  more SGM pass, left view only);
 - ``"none"``: the integer map.
 
 A parabola on the CRF's logits equals the parabola on ``-log Q`` (``log Q`` is the logits minus a
@@ -32,10 +36,11 @@ __all__ = [
     "check_volume",
     "local_expectation",
     "refine_subpixel",
+    "window_argmin",
     "winner_take_all",
 ]
 
-SUBPIXEL_METHODS = ("parabola", "cost-parabola", "expectation", "q-parabola", "none")
+SUBPIXEL_METHODS = ("parabola", "cost-parabola", "expectation", "q-parabola", "sgm-window", "none")
 
 
 def check_volume(volume: torch.Tensor, match_mask: torch.Tensor | None, *, what: str) -> None:
@@ -125,11 +130,7 @@ def local_expectation(
             f"expected disparity of shape {(B, 1, H, W)} for probability "
             f"{tuple(probability.shape)}, got {tuple(disparity.shape)}"
         )
-    centre = disparity.to(torch.long)
-    offsets = torch.arange(-radius, radius + 1, device=probability.device).view(1, -1, 1, 1)
-    labels = centre + offsets  # (B, 2k+1, H, W)
-    inside = (labels >= 0) & (labels < D)
-    index = labels.clamp(0, D - 1)
+    labels, inside, index = _window_labels(disparity, D, radius)
     weight = probability.gather(1, index) * inside
     if match_mask is not None:
         weight = weight * match_mask.expand(B, D, H, W).gather(1, index)
@@ -140,6 +141,46 @@ def local_expectation(
     return torch.where(usable, mean / safe_total, disparity.to(probability.dtype))
 
 
+def _window_labels(disparity: torch.Tensor, num_labels: int, radius: int):
+    centre = disparity.to(torch.long)
+    offsets = torch.arange(-radius, radius + 1, device=disparity.device).view(1, -1, 1, 1)
+    labels = centre + offsets  # (B, 2k+1, H, W)
+    return labels, (labels >= 0) & (labels < num_labels), labels.clamp(0, num_labels - 1)
+
+
+def window_argmin(
+    disparity: torch.Tensor,
+    cost: torch.Tensor,
+    match_mask: torch.Tensor | None = None,
+    *,
+    radius: int = 1,
+) -> torch.Tensor:
+    """The label of lowest ``cost`` within ``[d - radius, d + radius]`` around each ``d``.
+
+    Args:
+        disparity: ``(B, 1, H, W)`` integer-valued disparities.
+        cost: ``(B, D, H, W)`` **cost** (lower is better).
+        match_mask: bool broadcastable to ``cost``; labels without a match are never chosen
+            (a window without any keeps ``d``).
+        radius: ``k >= 0`` labels.
+
+    Returns:
+        ``(B, 1, H, W)`` integer-valued float disparities in the cost's dtype.
+    """
+    check_volume(cost, match_mask, what="cost")
+    if radius < 0:
+        raise InputError(f"expected a window radius >= 0 labels, got {radius}")
+    B, D, H, W = cost.shape
+    labels, inside, index = _window_labels(disparity, D, radius)
+    usable = inside
+    if match_mask is not None:
+        usable = usable & match_mask.expand(B, D, H, W).gather(1, index)
+    values = cost.gather(1, index).masked_fill(~usable, float("inf"))
+    best = index.gather(1, values.argmin(dim=1, keepdim=True))
+    keep = ~usable.any(dim=1, keepdim=True)
+    return torch.where(keep, disparity.to(torch.long), best).to(cost.dtype)
+
+
 def refine_subpixel(
     disparity: torch.Tensor,
     method: str,
@@ -148,6 +189,7 @@ def refine_subpixel(
     match_mask: torch.Tensor | None = None,
     data_cost: torch.Tensor | None = None,
     marginals: torch.Tensor | None = None,
+    aggregated_cost: torch.Tensor | None = None,
     radius: int = 1,
 ) -> torch.Tensor:
     """Refine an integer disparity map by ``method`` (one of :data:`SUBPIXEL_METHODS`).
@@ -160,7 +202,9 @@ def refine_subpixel(
         data_cost: ``(B, D, H, W)`` the matching **cost** before regularisation
             (``"cost-parabola"``).
         marginals: ``(B, D, H, W)`` the CRF marginals ``Q`` (``"expectation"``, ``"q-parabola"``).
-        radius: half-width in labels of the ``"expectation"`` window.
+        aggregated_cost: ``(B, D, H, W)`` the SGM-aggregated matching **cost**
+            (``"sgm-window"``).
+        radius: half-width in labels of the ``"expectation"`` and ``"sgm-window"`` windows.
 
     Returns:
         ``(B, 1, H, W)`` float disparities.
@@ -173,6 +217,7 @@ def refine_subpixel(
         )
     needs = {"cost-parabola": ("data_cost", data_cost), "expectation": ("marginals", marginals)}
     needs["q-parabola"] = ("marginals", marginals)
+    needs["sgm-window"] = ("aggregated_cost", aggregated_cost)
     if method in needs and needs[method][1] is None:
         raise InputError(
             f"sub-pixel method {method!r} needs {needs[method][0]}, got None; it applies to a "
@@ -186,4 +231,7 @@ def refine_subpixel(
         return subpixel_enhancement(disparity, data_cost, match_mask)
     if method == "q-parabola":
         return subpixel_enhancement(disparity, -marginals, match_mask)
+    if method == "sgm-window":
+        label = window_argmin(disparity, aggregated_cost, match_mask, radius=radius)
+        return subpixel_enhancement(label, aggregated_cost, match_mask)
     return local_expectation(disparity, marginals, match_mask, radius=radius)

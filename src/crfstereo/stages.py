@@ -19,6 +19,9 @@ from crfstereo.cost.classical import census_cost
 from crfstereo.postprocess.subpixel import subpixel_enhancement
 from crfstereo.readout import SUBPIXEL_METHODS, refine_subpixel, winner_take_all
 
+# The preset whose SGM penalties WinnerTakeAll's "sgm-window" read-out uses by default.
+DEFAULT_SGM_PRESET = "kitti2015-fast"
+
 __all__ = [
     "CostVolume",
     "CensusCostStage",
@@ -153,7 +156,28 @@ def _check_subpixel(method: str | None) -> None:
 
 def needs_crf_volumes(method: str | None) -> bool:
     """Whether the read-out ``method`` needs :class:`CostVolume`'s ``data_cost``/``marginals``."""
-    return method in ("cost-parabola", "expectation", "q-parabola")
+    return method in ("cost-parabola", "expectation", "q-parabola", "sgm-window")
+
+
+def sgm_data_cost(volume: CostVolume, left: torch.Tensor, right: torch.Tensor, preset):
+    """MC-CNN's SGM (four passes, the ``preset``'s penalties) on the left matching cost kept
+    before the CRF (``volume.data_cost``): the ``"sgm-window"`` read-out's volume."""
+    from crfstereo.cost.mccnn import normalize_grey
+    from crfstereo.postprocess.presets import get_preset
+    from crfstereo.sgm import semi_global_matching
+
+    if volume.data_cost is None:
+        raise ValueError("the 'sgm-window' read-out needs CRFRegularizer(keep=True) before it")
+    preset = get_preset(preset) if isinstance(preset, str) else preset
+    return semi_global_matching(
+        volume.data_cost,
+        penalties=preset.sgm_penalties(),
+        match_mask=volume.match_mask,
+        left_grey=normalize_grey(left),
+        right_grey=normalize_grey(right),
+        directions=4,
+        reference="left",
+    )
 
 
 class WinnerTakeAll(nn.Module):
@@ -163,15 +187,20 @@ class WinnerTakeAll(nn.Module):
         subpixel: True (MC-CNN's parabola on the cost), False (integers), or a method of
             :data:`crfstereo.readout.SUBPIXEL_METHODS` (those reading a CRF's volumes need a
             :class:`CRFRegularizer` with ``keep=True`` before this stage).
-        radius: window half-width in labels of the ``"expectation"`` method.
+        radius: window half-width in labels of the ``"expectation"`` and ``"sgm-window"``
+            methods.
+        preset: post-processing preset (or name) whose SGM penalties ``"sgm-window"`` uses.
     """
 
-    def __init__(self, *, subpixel: bool | str = True, radius: int = 1) -> None:
+    def __init__(
+        self, *, subpixel: bool | str = True, radius: int = 1, preset=DEFAULT_SGM_PRESET
+    ) -> None:
         super().__init__()
         if not isinstance(subpixel, bool):
             _check_subpixel(subpixel)
         self.subpixel = subpixel
         self.radius = radius
+        self.preset = preset
 
     def forward(self, volume: CostVolume, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
         disparity = winner_take_all(volume.cost, volume.match_mask)
@@ -179,10 +208,15 @@ class WinnerTakeAll(nn.Module):
             return subpixel_enhancement(disparity, volume.cost, volume.match_mask)
         if self.subpixel is False:
             return disparity
-        return _refine(disparity, self.subpixel, volume, volume.cost, self.radius)
+        aggregated = None
+        if self.subpixel == "sgm-window":
+            aggregated = sgm_data_cost(volume, left, right, self.preset)
+        return _refine(disparity, self.subpixel, volume, volume.cost, self.radius, aggregated)
 
 
-def _refine(disparity, method: str, volume: CostVolume, cost, radius: int) -> torch.Tensor:
+def _refine(
+    disparity, method: str, volume: CostVolume, cost, radius: int, aggregated=None
+) -> torch.Tensor:
     return refine_subpixel(
         disparity,
         method,
@@ -190,6 +224,7 @@ def _refine(disparity, method: str, volume: CostVolume, cost, radius: int) -> to
         match_mask=volume.match_mask,
         data_cost=volume.data_cost,
         marginals=volume.marginals,
+        aggregated_cost=aggregated,
         radius=radius,
     )
 
@@ -208,7 +243,7 @@ class MCCNNPostProcessing(nn.Module):
         subpixel: ``None`` (MC-CNN's parabola with post-processing, integers without), or a
             method of :data:`crfstereo.readout.SUBPIXEL_METHODS` for the subpixel step (with
             ``post=False``: applied to the WTA map).
-        radius: window half-width in labels of the ``"expectation"`` method.
+        radius: window half-width in labels of the ``"expectation"`` and ``"sgm-window"`` methods.
     """
 
     def __init__(
@@ -240,9 +275,12 @@ class MCCNNPostProcessing(nn.Module):
 
         refine = None
         if self.subpixel is not None:
+            aggregated = None
+            if self.subpixel == "sgm-window":
+                aggregated = sgm_data_cost(volume, left, right, self.preset)
 
             def refine(disparity, cost, match_mask):
-                return _refine(disparity, self.subpixel, volume, cost, self.radius)
+                return _refine(disparity, self.subpixel, volume, cost, self.radius, aggregated)
 
         result = mccnn_stereo_method(
             volume.cost,
