@@ -187,26 +187,50 @@ def test_shipped_dispnet_beats_a_constant_guess_on_synthetic_pairs():
     assert sum(ours) < 0.75 * sum(constant), (ours, constant)
 
 
+@pytest.fixture(scope="module")
+def crf_volumes(synthetic_sample):
+    """Each CRF pipeline built for a read-out that keeps the CRF's inputs, and the volume it
+    hands its read-out (the CRF runs once per pipeline here)."""
+    sample = synthetic_sample
+    built = {}
+    with torch.no_grad():
+        for name in ("crf", "crf-sgm"):
+            pipeline = build_pipeline(name, post=True, subpixel="expectation")
+            built[name] = pipeline, pipeline.cost_volume(sample.left[None], sample.right[None], 16)
+    return built
+
+
 @pytest.mark.parametrize("post", [True, False])
 @pytest.mark.parametrize("name", ["crf", "crf-sgm"])
-@pytest.mark.parametrize("subpixel", ["cost-parabola", "expectation", "sgm-window", "none"])
-def test_crf_pipelines_take_each_subpixel_readout(name, post, subpixel, synthetic_sample):
-    """Every read-out runs through both CRF pipelines; the integer read-out stays integer and
-    the others refine it by at most one label."""
+def test_crf_pipelines_take_each_subpixel_readout(name, post, synthetic_sample, crf_volumes):
+    """Every read-out runs on both CRF pipelines' volumes, with and without post-processing;
+    without it the integer read-out stays the WTA map and the others move it by at most their
+    window."""
+    from crfstereo.readout import SUBPIXEL_METHODS
+    from crfstereo.stages import MCCNNPostProcessing
+
     sample = synthetic_sample
-    with torch.no_grad():
-        integer = build_pipeline(name, post=False, subpixel="none")(
-            sample.left[None], sample.right[None], 16
-        )
-        disparity = build_pipeline(name, post=post, subpixel=subpixel)(
-            sample.left[None], sample.right[None], 16
-        )
-    assert disparity.shape == (1, 1, 64, 96) and torch.isfinite(disparity).all()
-    assert torch.equal(integer, integer.round())
-    if not post:
-        window = 2 if subpixel == "sgm-window" else 1  # its label may move by one, then +-1
-        assert (disparity - integer).abs().max() <= window
-        assert (subpixel == "none") == torch.equal(disparity, integer)
+    pipeline, volume = crf_volumes[name]
+    assert isinstance(pipeline.readout, MCCNNPostProcessing)
+    assert volume.data_cost is not None and volume.marginals is not None
+    images = sample.left[None], sample.right[None]
+    integer = WinnerTakeAll(subpixel=False)(volume, *images)
+    if name == "crf-sgm":  # SGM's integer WTA on -Q
+        integer = MCCNNPostProcessing(pipeline.readout.preset, post=False)(volume, *images)
+    for method in SUBPIXEL_METHODS:
+        if not post and name == "crf":
+            readout = WinnerTakeAll(subpixel=method)
+        else:
+            readout = MCCNNPostProcessing(
+                pipeline.readout.preset, post=post, sgm=pipeline.readout.sgm, subpixel=method
+            )
+        with torch.no_grad():
+            disparity = readout(volume, *images)
+        assert disparity.shape == (1, 1, 64, 96) and torch.isfinite(disparity).all(), method
+        if not post:
+            window = 2 if method == "sgm-window" else 1  # its label may move by one, then +-1
+            assert (disparity - integer).abs().max() <= window, method
+            assert (method == "none") == torch.equal(disparity, integer), method
 
 
 def test_subpixel_readout_is_refused_by_pipelines_without_a_crf():
