@@ -113,19 +113,22 @@ def test_refine_subpixel_names_what_a_method_needs():
 # Mean |error| (px) of each read-out alone on a synthetic pair of slanted planes (trained CRF,
 # 64 x 128, 32 labels, seed 7), over the non-occluded pixels whose integer label is within 1 px
 # of the truth. Measured: integer 0.307, parabola on -log Q 0.274, parabola on -Q 0.292,
-# expectation (k = 1) 0.281, cost parabola 0.126 (docs/crf.md "Sub-pixel read-outs").
+# expectation (k = 1) 0.281, cost parabola 0.126, SGM window 0.103 (docs/crf.md "Sub-pixel
+# read-outs").
 SYNTHETIC_BOUNDS = {
     "none": 0.34,
     "parabola": 0.31,
     "q-parabola": 0.33,
     "expectation": 0.31,
     "cost-parabola": 0.16,
+    "sgm-window": 0.15,
 }
 
 
 def test_subpixel_readouts_of_the_crf_on_slanted_planes():
     from crfstereo.data.synthetic import make_synthetic_pair
     from crfstereo.pipeline import build_pipeline
+    from crfstereo.stages import sgm_data_cost
 
     pair = make_synthetic_pair(
         height=64, width=128, max_disparity=32, num_objects=2, seed=7, slant_probability=1.0
@@ -136,6 +139,7 @@ def test_subpixel_readouts_of_the_crf_on_slanted_planes():
     with torch.inference_mode():
         volume = pipeline.cost_volume(left, right, 32)
     truth = torch.from_numpy(pair.disparity)
+    aggregated = sgm_data_cost(volume, left, right, "kitti2015-fast")
     integer = winner_take_all(volume.cost, volume.match_mask)
     selected = torch.from_numpy(pair.nonoccluded_mask) & ((integer[0, 0] - truth).abs() < 1)
     assert selected.float().mean() > 0.8
@@ -148,6 +152,7 @@ def test_subpixel_readouts_of_the_crf_on_slanted_planes():
             match_mask=volume.match_mask,
             data_cost=volume.data_cost,
             marginals=volume.marginals,
+            aggregated_cost=aggregated,
         )
         errors[method] = (refined[0, 0] - truth)[selected].abs().mean().item()
         assert errors[method] < bound, (method, errors)
