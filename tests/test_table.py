@@ -58,3 +58,20 @@ def test_unknown_table_pipeline_is_rejected(tmp_path):
     dataset = SyntheticStereo(num_samples=1, height=32, width=48, max_disparity=8)
     with pytest.raises(InputError, match="unknown table pipeline"):
         run_table(dataset, output=tmp_path, pipelines=["nope"], progress=False)
+
+
+def test_table_passes_the_subpixel_readout_to_the_crf_rows_only(tmp_path, monkeypatch):
+    from crfstereo import table
+
+    built = []
+    original = table.build_pipeline
+
+    def recording(name, **options):
+        built.append((name, options.get("subpixel")))
+        return original(name, **options)
+
+    monkeypatch.setattr(table, "build_pipeline", recording)
+    dataset = SyntheticStereo(num_samples=1, height=32, width=48, max_disparity=8, seed=2)
+    run_table(dataset, output=tmp_path, pipelines=["wta", "crf"], progress=False,
+              subpixel="cost-parabola")  # fmt: skip
+    assert sorted(built) == [("crf", "cost-parabola"), ("crf", "cost-parabola"), ("wta", None)]

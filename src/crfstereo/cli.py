@@ -215,6 +215,7 @@ def _cmd_table(args: argparse.Namespace) -> int:
         device=args.device,
         weights=args.weights,
         preset=args.preset,
+        subpixel=args.subpixel,
         dispnet_weights=args.dispnet_weights,
     )
     print((Path(args.output) / "table.md").read_text(), end="")
@@ -661,6 +662,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--dispnet-weights", help="DispNetCorr1D weights file (default: the packaged network)"
     )
     table.add_argument("--preset", help="SGM / post-processing preset (default: by weights)")
+    table.add_argument(
+        "--subpixel",
+        choices=("sgm-window", "cost-parabola", "parabola", "expectation", "q-parabola", "none"),
+        help="sub-pixel read-out of the crf and crf-sgm rows (default: the pipelines' own; "
+        "docs/crf.md 'Sub-pixel read-outs')",
+    )
     table.add_argument("--device", help="torch device (default: cuda if available, else cpu)")
     table.set_defaults(handler=_cmd_table)
 

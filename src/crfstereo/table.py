@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from crfstereo.errors import InputError
-from crfstereo.pipeline import available_pipelines, build_pipeline
+from crfstereo.pipeline import SUBPIXEL_PIPELINES, available_pipelines, build_pipeline
 
 __all__ = ["TableRow", "TABLE_ROWS", "run_table", "TableResult", "CSV_COLUMNS"]
 
@@ -98,6 +98,7 @@ def run_table(
     weights: str | None = None,
     preset: str | None = None,
     dispnet_weights: str | None = None,
+    subpixel: str | None = None,
 ) -> TableResult:
     """Run the table rows on every pair of ``dataset`` that has ground truth.
 
@@ -111,6 +112,8 @@ def run_table(
         weights: MC-CNN weights of the MC-CNN rows (default: each pipeline's).
         preset: SGM / post-processing preset (default: the one matching the weights).
         dispnet_weights: weights of the DispNetCorr1D row (default: the packaged network).
+        subpixel: sub-pixel read-out of the CRF rows (``crfstereo.readout.SUBPIXEL_METHODS``;
+            default: each CRF pipeline's own).
     """
     from tqdm.auto import tqdm
 
@@ -130,6 +133,7 @@ def run_table(
             weights=dispnet_weights if row.pipeline == "dispnet" else weights,
             preset=preset,
             post=row.post,
+            **({"subpixel": subpixel} if subpixel and row.pipeline in SUBPIXEL_PIPELINES else {}),
         )
         for row in rows
     }
