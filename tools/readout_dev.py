@@ -191,6 +191,32 @@ def evaluate_pair(sample, labels, weights, preset_name, cache):
     return results
 
 
+SETTINGS = ("no-post", "post until subpixel", "post until median", "post")
+
+
+def markdown(everything: dict) -> str:
+    """The comparison as Markdown: one table per pipeline, bad1 / bad3 per pair and setting."""
+    pairs = [key for key in everything if key != "command"]
+    lines = []
+    for pipeline in ("crf", "crf-sgm"):
+        head = " | ".join(f"{pair.split()[0]} {setting}" for pair in pairs for setting in SETTINGS)
+        lines += [f"**{pipeline}** (bad1 / bad3, %)", "", f"| read-out | {head} |"]
+        lines.append("|---" * (1 + 2 * len(pairs)) + "|")
+        for label, _, _ in READOUTS:
+            cells = []
+            for pair in pairs:
+                for setting in SETTINGS:
+                    value = everything[pair].get(f"{pipeline} {setting} {label}")
+                    cells.append(
+                        "–" if value is None else f"{value['bad1']:.2f} / {value['bad3']:.2f}"
+                    )
+            lines.append(f"| {label} | " + " | ".join(cells) + " |")
+        labels = " | ".join(f"{everything[pair][f'{pipeline} label bad1.5']:.2f}" for pair in pairs)
+        names = ", ".join(pair.split()[0] for pair in pairs)
+        lines += ["", f"Integer labels >= 1.5 px off ({names}): {labels} %", ""]
+    return "\n".join(lines) + "\n"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sets", nargs="+", default=list(SETS), choices=list(SETS))
@@ -198,11 +224,15 @@ def main() -> None:
     parser.add_argument("--cache", default="/tmp/crfstereo-readout")
     parser.add_argument("--output", default="runs/readout/readouts.json")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--report-only", action="store_true", help="rewrite the .md from JSON")
     args = parser.parse_args()
+    output = Path(args.output)
+    if args.report_only:
+        output.with_suffix(".md").write_text(markdown(json.loads(output.read_text())))
+        return
     torch.set_num_threads(args.threads)
     cache = Path(args.cache)
     cache.mkdir(parents=True, exist_ok=True)
-    output = Path(args.output)
     output.parent.mkdir(parents=True, exist_ok=True)
     everything = json.loads(output.read_text()) if output.is_file() else {}
     everything["command"] = "python tools/readout_dev.py " + " ".join(sys.argv[1:])
@@ -218,6 +248,7 @@ def main() -> None:
                     sample, labels, args.weights, preset, cache
                 )
             output.write_text(json.dumps(everything, indent=1) + "\n")
+    output.with_suffix(".md").write_text(markdown(everything))
 
 
 if __name__ == "__main__":
