@@ -60,11 +60,20 @@ READOUTS = [
 ]
 
 
-def _volumes(sample, labels: int, weights: str | None, preset_name: str, cache: Path):
-    path = cache / (sample.name.replace("/", "_") + f"_{labels}_{weights or 'default'}.pt")
+def _stem(sample, labels: int, weights: str | None, crf_config: str | None) -> str:
+    tag = "" if crf_config is None else "_" + Path(crf_config).stem
+    return sample.name.replace("/", "_") + f"_{labels}_{weights or 'default'}{tag}"
+
+
+def _volumes(sample, labels, weights, preset_name, cache: Path, crf_config, with_sgm: bool):
+    path = cache / (_stem(sample, labels, weights, crf_config) + ".pt")
     if path.is_file():
         return torch.load(path, weights_only=True)
     pipeline = build_pipeline("crf", weights=weights, preset=preset_name, post=True)
+    if crf_config is not None:  # the calibrated (untrained) CRF with these settings
+        from crfstereo.pipeline import _LazyCRF, load_crf_config
+
+        pipeline.regularizer.crf = _LazyCRF(load_crf_config(crf_config))
     left, right = sample.left[None], sample.right[None]
     start = time.perf_counter()
     with torch.inference_mode():
@@ -77,21 +86,26 @@ def _volumes(sample, labels: int, weights: str | None, preset_name: str, cache: 
         crf_seconds = time.perf_counter() - start
         preset = get_preset(preset_name)
         greys = normalize_grey(left), normalize_grey(right)
-        sgm = [
-            semi_global_matching(
-                -lq.exp().contiguous(),
-                penalties=preset.sgm_penalties(),
-                match_mask=mask,
-                left_grey=greys[0],
-                right_grey=greys[1],
-                directions=4,
-                reference=reference,
-            )
-            for lq, mask, reference in (
-                (log_q, volume.match_mask, "left"),
-                (log_q_right, volume.right_match_mask, "right"),
-            )
-        ]
+        sgm = [None, None]
+        sgm = (
+            sgm
+            if not with_sgm
+            else [
+                semi_global_matching(
+                    -lq.exp().contiguous(),
+                    penalties=preset.sgm_penalties(),
+                    match_mask=mask,
+                    left_grey=greys[0],
+                    right_grey=greys[1],
+                    directions=4,
+                    reference=reference,
+                )
+                for lq, mask, reference in (
+                    (log_q, volume.match_mask, "left"),
+                    (log_q_right, volume.right_match_mask, "right"),
+                )
+            ]
+        )
     entry = {
         "cost": volume.cost.contiguous(),
         "right_cost": volume.right_cost.contiguous(),
@@ -99,8 +113,7 @@ def _volumes(sample, labels: int, weights: str | None, preset_name: str, cache: 
         "right_match_mask": volume.right_match_mask.expand_as(volume.cost).contiguous(),
         "log_q": log_q.contiguous(),
         "log_q_right": log_q_right.contiguous(),
-        "sgm": sgm[0].contiguous(),
-        "sgm_right": sgm[1].contiguous(),
+        **({"sgm": sgm[0].contiguous(), "sgm_right": sgm[1].contiguous()} if with_sgm else {}),
         "seconds": torch.tensor([crf_seconds, time.perf_counter() - start]),
     }
     torch.save(entry, path)
@@ -129,9 +142,12 @@ def _score(disparity, truth, valid, labels):
     return {"bad1": m.bad1, "bad3": m.bad3, "epe": m.epe}
 
 
-def evaluate_pair(sample, labels, weights, preset_name, cache):
-    v = _volumes(sample, labels, weights, preset_name, cache)
-    stem = sample.name.replace("/", "_") + f"_{labels}_{weights or 'default'}"
+def evaluate_pair(sample, labels, weights, preset_name, cache, crf_config=None, pipelines=None):
+    pipelines = pipelines or ("crf", "crf-sgm")
+    v = _volumes(
+        sample, labels, weights, preset_name, cache, crf_config, with_sgm="crf-sgm" in pipelines
+    )
+    stem = _stem(sample, labels, weights, crf_config)
     aggregated = _sgm_of_cost(v, sample, preset_name, cache / f"{stem}_sgmraw.pt")
     truth = sample.disparity[0].numpy()
     valid = sample.valid_mask[0].numpy()
@@ -141,10 +157,10 @@ def evaluate_pair(sample, labels, weights, preset_name, cache):
     negative_log_q = (-v["log_q"]).clamp(max=69.0)
     negative_log_q_right = (-v["log_q_right"]).clamp(max=69.0)
     results = {}
-    for pipeline, left_cost, right_cost in (
-        ("crf", negative_log_q, negative_log_q_right),
-        ("crf-sgm", v["sgm"], v["sgm_right"]),
-    ):
+    runs = [("crf", negative_log_q, negative_log_q_right)]
+    if "crf-sgm" in pipelines:
+        runs.append(("crf-sgm", v["sgm"], v["sgm_right"]))
+    for pipeline, left_cost, right_cost in runs:
         integer = winner_take_all(left_cost, mask)
         label_error = (integer[0, 0].numpy() - truth)[valid]
         results[f"{pipeline} label bad1.5"] = float(100 * (abs(label_error) >= 1.5).mean())
@@ -201,7 +217,9 @@ def markdown(everything: dict) -> str:
     for pipeline in ("crf", "crf-sgm"):
         head = " | ".join(f"{pair.split()[0]} {setting}" for pair in pairs for setting in SETTINGS)
         lines += [f"**{pipeline}** (bad1 / bad3, %)", "", f"| read-out | {head} |"]
-        lines.append("|---" * (1 + 2 * len(pairs)) + "|")
+        lines.append("|---" * (1 + len(SETTINGS) * len(pairs)) + "|")
+        if not any(key.startswith(f"{pipeline} ") for key in everything[pairs[0]]):
+            continue
         for label, _, _ in READOUTS:
             cells = []
             for pair in pairs:
@@ -224,6 +242,10 @@ def main() -> None:
     parser.add_argument("--cache", default="/tmp/crfstereo-readout")
     parser.add_argument("--output", default="runs/readout/readouts.json")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument(
+        "--crf-config", help="run the calibrated CRF with this config JSON (MC-CNN --weights)"
+    )
+    parser.add_argument("--pipelines", nargs="+", default=["crf", "crf-sgm"])
     parser.add_argument("--report-only", action="store_true", help="rewrite the .md from JSON")
     args = parser.parse_args()
     output = Path(args.output)
@@ -245,7 +267,7 @@ def main() -> None:
             print(f"== {name} {sample.name} ({labels} labels, preset {preset})", flush=True)
             with torch.inference_mode():
                 everything[f"{name} {sample.name}"] = evaluate_pair(
-                    sample, labels, args.weights, preset, cache
+                    sample, labels, args.weights, preset, cache, args.crf_config, args.pipelines
                 )
             output.write_text(json.dumps(everything, indent=1) + "\n")
     output.with_suffix(".md").write_text(markdown(everything))
