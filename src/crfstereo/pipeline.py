@@ -248,9 +248,11 @@ def _crf_weights(weights: str | None) -> str | None:
 
 
 # The sub-pixel read-out of the crf pipelines without --subpixel (see crfstereo.readout and
-# docs/crf.md "Sub-pixel read-outs"): crf -> "parabola" on -log Q; crf-sgm -> MC-CNN's parabola on
-# SGM's aggregated -Q with post-processing, the integer WTA without.
-DEFAULT_CRF_SUBPIXEL: dict[str, str | None] = {"crf": "parabola", "crf-sgm": None}
+# docs/crf.md "Sub-pixel read-outs"): "sgm-window" (k = 1), the lowest bad1 on the KITTI dev pairs
+# with and without post-processing and lower than the former "parabola" on every dev set with
+# post-processing. subpixel="parabola" gives the former crf pipeline, and for crf-sgm that
+# parabola with post-processing, the integer WTA ("none") without.
+DEFAULT_CRF_SUBPIXEL: dict[str, str | None] = {"crf": "sgm-window", "crf-sgm": "sgm-window"}
 DEFAULT_SUBPIXEL_RADIUS = 1
 
 
@@ -391,14 +393,16 @@ PIPELINES: dict[str, PipelineSpec] = {
     "wta": PipelineSpec(_build_wta, "MC-CNN cost + winner-take-all on the raw volume"),
     "crf": PipelineSpec(
         _build_crf,
-        "MC-CNN cost + dense CRF (mean field) + argmax with subpixel refinement; with post: "
-        "MC-CNN's post-processing (no SGM) on -log Q",
+        "MC-CNN cost + dense CRF (mean field) + argmax refined on MC-CNN's SGM-aggregated cost "
+        "within +-1 label; with post: MC-CNN's post-processing (no SGM) on -log Q",
     ),
     "sgm": PipelineSpec(
         _build_sgm, "MC-CNN cost + SGM + MC-CNN post-processing (--no-post: SGM + WTA only)"
     ),
     "crf-sgm": PipelineSpec(
-        _build_crf_sgm, "MC-CNN cost + dense CRF + SGM on -Q + MC-CNN post-processing"
+        _build_crf_sgm,
+        "MC-CNN cost + dense CRF + SGM on -Q + MC-CNN post-processing, refined on MC-CNN's "
+        "SGM-aggregated cost within +-1 label",
     ),
     "census": PipelineSpec(
         _build_census, "census cost + winner-take-all + subpixel (classical, no weights)"
