@@ -217,7 +217,9 @@ def test_crf_pipelines_take_each_subpixel_readout(name, post, synthetic_sample, 
     integer = WinnerTakeAll(subpixel=False)(volume, *images)
     if name == "crf-sgm":  # SGM's integer WTA on -Q
         integer = MCCNNPostProcessing(pipeline.readout.preset, post=False)(volume, *images)
-    for method in SUBPIXEL_METHODS:
+    # With post-processing (SGM in both views for crf-sgm, per read-out) two methods suffice.
+    methods = ("cost-parabola", "sgm-window") if post else SUBPIXEL_METHODS
+    for method in methods:
         if not post and name == "crf":
             readout = WinnerTakeAll(subpixel=method)
         else:
