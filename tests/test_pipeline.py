@@ -248,3 +248,58 @@ def test_opencv_limit_follows_max_disparity():
     left = torch.rand(1, 3, 8, 32, generator=torch.Generator().manual_seed(0))
     with pytest.raises(InputError, match="rounded up to a multiple of 16 = 32"):
         pipeline(left, left, 17)  # OpenCV itself would fail (or crash) here
+
+
+@pytest.fixture(scope="module")
+def crf_volumes(synthetic_sample):
+    """Each CRF pipeline built for a read-out that keeps the CRF's inputs, and the volume it
+    hands its read-out (the CRF runs once per pipeline here)."""
+    sample = synthetic_sample
+    built = {}
+    with torch.no_grad():
+        for name in ("crf", "crf-sgm"):
+            pipeline = build_pipeline(name, post=True, subpixel="expectation")
+            built[name] = pipeline, pipeline.cost_volume(sample.left[None], sample.right[None], 16)
+    return built
+
+
+@pytest.mark.parametrize("post", [True, False])
+@pytest.mark.parametrize("name", ["crf", "crf-sgm"])
+def test_crf_pipelines_take_each_subpixel_readout(name, post, synthetic_sample, crf_volumes):
+    """Every read-out runs on both CRF pipelines' volumes, with and without post-processing;
+    without it the integer read-out stays the WTA map and the others move it by at most their
+    window."""
+    from crfstereo.readout import SUBPIXEL_METHODS
+    from crfstereo.stages import MCCNNPostProcessing
+
+    sample = synthetic_sample
+    pipeline, volume = crf_volumes[name]
+    assert isinstance(pipeline.readout, MCCNNPostProcessing)
+    assert volume.data_cost is not None and volume.marginals is not None
+    images = sample.left[None], sample.right[None]
+    integer = WinnerTakeAll(subpixel=False)(volume, *images)
+    if name == "crf-sgm":  # SGM's integer WTA on -Q
+        integer = MCCNNPostProcessing(pipeline.readout.preset, post=False)(volume, *images)
+    # With post-processing (SGM in both views for crf-sgm, per read-out) two methods suffice.
+    methods = ("cost-parabola", "sgm-window") if post else SUBPIXEL_METHODS
+    for method in methods:
+        if not post and name == "crf":
+            readout = WinnerTakeAll(subpixel=method)
+        else:
+            readout = MCCNNPostProcessing(
+                pipeline.readout.preset, post=post, sgm=pipeline.readout.sgm, subpixel=method
+            )
+        with torch.no_grad():
+            disparity = readout(volume, *images)
+        assert disparity.shape == (1, 1, 64, 96) and torch.isfinite(disparity).all(), method
+        if not post:
+            window = 2 if method == "sgm-window" else 1  # its label may move by one, then +-1
+            assert (disparity - integer).abs().max() <= window, method
+            assert (method == "none") == torch.equal(disparity, integer), method
+
+
+def test_subpixel_readout_is_refused_by_pipelines_without_a_crf():
+    with pytest.raises(InputError, match="applies to crf, crf-sgm"):
+        build_pipeline("sgm", subpixel="cost-parabola")
+    with pytest.raises(InputError, match="valid: parabola, cost-parabola"):
+        build_pipeline("crf", subpixel="cubic")

@@ -23,7 +23,7 @@ import torch
 
 from crfstereo.data.iteration import PAIR_ERRORS, PairFailure, describe_error, iter_samples
 from crfstereo.errors import InputError
-from crfstereo.pipeline import available_pipelines, build_pipeline
+from crfstereo.pipeline import SUBPIXEL_PIPELINES, available_pipelines, build_pipeline
 
 __all__ = ["TableRow", "TABLE_ROWS", "run_table", "TableResult", "CSV_COLUMNS"]
 
@@ -101,6 +101,7 @@ def run_table(
     weights: str | None = None,
     preset: str | None = None,
     dispnet_weights: str | None = None,
+    subpixel: str | None = None,
 ) -> TableResult:
     """Run the table rows on every pair of ``dataset`` that has ground truth.
 
@@ -114,6 +115,8 @@ def run_table(
         weights: MC-CNN weights of the MC-CNN rows (default: each pipeline's).
         preset: SGM / post-processing preset (default: the one matching the weights).
         dispnet_weights: weights of the DispNetCorr1D row (default: the packaged network).
+        subpixel: sub-pixel read-out of the CRF rows (``crfstereo.readout.SUBPIXEL_METHODS``;
+            default: each CRF pipeline's own).
     """
     from tqdm.auto import tqdm
 
@@ -137,17 +140,21 @@ def run_table(
             weights=dispnet_weights if row.pipeline == "dispnet" else weights,
             preset=preset,
             post=row.post,
+            **({"subpixel": subpixel} if subpixel and row.pipeline in SUBPIXEL_PIPELINES else {}),
         )
         for row in rows
     }
     per_row: dict[str, list[dict[str, float]]] = {row.key: [] for row in rows}
     pairs: list[dict[str, object]] = []
     failed: list[PairFailure] = []
+    eth3d = bool(getattr(dataset, "eth3d_metrics", False))  # ETH3D's own metrics, per pair
     bar = tqdm(total=len(dataset), disable=not progress, desc="table", unit="pair")
     for name, sample, failure in iter_samples(dataset):
         if failure is None and sample.disparity is not None:
             try:
-                pair_entry, maps = _run_pair(sample, rows, built, max_disparity, device, bar)
+                pair_entry, maps = _run_pair(
+                    sample, rows, built, max_disparity, device, bar, eth3d=eth3d
+                )
             except PAIR_ERRORS as error:
                 failure = PairFailure(name, describe_error(error))
             else:
@@ -179,8 +186,9 @@ def run_table(
     return result
 
 
-def _run_pair(sample, rows, built, max_disparity, device, bar):
-    """Every row on one pair -> ``(pair entry with scores, {row key: disparity})``."""
+def _run_pair(sample, rows, built, max_disparity, device, bar, *, eth3d: bool = False):
+    """Every row on one pair -> ``(pair entry with scores, {row key: disparity})``; ``eth3d``
+    adds ETH3D's own metrics to each row's scores."""
     from crfstereo.metrics import disparity_metrics
     from crfstereo.predict import predict_disparity
 
@@ -205,6 +213,17 @@ def _run_pair(sample, rows, built, max_disparity, device, bar):
             "epe": metrics.epe,
             "seconds": seconds,
         }
+        if eth3d:
+            from crfstereo.metrics import eth3d_metrics
+
+            nonoccluded = sample.nonoccluded_mask
+            pair_entry["rows"][row.key]["eth3d"] = eth3d_metrics(
+                disparity,
+                truth,
+                valid,
+                nonoccluded_mask=None if nonoccluded is None else nonoccluded[0].numpy(),
+                max_disparity=labels,
+            )
         maps[row.key] = disparity
     return pair_entry, maps
 
