@@ -1,12 +1,15 @@
-"""crfstereo.runtime: freed tensor memory is reused without page faults when asked."""
+"""crfstereo.runtime: the thread count of torch and the kernels; freed tensor memory reused
+without page faults when asked."""
 
 from __future__ import annotations
 
+import os
 import platform
 import subprocess
 import sys
 
 import pytest
+import torch
 
 from crfstereo.runtime import reuse_freed_memory
 
@@ -52,3 +55,38 @@ def test_reuse_freed_memory_avoids_the_page_faults_of_later_large_tensors():
 def test_reuse_freed_memory_can_be_switched_back():
     assert reuse_freed_memory() is True
     assert reuse_freed_memory(False) is True
+
+
+def test_thread_count_defaults_to_the_process_affinity_and_sets_torch_and_numba():
+    from crfstereo import runtime
+
+    previous = torch.get_num_threads()
+    try:
+        assert runtime.set_num_threads(None) == runtime.available_cores()
+        if hasattr(os, "sched_getaffinity"):
+            assert runtime.available_cores() == len(os.sched_getaffinity(0))
+        assert runtime.set_num_threads(1) == 1 == runtime.num_threads()
+        assert torch.get_num_threads() == 1
+        if runtime.numba_available():
+            import numba
+
+            assert runtime.numba_threads() == 1 == numba.get_num_threads()
+        with pytest.raises(ValueError, match="threads >= 1"):
+            runtime.set_num_threads(0)
+    finally:
+        runtime.set_num_threads(None)
+        torch.set_num_threads(previous)
+
+
+def test_cli_threads_option_reaches_the_runtime(monkeypatch, tmp_path):
+    from crfstereo import runtime
+    from crfstereo.cli import main
+
+    seen = []
+    monkeypatch.setattr(runtime, "set_num_threads", seen.append)
+    missing = str(tmp_path / "missing.pfm")
+    assert (
+        main(["--threads", "3", "score", "--prediction", missing, "--ground-truth", missing]) == 2
+    )
+    assert main(["score", "--prediction", missing, "--ground-truth", missing]) == 2
+    assert seen == [3, None]
