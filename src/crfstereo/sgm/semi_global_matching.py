@@ -31,6 +31,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
+import numpy as np
 from torch import nn
 
 from crfstereo.errors import InputError
@@ -61,6 +62,8 @@ EIGHT_DIRECTIONS: tuple[tuple[int, int], ...] = (
 # Stands in for "no match" inside the recursion: any finite cost plus any penalty stays far
 # below it, so every minimum skips it, and sums of eight of them stay finite in float32.
 _NO_MATCH = 1e30
+# Paths of the compiled scan that advance in lockstep (vertical and diagonal directions).
+_PATH_GROUP = 16
 
 
 @dataclass(frozen=True)
@@ -191,6 +194,21 @@ def _check_inputs(
         )
 
 
+def _penalty_tables(
+    penalties: MCCNNPenalties, dtype: torch.dtype, device: torch.device
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(P1, P2, P1 / V)``, each ``(3,)`` per edge class (0: no edge in either image, 1: edges
+    in both, 2: otherwise), divided in ``dtype`` exactly as the original kernel divides them."""
+
+    def scalar(value: float) -> torch.Tensor:
+        return torch.tensor(value, dtype=dtype, device=device)
+
+    pi1, pi2, q1, q2 = (scalar(v) for v in (penalties.p1, penalties.p2, penalties.q1, penalties.q2))
+    p1 = torch.stack([pi1, pi1 / (q1 * q2), pi1 / q1])
+    p2 = torch.stack([pi2, pi2 / (q1 * q2), pi2 / q1])
+    return p1, p2, p1 / scalar(penalties.v)
+
+
 class _AdaptivePenaltyTables:
     """Per-step penalties of MC-CNN's kernel for one direction (slices of shifted images)."""
 
@@ -202,18 +220,9 @@ class _AdaptivePenaltyTables:
         second_inside: torch.Tensor,
         direction: tuple[int, int],
     ) -> None:
-        dtype, device = shifted_second.dtype, shifted_second.device
-
-        def scalar(value: float) -> torch.Tensor:
-            return torch.tensor(value, dtype=dtype, device=device)
-
-        pi1, pi2, q1, q2 = (
-            scalar(v) for v in (penalties.p1, penalties.p2, penalties.q1, penalties.q2)
+        self.p1, self.p2, self.p1_over_v = _penalty_tables(
+            penalties, shifted_second.dtype, shifted_second.device
         )
-        # Class 0: no edge in both, 1: edges in both, 2: otherwise; divided as the kernel does.
-        self.p1 = torch.stack([pi1, pi1 / (q1 * q2), pi1 / q1])
-        self.p2 = torch.stack([pi2, pi2 / (q1 * q2), pi2 / q1])
-        self.p1_over_v = self.p1 / scalar(penalties.v)
         self.threshold = penalties.d_threshold
         self.outside = penalties.outside_difference
         self.first = first  # (B, H, W) image of the reference pixel p
@@ -406,6 +415,7 @@ def semi_global_matching(
     reference: str = "left",
     reduction: str | None = None,
     num_threads: int | None = None,
+    engine: str = "auto",
 ) -> torch.Tensor:
     """Aggregates a matching-cost volume along scanlines (Semi-Global Matching).
 
@@ -423,9 +433,13 @@ def semi_global_matching(
         reduction: ``"sum"`` or ``"mean"`` over directions. Default: ``"mean"`` for
             :class:`MCCNNPenalties` (the original divides the four passes by 4), ``"sum"`` for
             :class:`ConstantPenalties` (Hirschmüller and CNES libsgm).
-        num_threads: CPU intra-op threads for the scan (restored afterwards); ``None`` keeps
-            ``torch.get_num_threads()``. Each step works on one small slice, so on a loaded or
-            oversubscribed machine ``1`` is often much faster (see ``docs/sgm.md``).
+        num_threads: CPU threads for the scan; ``None``: :func:`crfstereo.runtime.num_threads`
+            (``crfstereo --threads``). The torch engine sets torch's intra-op pool for the scan
+            and restores it afterwards.
+        engine: ``"numba"`` (compiled scan, one parallel kernel per direction over independent
+            paths; CPU tensors without gradients), ``"torch"`` (the reference scan of torch ops:
+            any device, differentiable) or ``"auto"``: ``"numba"`` where it applies and Numba
+            imports, else ``"torch"``. Both give the same result (``docs/sgm.md``).
 
     Returns:
         ``(B, D, H, W)`` aggregated **cost**, same dtype and device; at masked entries it holds
@@ -441,35 +455,43 @@ def semi_global_matching(
         reduction = "mean" if isinstance(penalties, MCCNNPenalties) else "sum"
     _check_inputs(cost, match_mask, left_grey, right_grey, penalties, reference, reduction)
     steps = _resolve_directions(directions)
+    if num_threads is not None and (not isinstance(num_threads, int) or num_threads < 1):
+        raise InputError(f"expected num_threads >= 1 or None, got {num_threads!r}")
+    engine = _resolve_engine(engine, cost)
     B, D, H, W = cost.shape
 
-    work = cost.permute(0, 2, 3, 1)  # (B, D, H, W) -> (B, H, W, D)
-    mask_bhwd = None
-    if match_mask is not None:
-        mask_bhwd = match_mask.expand(B, D, H, W).permute(0, 2, 3, 1)  # -> (B, H, W, D)
-        work = torch.where(mask_bhwd, work, torch.full_like(work, _NO_MATCH))
-    work = work.contiguous()
-
-    adaptive: dict[tuple[int, int], _AdaptivePenaltyTables] = {}
+    first = second = None
+    sign = -1 if reference == "left" else 1
     if isinstance(penalties, MCCNNPenalties):
         assert left_grey is not None and right_grey is not None
-        sign = -1 if reference == "left" else 1
         first, second = left_grey, right_grey
         if reference == "right" and penalties.right_view_images == "consistent":
             first, second = right_grey, left_grey
         first = first.to(cost.dtype).expand(B, 1, H, W)[:, 0]  # (B, 1, H, W) -> (B, H, W)
         second = second.to(cost.dtype).expand(B, 1, H, W)[:, 0]
+    if engine == "numba":
+        return _semi_global_matching_numba(
+            cost, match_mask, steps, penalties, first, second, sign, reduction, num_threads
+        )
+
+    work = cost.permute(0, 2, 3, 1)  # (B, D, H, W) -> (B, H, W, D)
+    if match_mask is not None:
+        mask_bhwd = match_mask.expand(B, D, H, W).permute(0, 2, 3, 1)  # -> (B, H, W, D)
+        work = torch.where(mask_bhwd, work, torch.full_like(work, _NO_MATCH))
+    work = work.contiguous()
+    adaptive: dict[tuple[int, int], _AdaptivePenaltyTables] = {}
+    if isinstance(penalties, MCCNNPenalties):
+        assert first is not None and second is not None
         shifted, inside = _shifted_other_image(second, D, sign)
         for direction in steps:
             adaptive[direction] = _AdaptivePenaltyTables(
                 penalties, first, shifted, inside, direction
             )
-
     previous_threads = torch.get_num_threads()
-    if num_threads is not None and cost.device.type == "cpu":
-        if num_threads < 1:
-            raise InputError(f"expected num_threads >= 1 or None, got {num_threads}")
-        torch.set_num_threads(num_threads)
+    if cost.device.type == "cpu":
+        from crfstereo.runtime import num_threads as runtime_threads
+
+        torch.set_num_threads(num_threads or runtime_threads())
     try:
         aggregated = _aggregate(work, steps, adaptive, penalties, cost.requires_grad)
     finally:
@@ -480,6 +502,114 @@ def semi_global_matching(
     if match_mask is not None:
         result = torch.where(match_mask, result, cost)
     return result
+
+
+ENGINES = ("auto", "numba", "torch")
+
+
+def _resolve_engine(engine: str, cost: torch.Tensor) -> str:
+    """``"numba"`` or ``"torch"`` for ``engine`` on ``cost`` (see :func:`semi_global_matching`)."""
+    if engine not in ENGINES:
+        raise InputError(f"expected engine in {ENGINES}, got {engine!r}")
+    needs_grad = torch.is_grad_enabled() and cost.requires_grad
+    numba_applies = cost.device.type == "cpu" and not needs_grad
+    if engine == "auto":
+        from crfstereo.runtime import numba_available
+
+        return "numba" if numba_applies and numba_available() else "torch"
+    if engine == "numba" and not numba_applies:
+        reason = "a CUDA tensor" if cost.device.type != "cpu" else "a cost that needs gradients"
+        raise InputError(
+            f"engine 'numba' runs CPU tensors without gradients, got {reason}; fix by passing "
+            "engine='torch' (or 'auto')"
+        )
+    return engine
+
+
+def _semi_global_matching_numba(
+    cost: torch.Tensor,
+    match_mask: torch.Tensor | None,
+    steps: tuple[tuple[int, int], ...],
+    penalties: ConstantPenalties | MCCNNPenalties,
+    first: torch.Tensor | None,
+    second: torch.Tensor | None,
+    sign: int,
+    reduction: str,
+    num_threads: int | None,
+) -> torch.Tensor:
+    """The compiled scan (``engine="numba"``): same arguments and result as the torch scan."""
+    import numba
+
+    from crfstereo.runtime import numba_threads
+    from crfstereo.sgm import _numba as kernels
+
+    B, D, H, W = cost.shape
+    dtype = cost.dtype
+    cost_np = cost.detach().contiguous().numpy()
+    masked = match_mask is not None
+    mask_np = (
+        match_mask.expand(B, D, H, W).numpy() if masked else np.ones((1, 1, 1, 1), np.bool_)
+    )  # a broadcast view (zero strides), read in place
+    threads = numba_threads()
+    if num_threads is not None:
+        threads = min(num_threads, numba.config.NUMBA_NUM_THREADS)
+        numba.set_num_threads(threads)
+    no_match = torch.tensor(_NO_MATCH, dtype=dtype).numpy()[()]
+    work = np.empty((B, H, W, D), cost_np.dtype)
+    kernels.to_path_layout(cost_np, mask_np, masked, no_match, work)
+    # The result in the scan's layout; returned as a (B, D, H, W) view of it.
+    accumulator = torch.empty((B, H, W, D), dtype=dtype)
+    accumulator_np = accumulator.numpy()
+    divisor = torch.tensor(len(steps) if reduction == "mean" else 1, dtype=dtype).numpy()[()]
+    adaptive = isinstance(penalties, MCCNNPenalties)
+    if adaptive:
+        assert first is not None and second is not None
+        p1, p2, p1_over_v = (t.numpy() for t in _penalty_tables(penalties, dtype, cost.device))
+        threshold = torch.tensor(penalties.d_threshold, dtype=dtype).numpy()[()]
+        outside = torch.tensor(penalties.outside_difference, dtype=dtype).numpy()[()]
+        outside_class = 0 if outside < threshold else 1 if outside > threshold else 2
+        first_np = np.ascontiguousarray(first.detach().numpy())  # (B, H, W)
+        second_np = np.ascontiguousarray(second.detach().numpy())
+        first_class = np.empty(first_np.shape, np.int8)
+        second_class = np.empty(first_np.shape, np.int8)
+    else:
+        scalars = torch.tensor([penalties.p1, penalties.p2], dtype=dtype).numpy()
+        p1 = p1_over_v = np.full(3, scalars[0])
+        p2 = np.full(3, scalars[1])
+        first_class = second_class = np.zeros((1, 1, 1), np.int8)
+        outside_class = 0
+    scratch = state = None
+    for index, (dy, dx) in enumerate(steps):
+        # The first direction stores, the last of a mean divides (as summing, then dividing).
+        mode = 1 if index == 0 else 2 if index == len(steps) - 1 and divisor != 1 else 0
+        starts = kernels.path_starts(B, H, W, dy, dx)
+        if scratch is None or scratch.shape[0] < len(starts):
+            scratch = np.empty((len(starts), 5, D), work.dtype)
+            state = np.empty((len(starts), 3), np.int64)
+        # Vertical and diagonal paths starting side by side on a row step in lockstep, so each
+        # step reads one contiguous block (GROUP * D values) instead of GROUP scattered ones.
+        group = 1 if dy == 0 else _PATH_GROUP
+        groups = -(-len(starts) // group)
+        if adaptive:
+            assert first is not None and second is not None
+            kernels.edge_classes(first_np, dy, dx, threshold, outside, False, first_class)
+            kernels.edge_classes(second_np, dy, dx, threshold, outside, True, second_class)
+        below, above = p1, p1
+        if adaptive and (dy, dx) == (1, 0):  # downward pass: d-1 -> d costs P1 / V
+            below = p1_over_v
+        elif adaptive and (dy, dx) == (-1, 0):  # upward pass: d+1 -> d costs P1 / V
+            above = p1_over_v
+        # Small chunks handed out as threads free up: diagonal paths differ in length, and a
+        # thread that loses its core to another program leaves its share to the others.
+        with numba.parallel_chunksize(max(1, min(16, groups // (8 * threads)))):
+            kernels.scan_direction(
+                work, accumulator_np, scratch, state, starts, group, dy, dx, adaptive,
+                first_class, second_class, outside_class, sign, below, above, p2, mode, divisor,
+            )  # fmt: skip
+    del work
+    if masked:
+        kernels.restore_unmatched(accumulator_np, cost_np, mask_np)
+    return accumulator.permute(0, 3, 1, 2)  # (B, H, W, D) -> (B, D, H, W) view
 
 
 def _aggregate(
@@ -524,9 +654,11 @@ class SemiGlobalMatching(nn.Module):
         reference: str = "left",
         reduction: str | None = None,
         num_threads: int | None = None,
+        engine: str = "auto",
     ) -> None:
         super().__init__()
         self.num_threads = num_threads
+        self.engine = engine
         self.penalties = penalties
         self.directions = directions
         self.reference = reference
@@ -549,4 +681,5 @@ class SemiGlobalMatching(nn.Module):
             reference=self.reference,
             reduction=self.reduction,
             num_threads=self.num_threads,
+            engine=self.engine,
         )
