@@ -35,7 +35,8 @@ def _inputs(B=2, D=5, H=4, W=6, seed=0):
 @pytest.mark.parametrize("directions", [4, 8])
 @pytest.mark.parametrize("reference", ["left", "right"])
 @pytest.mark.parametrize("masked", [False, True])
-def test_matches_loop_reference(penalties, directions, reference, masked):
+@pytest.mark.parametrize("engine", ["torch", "numba"])
+def test_matches_loop_reference(penalties, directions, reference, masked, engine):
     cost, left, right, masks = _inputs()
     mask = masks[reference] if masked else None
     out = semi_global_matching(
@@ -46,6 +47,7 @@ def test_matches_loop_reference(penalties, directions, reference, masked):
         right_grey=right,
         directions=directions,
         reference=reference,
+        engine=engine,
     )
     expected = semi_global_matching_reference(
         cost.numpy(),
@@ -155,14 +157,79 @@ def test_bad_inputs():
         semi_global_matching(cost, penalties=(1, 2))
 
 
+def _float32_inputs(B, D, H, W, seed):
+    g = torch.Generator().manual_seed(seed)
+    cost = torch.randn(B, D, H, W, generator=g) * 3
+    left = torch.randn(B, 1, H, W, generator=g) * 0.1
+    right = torch.randn(1, 1, H, W, generator=g).expand(B, 1, H, W) * 0.1  # a broadcast image
+    x = torch.arange(W).view(1, 1, 1, W)
+    d = torch.arange(D).view(1, D, 1, 1)
+    random_mask = torch.rand(B, D, H, W, generator=g) > 0.3
+    masks = {"none": None, "left": x - d >= 0, "right": x + d <= W - 1, "random": random_mask}
+    return cost, left, right, masks
+
+
+@pytest.mark.parametrize("penalties", [CONSTANT, ADAPTIVE], ids=["constant", "mccnn"])
+@pytest.mark.parametrize("directions", [4, 8])
+@pytest.mark.parametrize("reference", ["left", "right"])
+@pytest.mark.parametrize("mask_kind", ["none", "view", "random"])
+@pytest.mark.parametrize("num_disparities", [1, 2, 9])
+def test_numba_engine_equals_torch_scan(penalties, directions, reference, mask_kind, num_disparities):
+    cost, left, right, masks = _float32_inputs(2, num_disparities, 7, 11, seed=num_disparities)
+    mask = masks[reference if mask_kind == "view" else mask_kind]
+    kwargs = dict(
+        penalties=penalties,
+        match_mask=mask,
+        left_grey=left,
+        right_grey=right,
+        directions=directions,
+        reference=reference,
+    )
+    expected = semi_global_matching(cost, engine="torch", **kwargs)
+    out = semi_global_matching(cost, engine="numba", **kwargs)
+    assert out.shape == expected.shape and out.dtype == expected.dtype
+    scale = expected.abs().max().clamp(min=1)
+    assert (out - expected).abs().max() <= 1e-5 * scale
+    if mask is not None:  # entries without a match hold the input cost in both engines
+        unmatched = ~mask.expand_as(out)
+        assert torch.equal(out[unmatched], cost[unmatched])
+
+
+def test_numba_engine_follows_the_consistent_right_view_rule():
+    cost, left, right, masks = _float32_inputs(1, 6, 6, 10, seed=4)
+    consistent = MCCNNPenalties(**{**ADAPTIVE.__dict__, "right_view_images": "consistent"})
+    kwargs = dict(penalties=consistent, match_mask=masks["right"], left_grey=left, right_grey=right)
+    expected = semi_global_matching(cost, reference="right", engine="torch", **kwargs)
+    out = semi_global_matching(cost, reference="right", engine="numba", **kwargs)
+    assert (out - expected).abs().max() <= 1e-5 * expected.abs().max()
+
+
+def test_engine_choice_and_bad_engine():
+    cost, left, right, masks = _float32_inputs(1, 4, 5, 6, seed=0)
+    tracked = cost.clone().requires_grad_()
+    # auto: the torch scan where gradients are needed (the numba scan has no backward)
+    out = semi_global_matching(tracked, penalties=CONSTANT)
+    out.sum().backward()
+    assert tracked.grad is not None
+    with pytest.raises(InputError, match="engine 'numba' runs CPU tensors without gradients"):
+        semi_global_matching(tracked, penalties=CONSTANT, engine="numba")
+    with pytest.raises(InputError, match="expected engine in"):
+        semi_global_matching(cost, penalties=CONSTANT, engine="cuda")
+    with pytest.raises(InputError, match="num_threads"):
+        semi_global_matching(cost, penalties=CONSTANT, num_threads=0)
+
+
 @pytest.mark.peer
-def test_agrees_with_libsgm():
+@pytest.mark.parametrize("engine", ["torch", "numba"])
+def test_agrees_with_libsgm(engine):
     c_libsgm = pytest.importorskip("c_libsgm")
     g = torch.Generator().manual_seed(0)
     D, H, W = 12, 20, 30
     cost = torch.rand(1, D, H, W, generator=g) * 4
     mask = (torch.arange(W).view(1, 1, 1, W) - torch.arange(D).view(1, D, 1, 1)) >= 0
-    ours = semi_global_matching(cost, penalties=CONSTANT, match_mask=mask, directions=8)
+    ours = semi_global_matching(
+        cost, penalties=CONSTANT, match_mask=mask, directions=8, engine=engine
+    )
     # libsgm propagates NaN into valid entries, so masked entries get a large finite cost there.
     volume = torch.where(mask, cost, torch.full_like(cost, 1e6))[0].permute(1, 2, 0).numpy()
     p1 = np.full((H, W, 8), CONSTANT.p1, np.float32)
