@@ -24,6 +24,13 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _non_negative_int(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text}")
+    return value
+
+
 def _positive_float(text: str) -> float:
     value = float(text)
     if not value > 0:
@@ -175,7 +182,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             compare_pydensecrf=not args.no_peer,
             reuse_memory=args.reuse_memory,
         )
-    else:
+    elif args.target == "sgm":
         from crfstereo.sgm.benchmark import benchmark_sgm
 
         result = benchmark_sgm(
@@ -185,6 +192,23 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             directions=args.directions,
             repeats=args.repeats,
             compare_libsgm=not args.no_peer,
+            competing_processes=args.competing_load,
+            engine=args.engine,
+        )
+    else:
+        from crfstereo.benchmarking import benchmark_pipeline
+
+        result = benchmark_pipeline(
+            args.pipeline,
+            args.left,
+            args.right,
+            max_disparity=args.max_disparity,
+            weights=args.weights,
+            preset=args.preset,
+            post=args.post,
+            repeats=args.repeats,
+            competing_processes=args.competing_load,
+            device=args.device,
         )
     if args.json:
         _print_json(result)
@@ -656,7 +680,9 @@ def build_parser() -> argparse.ArgumentParser:
     plot.add_argument("--output", default="figures", help="output folder")
     plot.set_defaults(handler=_cmd_plot)
 
-    bench = commands.add_parser("bench", help="time the CRF or SGM and print JSON")
+    bench = commands.add_parser(
+        "bench", help="time the CRF, SGM or a whole pipeline and print the results"
+    )
     bench_targets = bench.add_subparsers(dest="target", required=True, metavar="TARGET")
     bench_crf = bench_targets.add_parser("crf", help="mean-field CRF vs pydensecrf2")
     bench_crf.add_argument("--height", type=_positive_int, default=375)
@@ -669,9 +695,47 @@ def build_parser() -> argparse.ArgumentParser:
     bench_sgm.add_argument("--width", type=_positive_int, default=1242)
     bench_sgm.add_argument("--disparities", type=_positive_int, default=228)
     bench_sgm.add_argument("--directions", type=int, choices=(4, 8), default=8)
-    for target in (bench_crf, bench_sgm):
-        target.add_argument("--repeats", type=_positive_int, default=3)
-        target.add_argument("--no-peer", action="store_true", help="skip the external peer")
+    bench_sgm.add_argument(
+        "--engine",
+        choices=("auto", "numba", "torch"),
+        default="auto",
+        help="SGM scan to time (default auto: numba on CPU); the other engine is timed too",
+    )
+    bench_pipeline = bench_targets.add_parser(
+        "pipeline",
+        help="per-stage seconds (cost, CRF, SGM, post-processing) and peak memory of one pair",
+        description="Runs the pipeline once untimed (weights, compilation), then --repeats "
+        "timed runs; prints the median seconds of every stage and the peak resident memory.",
+    )
+    bench_pipeline.add_argument("left", help="left image")
+    bench_pipeline.add_argument("right", help="right image")
+    bench_pipeline.add_argument("--pipeline", default="sgm", help="pipeline name (default sgm)")
+    bench_pipeline.add_argument(
+        "--max-disparity", type=_positive_int, required=True, help="number of labels D"
+    )
+    bench_pipeline.add_argument("--weights", help="MC-CNN weights: a registered name or a path")
+    bench_pipeline.add_argument("--preset", help="SGM / post-processing parameter set")
+    bench_pipeline.add_argument(
+        "--post", action=argparse.BooleanOptionalAction, default=True, help="post-processing"
+    )
+    bench_pipeline.add_argument("--device", help="torch device (default: cuda if available)")
+    for target in (bench_crf, bench_sgm, bench_pipeline):
+        target.add_argument(
+            "--repeats",
+            type=_positive_int,
+            default=1 if target is bench_pipeline else 3,
+            help="timed runs; the median is reported",
+        )
+        if target is not bench_pipeline:
+            target.add_argument("--no-peer", action="store_true", help="skip the external peer")
+        if target is not bench_crf:
+            target.add_argument(
+                "--competing-load",
+                type=_non_negative_int,
+                default=0,
+                metavar="N",
+                help="run N CPU-bound busy-loop processes beside the timed runs (default 0)",
+            )
         target.add_argument("--json", action="store_true", help="print JSON")
     bench.set_defaults(handler=_cmd_bench)
     return parser

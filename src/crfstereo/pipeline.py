@@ -31,6 +31,7 @@ from crfstereo.stages import (
     MCCNNPostProcessing,
     WinnerTakeAll,
 )
+from crfstereo.timing import stage
 
 __all__ = [
     "CostVolume",
@@ -92,15 +93,23 @@ class StereoPipeline(nn.Module):
     ) -> CostVolume:
         """The (regularised) cost volume the read-out sees."""
         check_pair(left, right, max_disparity)
-        volume = self.cost(left, right, max_disparity)
+        with stage("cost"):
+            volume = self.cost(left, right, max_disparity)
         if self.regularizer is not None:
-            volume = self.regularizer(volume, left, right)
+            with stage(getattr(self.regularizer, "stage_name", "regularizer")):
+                volume = self.regularizer(volume, left, right)
         return volume
 
     def forward(self, left: torch.Tensor, right: torch.Tensor, max_disparity: int) -> torch.Tensor:
-        """``(B, 3, H, W)`` pair in ``[0, 1]`` -> ``(B, 1, H, W)`` left-referenced disparity."""
+        """``(B, 3, H, W)`` pair in ``[0, 1]`` -> ``(B, 1, H, W)`` left-referenced disparity.
+
+        Each part runs as a :func:`crfstereo.timing.stage` (``"cost"``, the regularizer's
+        ``stage_name`` or ``"regularizer"``, ``"readout"``): ``crfstereo bench pipeline``
+        reads the times.
+        """
         volume = self.cost_volume(left, right, max_disparity)
-        return self.readout(volume, left, right)
+        with stage("readout"):
+            return self.readout(volume, left, right)
 
 
 @dataclass(frozen=True)

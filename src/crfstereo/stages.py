@@ -108,6 +108,8 @@ class CRFRegularizer(nn.Module):
     """
 
     OUTPUTS = ("negative_log_q", "negative_q")
+    #: The name :class:`~crfstereo.pipeline.StereoPipeline` times this stage under.
+    stage_name = "crf"
 
     def __init__(self, crf: nn.Module, *, output: str = "negative_log_q") -> None:
         super().__init__()

@@ -20,6 +20,7 @@ from crfstereo.postprocess.smoothing import median_filter, thresholded_gaussian_
 from crfstereo.postprocess.subpixel import subpixel_enhancement
 from crfstereo.readout import winner_take_all
 from crfstereo.sgm import semi_global_matching
+from crfstereo.timing import stage
 
 __all__ = ["MCCNNStereoResult", "mccnn_stereo_method"]
 
@@ -62,22 +63,25 @@ def _regularize(
 ) -> torch.Tensor:
     for _ in range(preset.cbca_iterations_before):
         assert arms is not None
-        cost = cross_based_cost_aggregation(cost, *arms, reference=reference)
+        with stage("cbca"):
+            cost = cross_based_cost_aggregation(cost, *arms, reference=reference)
     if not sgm:
         return cost
-    cost = semi_global_matching(
-        cost,
-        penalties=preset.sgm_penalties(),
-        match_mask=match_mask,
-        left_grey=left_grey,
-        right_grey=right_grey,
-        directions=4,
-        reference=reference,
-        num_threads=num_threads,
-    )
+    with stage("sgm"):
+        cost = semi_global_matching(
+            cost,
+            penalties=preset.sgm_penalties(),
+            match_mask=match_mask,
+            left_grey=left_grey,
+            right_grey=right_grey,
+            directions=4,
+            reference=reference,
+            num_threads=num_threads,
+        )
     for _ in range(preset.cbca_iterations_after):
         assert arms is not None
-        cost = cross_based_cost_aggregation(cost, *arms, reference=reference)
+        with stage("cbca"):
+            cost = cross_based_cost_aggregation(cost, *arms, reference=reference)
     return cost
 
 
@@ -127,19 +131,21 @@ def mccnn_stereo_method(
     uses_cbca = post and (preset.cbca_iterations_before or preset.cbca_iterations_after)
     arms = None
     if uses_cbca:
-        arms = tuple(
-            cross_arms(
-                g,
-                max_arm_length=preset.cbca_max_arm_length,
-                intensity_threshold=preset.cbca_intensity_threshold,
+        with stage("cross"):
+            arms = tuple(
+                cross_arms(
+                    g,
+                    max_arm_length=preset.cbca_max_arm_length,
+                    intensity_threshold=preset.cbca_intensity_threshold,
+                )
+                for g in (left_grey, right_grey)
             )
-            for g in (left_grey, right_grey)
-        )
     run = preset if post else _without_cbca(preset)
     final_left = _regularize(
         cost_left, match_mask_left, left_grey, right_grey, run, "left", arms, num_threads, sgm
     )
-    wta_left = winner_take_all(final_left, match_mask_left)
+    with stage("wta"):
+        wta_left = winner_take_all(final_left, match_mask_left)
     if not post:
         return MCCNNStereoResult(wta_left, wta_left, None, None, None, None, None, final_left)
     disparity = wta_left
@@ -157,14 +163,23 @@ def mccnn_stereo_method(
             num_threads,
             sgm,
         )
-        wta_right = winner_take_all(final_right, match_mask_right)
-        labels = left_right_check(wta_left, wta_right, max_disparity=D)
-        disparity = fill_occlusions(disparity, labels)
-        disparity = fill_mismatches(disparity, labels)
+        with stage("wta"):
+            wta_right = winner_take_all(final_right, match_mask_right)
+        with stage("left_right_check"):
+            labels = left_right_check(wta_left, wta_right, max_disparity=D)
+        with stage("fill_occlusions"):
+            disparity = fill_occlusions(disparity, labels)
+        with stage("fill_mismatches"):
+            disparity = fill_mismatches(disparity, labels)
         filled = disparity
-    subpixel = subpixel_enhancement(disparity, final_left, match_mask_left)
-    median = median_filter(subpixel, kernel_size=5)
-    final = thresholded_gaussian_filter(median, sigma=preset.blur_sigma, threshold=preset.blur_t)
+    with stage("subpixel"):
+        subpixel = subpixel_enhancement(disparity, final_left, match_mask_left)
+    with stage("median"):
+        median = median_filter(subpixel, kernel_size=5)
+    with stage("thresholded_gaussian"):
+        final = thresholded_gaussian_filter(
+            median, sigma=preset.blur_sigma, threshold=preset.blur_t
+        )
     return MCCNNStereoResult(
         final, wta_left, wta_right, labels, filled, subpixel, median, final_left
     )

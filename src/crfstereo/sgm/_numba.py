@@ -268,7 +268,7 @@ def _adaptive_penalties(
         jump[d] = p2[kind]
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True)
 def edge_classes(image, dy, dx, threshold, outside, has_outside, out):
     """Edge class of ``|I(p) - I(p - r)|`` at every pixel: 0 below ``threshold``, 1 above,
     2 equal (``out``: ``(B, H, W)`` int8; ``image``, ``threshold`` and ``outside`` in one
@@ -284,7 +284,7 @@ def edge_classes(image, dy, dx, threshold, outside, has_outside, out):
         outside_kind = 1
     else:
         outside_kind = 2
-    for row in prange(B * H):
+    for row in range(B * H):  # one image: not worth a parallel region
         b = row // H
         y = row % H
         py = y - dy

@@ -30,8 +30,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-import torch
 import numpy as np
+import torch
 from torch import nn
 
 from crfstereo.errors import InputError
