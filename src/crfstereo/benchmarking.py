@@ -144,6 +144,7 @@ def benchmark_pipeline(
     repeats: int = 1,
     competing_processes: int = 0,
     device: str | None = None,
+    engine: str | None = None,
 ) -> dict[str, Any]:
     """Per-stage seconds and peak memory of ``pipeline`` on one pair.
 
@@ -162,6 +163,9 @@ def benchmark_pipeline(
         competing_processes: CPU-bound busy-loop processes run beside the timed runs
             (:func:`competing_load`).
         device: torch device (``None``: CUDA when available, else CPU).
+        engine: ``"numba"``, ``"torch"`` or ``"auto"`` set on every part of the pipeline that
+            has an ``engine`` (SGM and the compiled post-processing stages); ``None`` leaves the
+            pipeline's own choice. ``"torch"`` measures the PyTorch reference implementations.
 
     Returns:
         A JSON-serialisable dict: ``seconds`` (``cost``, ``crf``, ``sgm``, ``postprocessing``,
@@ -177,6 +181,10 @@ def benchmark_pipeline(
     if repeats < 1:
         raise ValueError(f"expected repeats >= 1, got {repeats}")
     model = build_pipeline(pipeline, weights=weights, preset=preset, post=post)
+    if engine is not None:
+        for part in model.modules():
+            if hasattr(part, "engine"):
+                part.engine = engine
     left = array_to_batch(read_image(left_path))
     right = array_to_batch(read_image(right_path))
     start = time.perf_counter()
@@ -212,6 +220,7 @@ def benchmark_pipeline(
         "weights": weights,
         "preset": preset,
         "post": post,
+        "engine": engine,
         "device": str(device or ("cuda" if torch.cuda.is_available() else "cpu")),
         "repeats": repeats,
         "seconds": seconds,

@@ -209,6 +209,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             repeats=args.repeats,
             competing_processes=args.competing_load,
             device=args.device,
+            engine=args.engine,
         )
     if args.json:
         _print_json(result)
@@ -719,6 +720,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--post", action=argparse.BooleanOptionalAction, default=True, help="post-processing"
     )
     bench_pipeline.add_argument("--device", help="torch device (default: cuda if available)")
+    bench_pipeline.add_argument(
+        "--engine",
+        choices=("auto", "numba", "torch"),
+        help="engine of SGM and the compiled post-processing stages (default: the pipeline's, "
+        "auto); torch times the PyTorch reference implementations",
+    )
     for target in (bench_crf, bench_sgm, bench_pipeline):
         target.add_argument(
             "--repeats",

@@ -8,8 +8,10 @@ See ``docs/conventions.md``: volumes are ``(B, D, H, W)``, label ``d`` is dispar
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
+from crfstereo._engine import resolve_engine
 from crfstereo.errors import InputError
 
 __all__ = ["winner_take_all", "argmax_disparity", "check_volume"]
@@ -37,13 +39,18 @@ def _masked(volume: torch.Tensor, match_mask: torch.Tensor | None, fill: float) 
     return volume.masked_fill(~match_mask, fill)
 
 
-def winner_take_all(cost: torch.Tensor, match_mask: torch.Tensor | None = None) -> torch.Tensor:
+def winner_take_all(
+    cost: torch.Tensor, match_mask: torch.Tensor | None = None, *, engine: str = "auto"
+) -> torch.Tensor:
     """Integer disparity of the lowest **cost** over the labels that have a match.
 
     Args:
         cost: ``(B, D, H, W)`` cost volume (lower is better).
         match_mask: bool, broadcastable to ``cost``; entries without a match are never chosen.
             Label 0 always has a match, so every pixel gets a disparity.
+        engine: ``"numba"`` (compiled, CPU, reads any layout in place), ``"torch"`` (the
+            reference: ``argmin`` of the masked volume, any device) or ``"auto"`` (numba on CPU
+            without gradients when it imports). Ties go to the first label in both.
 
     Returns:
         ``(B, 1, H, W)`` float disparity in pixels (integer values).
@@ -54,6 +61,22 @@ def winner_take_all(cost: torch.Tensor, match_mask: torch.Tensor | None = None) 
         torch.Size([1, 1, 4, 5])
     """
     check_volume(cost, match_mask, what="cost")
+    if resolve_engine(engine, cost, what="winner_take_all") == "numba":
+        from crfstereo._readout_numba import winner_take_all_kernel
+        from crfstereo.runtime import numba_threads
+
+        B, D, H, W = cost.shape
+        out = torch.empty((B, 1, H, W), dtype=cost.dtype)
+        mask = (
+            match_mask.expand(B, D, H, W).numpy()
+            if match_mask is not None
+            else np.ones((1, 1, 1, 1), np.bool_)
+        )
+        numba_threads()
+        winner_take_all_kernel(
+            cost.detach().numpy(), mask, match_mask is not None, out[:, 0].numpy()
+        )
+        return out
     masked = _masked(cost, match_mask, float("inf"))
     return masked.argmin(dim=1, keepdim=True).to(cost.dtype)
 

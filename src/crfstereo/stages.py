@@ -158,15 +158,20 @@ class MCCNNPostProcessing(nn.Module):
         preset: a :class:`crfstereo.postprocess.PostProcessingPreset` or its name.
         post: MC-CNN's post-processing on or off.
         sgm: run SGM (False: the post-processing alone, e.g. after the dense CRF).
+        engine: ``"auto"``, ``"numba"`` or ``"torch"`` for SGM and the compiled post-processing
+            stages (:func:`crfstereo.postprocess.mccnn_stereo_method`).
     """
 
-    def __init__(self, preset, *, post: bool = True, sgm: bool = True) -> None:
+    def __init__(
+        self, preset, *, post: bool = True, sgm: bool = True, engine: str = "auto"
+    ) -> None:
         super().__init__()
         from crfstereo.postprocess.presets import get_preset
 
         self.preset = get_preset(preset) if isinstance(preset, str) else preset
         self.post = post
         self.sgm = sgm
+        self.engine = engine
 
     @property
     def needs_right_view(self) -> bool:
@@ -186,5 +191,6 @@ class MCCNNPostProcessing(nn.Module):
             preset=self.preset,
             post=self.post,
             sgm=self.sgm,
+            engine=self.engine,
         )
         return result.disparity

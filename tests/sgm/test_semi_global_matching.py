@@ -211,7 +211,7 @@ def test_engine_choice_and_bad_engine():
     out = semi_global_matching(tracked, penalties=CONSTANT)
     out.sum().backward()
     assert tracked.grad is not None
-    with pytest.raises(InputError, match="engine 'numba' runs CPU tensors without gradients"):
+    with pytest.raises(InputError, match="engine .numba. of semi_global_matching runs CPU tensors without gradients"):
         semi_global_matching(tracked, penalties=CONSTANT, engine="numba")
     with pytest.raises(InputError, match="expected engine in"):
         semi_global_matching(cost, penalties=CONSTANT, engine="cuda")

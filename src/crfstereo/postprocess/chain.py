@@ -60,6 +60,7 @@ def _regularize(
     arms: tuple[torch.Tensor, torch.Tensor] | None,
     num_threads: int | None,
     sgm: bool = True,
+    engine: str = "auto",
 ) -> torch.Tensor:
     for _ in range(preset.cbca_iterations_before):
         assert arms is not None
@@ -77,6 +78,7 @@ def _regularize(
             directions=4,
             reference=reference,
             num_threads=num_threads,
+            engine=engine,
         )
     for _ in range(preset.cbca_iterations_after):
         assert arms is not None
@@ -97,6 +99,7 @@ def mccnn_stereo_method(
     post: bool = True,
     num_threads: int | None = None,
     sgm: bool = True,
+    engine: str = "auto",
 ) -> MCCNNStereoResult:
     """MC-CNN's regularisation and post-processing on given cost volumes.
 
@@ -110,9 +113,12 @@ def mccnn_stereo_method(
         preset: a :class:`PostProcessingPreset` or its name (``"kitti2012-fast"``, ...).
         post: False -> SGM and WTA only (no CBCA, no check, fills, subpixel or filters); the
             disparity is then the integer WTA map.
-        num_threads: torch threads for SGM (``None``: torch's setting).
+        num_threads: CPU threads for SGM (``None``: :func:`crfstereo.runtime.num_threads`).
         sgm: False skips SGM (e.g. after a dense CRF: MC-CNN–CRF with post-processing), keeping
             every other stage.
+        engine: ``"auto"``, ``"numba"`` or ``"torch"`` for SGM and every stage with a compiled
+            kernel (WTA, left-right check, mismatch fill, median, thresholded Gaussian);
+            ``"torch"`` runs the PyTorch reference of each (``docs/sgm.md``).
 
     Returns:
         :class:`MCCNNStereoResult`.
@@ -142,10 +148,11 @@ def mccnn_stereo_method(
             )
     run = preset if post else _without_cbca(preset)
     final_left = _regularize(
-        cost_left, match_mask_left, left_grey, right_grey, run, "left", arms, num_threads, sgm
-    )
+        cost_left, match_mask_left, left_grey, right_grey, run, "left", arms, num_threads, sgm,
+        engine,
+    )  # fmt: skip
     with stage("wta"):
-        wta_left = winner_take_all(final_left, match_mask_left)
+        wta_left = winner_take_all(final_left, match_mask_left, engine=engine)
     if not post:
         return MCCNNStereoResult(wta_left, wta_left, None, None, None, None, None, final_left)
     disparity = wta_left
@@ -162,23 +169,24 @@ def mccnn_stereo_method(
             arms,
             num_threads,
             sgm,
+            engine,
         )
         with stage("wta"):
-            wta_right = winner_take_all(final_right, match_mask_right)
+            wta_right = winner_take_all(final_right, match_mask_right, engine=engine)
         with stage("left_right_check"):
-            labels = left_right_check(wta_left, wta_right, max_disparity=D)
+            labels = left_right_check(wta_left, wta_right, max_disparity=D, engine=engine)
         with stage("fill_occlusions"):
             disparity = fill_occlusions(disparity, labels)
         with stage("fill_mismatches"):
-            disparity = fill_mismatches(disparity, labels)
+            disparity = fill_mismatches(disparity, labels, engine=engine)
         filled = disparity
     with stage("subpixel"):
         subpixel = subpixel_enhancement(disparity, final_left, match_mask_left)
     with stage("median"):
-        median = median_filter(subpixel, kernel_size=5)
+        median = median_filter(subpixel, kernel_size=5, engine=engine)
     with stage("thresholded_gaussian"):
         final = thresholded_gaussian_filter(
-            median, sigma=preset.blur_sigma, threshold=preset.blur_t
+            median, sigma=preset.blur_sigma, threshold=preset.blur_t, engine=engine
         )
     return MCCNNStereoResult(
         final, wta_left, wta_right, labels, filled, subpixel, median, final_left

@@ -3,8 +3,10 @@
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
+from crfstereo._engine import resolve_engine
 from crfstereo.errors import InputError
 from crfstereo.postprocess.lr_check import MATCH, MISMATCH, OCCLUSION
 
@@ -61,7 +63,9 @@ def _round_half_away(values: torch.Tensor) -> torch.Tensor:
     return torch.sign(values) * torch.floor(values.abs() + 0.5)
 
 
-def fill_mismatches(disparity: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+def fill_mismatches(
+    disparity: torch.Tensor, labels: torch.Tensor, *, engine: str = "auto"
+) -> torch.Tensor:
     """Replaces every mismatched pixel by a median of the disparities around its region.
 
     From the pixel, walk in each of 16 directions (:data:`MISMATCH_DIRECTIONS`, positions rounded
@@ -72,12 +76,27 @@ def fill_mismatches(disparity: torch.Tensor, labels: torch.Tensor) -> torch.Tens
     Args:
         disparity: ``(B, 1, H, W)`` disparities (usually occlusion-filled).
         labels: ``(B, 1, H, W)`` left-right labels.
+        engine: ``"numba"`` (compiled, CPU), ``"torch"`` (the reference, any device) or
+            ``"auto"`` (numba on CPU when it imports); both give the same result.
 
     Returns:
         ``(B, 1, H, W)`` disparities.
     """
     _check(disparity, labels)
     B, _, H, W = disparity.shape
+    if resolve_engine(engine, disparity, labels, what="fill_mismatches") == "numba":
+        from crfstereo.postprocess._numba import fill_mismatches_kernel
+        from crfstereo.runtime import numba_threads
+
+        out = disparity.detach().clone(memory_format=torch.contiguous_format)
+        numba_threads()
+        fill_mismatches_kernel(
+            disparity.detach()[:, 0].contiguous().numpy(),
+            labels[:, 0].to(torch.long).contiguous().numpy(),
+            np.array(MISMATCH_DIRECTIONS, np.float64),
+            out[:, 0].numpy(),
+        )
+        return out
     flat_labels = labels.reshape(-1)
     flat_disparity = disparity.reshape(-1)
     pixels = torch.nonzero(flat_labels == MISMATCH).squeeze(1)  # (N,)

@@ -7,8 +7,10 @@ agree). The fills in :mod:`crfstereo.postprocess.fill` consume these labels.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
+from crfstereo._engine import resolve_engine
 from crfstereo.errors import InputError
 
 __all__ = ["MATCH", "OCCLUSION", "MISMATCH", "left_right_check"]
@@ -30,6 +32,7 @@ def left_right_check(
     *,
     max_disparity: int,
     tolerance: float = 1.1,
+    engine: str = "auto",
 ) -> torch.Tensor:
     """Match / occlusion / mismatch labels from integer WTA maps of both views.
 
@@ -43,6 +46,8 @@ def left_right_check(
         disparity_right: ``(B, 1, H, W)`` right-referenced integer disparities.
         max_disparity: number of labels ``D``.
         tolerance: agreement threshold (1.1 in the original).
+        engine: ``"numba"`` (compiled, CPU), ``"torch"`` (the reference, any device) or
+            ``"auto"`` (numba on CPU when it imports); both give the same labels.
 
     Returns:
         ``(B, 1, H, W)`` int64 labels: :data:`MATCH` (0), :data:`OCCLUSION` (1),
@@ -58,6 +63,20 @@ def left_right_check(
     B, _, H, W = disparity_left.shape
     left = disparity_left.to(torch.float32)
     right = disparity_right.to(torch.float32)
+    if resolve_engine(engine, left, right, what="left_right_check") == "numba":
+        from crfstereo.postprocess._numba import left_right_check_kernel
+        from crfstereo.runtime import numba_threads
+
+        labels = torch.empty((B, 1, H, W), dtype=torch.long)
+        numba_threads()
+        left_right_check_kernel(
+            left.detach()[:, 0].contiguous().numpy(),
+            right.detach()[:, 0].contiguous().numpy(),
+            max_disparity,
+            np.float32(tolerance),
+            labels[:, 0].numpy(),
+        )
+        return labels
     d_left = left.long()  # truncation, as the kernel's int conversion
     xs = torch.arange(W, device=left.device).view(1, 1, 1, W)
     target = xs - d_left

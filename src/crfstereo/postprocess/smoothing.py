@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
+from crfstereo._engine import resolve_engine
 from crfstereo.errors import InputError
 
 __all__ = ["median_filter", "thresholded_gaussian_filter", "gaussian_window"]
@@ -18,7 +20,9 @@ def _check(disparity: torch.Tensor) -> None:
         raise InputError(f"expected a disparity of shape (B, 1, H, W), got {shape}")
 
 
-def median_filter(disparity: torch.Tensor, *, kernel_size: int = 5) -> torch.Tensor:
+def median_filter(
+    disparity: torch.Tensor, *, kernel_size: int = 5, engine: str = "auto"
+) -> torch.Tensor:
     """Median over a square window clipped at the image border (``median2d``).
 
     The in-image values of the window are sorted and element ``n // 2`` is taken (for an even
@@ -27,6 +31,8 @@ def median_filter(disparity: torch.Tensor, *, kernel_size: int = 5) -> torch.Ten
     Args:
         disparity: ``(B, 1, H, W)``.
         kernel_size: odd window size (5 in MC-CNN).
+        engine: ``"numba"`` (compiled, CPU), ``"torch"`` (the reference, any device) or
+            ``"auto"`` (numba on CPU when it imports); both give the same result.
 
     Returns:
         ``(B, 1, H, W)``.
@@ -36,6 +42,14 @@ def median_filter(disparity: torch.Tensor, *, kernel_size: int = 5) -> torch.Ten
         raise InputError(f"expected an odd positive kernel_size, got {kernel_size}")
     B, _, H, W = disparity.shape
     radius = kernel_size // 2
+    if resolve_engine(engine, disparity, what="median_filter") == "numba":
+        from crfstereo.postprocess._numba import median_kernel
+        from crfstereo.runtime import numba_threads
+
+        out = torch.empty((B, 1, H, W), dtype=disparity.dtype)
+        numba_threads()
+        median_kernel(disparity.detach()[:, 0].contiguous().numpy(), radius, out[:, 0].numpy())
+        return out
     padded = F.pad(disparity, (radius,) * 4, value=float("inf"))
     windows = F.unfold(padded, kernel_size)  # (B, 1, H+2r, W+2r) -> (B, k*k, H*W)
     inside = F.unfold(F.pad(torch.ones_like(disparity), (radius,) * 4), kernel_size)
@@ -55,7 +69,7 @@ def gaussian_window(sigma: float) -> torch.Tensor:
 
 
 def thresholded_gaussian_filter(
-    disparity: torch.Tensor, *, sigma: float, threshold: float
+    disparity: torch.Tensor, *, sigma: float, threshold: float, engine: str = "auto"
 ) -> torch.Tensor:
     """Gaussian-weighted mean over in-image neighbours whose disparity differs by < threshold.
 
@@ -67,6 +81,8 @@ def thresholded_gaussian_filter(
         disparity: ``(B, 1, H, W)``.
         sigma: ``blur_sigma`` in pixels.
         threshold: ``blur_t`` in pixels of disparity.
+        engine: ``"numba"`` (compiled, CPU), ``"torch"`` (the reference, any device) or
+            ``"auto"`` (numba on CPU when it imports); both sum in the same order and dtype.
 
     Returns:
         ``(B, 1, H, W)``.
@@ -76,6 +92,22 @@ def thresholded_gaussian_filter(
         raise InputError(f"expected sigma > 0, got {sigma}")
     B, _, H, W = disparity.shape
     window = gaussian_window(sigma).to(disparity.device, disparity.dtype)
+    if resolve_engine(engine, disparity, what="thresholded_gaussian_filter") == "numba":
+        from crfstereo.postprocess._numba import thresholded_gaussian_kernel
+        from crfstereo.runtime import numba_threads
+
+        values = disparity.detach()[:, 0].contiguous().numpy()  # (B, 1, H, W) -> (B, H, W)
+        out = torch.empty((B, 1, H, W), dtype=disparity.dtype)
+        numba_threads()
+        thresholded_gaussian_kernel(
+            values,
+            window.numpy(),
+            torch.tensor(threshold, dtype=disparity.dtype).numpy()[()],
+            np.empty_like(values),
+            np.empty_like(values),
+            out[:, 0].numpy(),
+        )
+        return out
     radius = window.shape[0] // 2
     size = window.shape[0]
     values = disparity[:, 0]  # (B, 1, H, W) -> (B, H, W)

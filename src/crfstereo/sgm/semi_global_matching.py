@@ -34,6 +34,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from crfstereo._engine import resolve_engine
 from crfstereo.errors import InputError
 
 __all__ = [
@@ -457,7 +458,7 @@ def semi_global_matching(
     steps = _resolve_directions(directions)
     if num_threads is not None and (not isinstance(num_threads, int) or num_threads < 1):
         raise InputError(f"expected num_threads >= 1 or None, got {num_threads!r}")
-    engine = _resolve_engine(engine, cost)
+    engine = resolve_engine(engine, cost, what="semi_global_matching")
     B, D, H, W = cost.shape
 
     first = second = None
@@ -502,28 +503,6 @@ def semi_global_matching(
     if match_mask is not None:
         result = torch.where(match_mask, result, cost)
     return result
-
-
-ENGINES = ("auto", "numba", "torch")
-
-
-def _resolve_engine(engine: str, cost: torch.Tensor) -> str:
-    """``"numba"`` or ``"torch"`` for ``engine`` on ``cost`` (see :func:`semi_global_matching`)."""
-    if engine not in ENGINES:
-        raise InputError(f"expected engine in {ENGINES}, got {engine!r}")
-    needs_grad = torch.is_grad_enabled() and cost.requires_grad
-    numba_applies = cost.device.type == "cpu" and not needs_grad
-    if engine == "auto":
-        from crfstereo.runtime import numba_available
-
-        return "numba" if numba_applies and numba_available() else "torch"
-    if engine == "numba" and not numba_applies:
-        reason = "a CUDA tensor" if cost.device.type != "cpu" else "a cost that needs gradients"
-        raise InputError(
-            f"engine 'numba' runs CPU tensors without gradients, got {reason}; fix by passing "
-            "engine='torch' (or 'auto')"
-        )
-    return engine
 
 
 def _semi_global_matching_numba(
