@@ -29,9 +29,7 @@ def _network(shared_data):
     return network
 
 
-@pytest.mark.shared_data
-@pytest.mark.slow
-def test_reproduces_reference_outputs(shared_data):
+def _reference_run(shared_data, engine):
     from crfstereo.cost.cost_volume import MCCNNCost
     from crfstereo.cost.mccnn import normalize_grey
     from crfstereo.postprocess import mccnn_stereo_method
@@ -44,7 +42,7 @@ def test_reproduces_reference_outputs(shared_data):
     network = _network(shared_data).eval()
     with torch.inference_mode():
         volumes = MCCNNCost(network, border_fix=True).both(left, right, MAX_DISPARITY)
-        result = mccnn_stereo_method(
+        return mccnn_stereo_method(
             volumes.left.cost,
             volumes.right.cost,
             volumes.left.match_mask,
@@ -52,7 +50,16 @@ def test_reproduces_reference_outputs(shared_data):
             normalize_grey(left),
             normalize_grey(right),
             preset="kitti2012-fast",
+            engine=engine,
         )
+
+
+@pytest.mark.shared_data
+@pytest.mark.slow
+@pytest.mark.parametrize("engine", ["numba", "torch"])
+def test_reproduces_reference_outputs(shared_data, engine):
+    root = shared_data / "mccnn-reference"
+    result = _reference_run(shared_data, engine)
     after_sgm = _png(root / "output/left.png") * MAX_DISPARITY / 255 - 1
     final = _png(root / "output/disp.png") * MAX_DISPARITY / 255
     ours_sgm = result.wta_left[0, 0].numpy()
@@ -65,3 +72,13 @@ def test_reproduces_reference_outputs(shared_data):
     bad3_final = 100 * (np.abs(ours_final - truth)[valid] > 3).mean()
     assert abs(bad3_sgm - 2.85) < 0.1
     assert bad3_final < 0.85
+
+
+@pytest.mark.shared_data
+@pytest.mark.slow
+def test_numba_kernels_equal_torch_stages_on_the_reference_pair(shared_data):
+    compiled, reference = _reference_run(shared_data, "numba"), _reference_run(shared_data, "torch")
+    for name in ("wta_left", "wta_right", "labels", "filled", "subpixel", "median"):
+        assert torch.equal(getattr(compiled, name), getattr(reference, name)), name
+    torch.testing.assert_close(compiled.cost_left, reference.cost_left, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(compiled.disparity, reference.disparity, rtol=1e-6, atol=1e-5)
