@@ -2,8 +2,10 @@
 
 Usage:
     .venv/bin/python benchmarks/bench_sgm.py [--height 375 --width 1242 --disparities 228]
-        [--directions 8 4] [--threads 1 0] [--repeats 3] [--no-postprocess]
-        [--output benchmarks/results/sgm.json]
+        [--directions 8 4] [--threads 0] [--repeats 3] [--no-postprocess]
+        [--competing-load N] [--engine auto|numba|torch] [--output benchmarks/results/sgm.json]
+
+The CLI runs one configuration: ``crfstereo bench sgm ... --competing-load N --json``.
 """
 
 from __future__ import annotations
@@ -23,7 +25,11 @@ def main() -> None:
     parser.add_argument("--directions", type=int, nargs="+", default=[8, 4])
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--no-postprocess", action="store_true")
-    parser.add_argument("--threads", type=int, nargs="+", default=[1, 0], help="0: torch's")
+    parser.add_argument(
+        "--threads", type=int, nargs="+", default=[0], help="0: crfstereo.runtime.num_threads()"
+    )
+    parser.add_argument("--competing-load", type=int, default=0, help="busy-loop processes")
+    parser.add_argument("--engine", default="auto", choices=("auto", "numba", "torch"))
     parser.add_argument("--output", type=Path, default=None)
     args = parser.parse_args()
     results = []
@@ -38,7 +44,9 @@ def main() -> None:
                     repeats=args.repeats,
                     num_threads=threads or None,
                     compare_libsgm=directions == 8,
-                    postprocess=not args.no_postprocess and directions == 4 and threads == 1,
+                    postprocess=not args.no_postprocess and directions == 4,
+                    competing_processes=args.competing_load,
+                    engine=args.engine,
                 )
             )
             text = json.dumps(results, indent=2)

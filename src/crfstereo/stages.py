@@ -73,23 +73,25 @@ class MCCNNCostStage(nn.Module):
         cost: a :class:`crfstereo.cost.MCCNNCost`.
         both_views: also compute the right-referenced volume (for the left-right check), from
             the same descriptor pass.
+        engine: for both views, ``"auto"``, ``"numba"`` (one compiled pass for both volumes)
+            or ``"torch"`` (:meth:`crfstereo.cost.MCCNNCost.both_costs`).
     """
 
-    def __init__(self, cost: nn.Module, *, both_views: bool = False) -> None:
+    def __init__(self, cost: nn.Module, *, both_views: bool = False, engine: str = "auto") -> None:
         super().__init__()
         self.matching_cost = cost
         self.both_views = both_views
+        self.engine = engine
 
     def forward(self, left: torch.Tensor, right: torch.Tensor, max_disparity: int) -> CostVolume:
         if not self.both_views:
             result = self.matching_cost(left, right, max_disparity)
             return CostVolume(cost=result.cost, match_mask=result.match_mask)
-        volumes = self.matching_cost.both(left, right, max_disparity)
+        cost, right_cost, mask, right_mask = self.matching_cost.both_costs(
+            left, right, max_disparity, engine=self.engine
+        )
         return CostVolume(
-            cost=volumes.left.cost,
-            match_mask=volumes.left.match_mask,
-            right_cost=volumes.right.cost,
-            right_match_mask=volumes.right.match_mask,
+            cost=cost, match_mask=mask, right_cost=right_cost, right_match_mask=right_mask
         )
 
 

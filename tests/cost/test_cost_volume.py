@@ -152,3 +152,36 @@ def test_bad_inputs(features):
         cost_volume(left, right, 4, chunk_size=0)
     with pytest.raises(InputError, match="border_fix=False"):
         MCCNNCost(torch.nn.Identity())(left.float(), right.float(), 4)
+
+
+@pytest.mark.parametrize("max_disparity", [1, 6, 30])
+@pytest.mark.parametrize("border_fix", [True, False])
+def test_both_costs_numba_equals_torch(max_disparity, border_fix):
+    from crfstereo.cost import MCCNNCost
+    from crfstereo.cost.mccnn import MCCNNFast
+
+    torch.manual_seed(0)
+    cost = MCCNNCost(MCCNNFast().eval(), border_fix=border_fix)
+    left, right = torch.rand(2, 3, 13, 31), torch.rand(2, 3, 13, 31)
+    with torch.inference_mode():
+        expected = cost.both_costs(left, right, max_disparity, engine="torch")
+        out = cost.both_costs(left, right, max_disparity, engine="numba")
+        both = cost.both(left, right, max_disparity)
+    torch.testing.assert_close(expected[0], both.left.cost)  # the torch engine is both()
+    for ours, theirs in zip(out[:2], expected[:2], strict=True):
+        # one dot product over 64 channels, summed in another order: float32 rounding
+        torch.testing.assert_close(ours, theirs, rtol=0, atol=2e-6)
+    for ours, theirs in zip(out[2:], expected[2:], strict=True):
+        assert torch.equal(ours, theirs)
+
+
+def test_both_costs_engine_follows_gradients():
+    from crfstereo.cost import MCCNNCost
+    from crfstereo.cost.mccnn import MCCNNFast
+
+    cost = MCCNNCost(MCCNNFast())
+    left, right = torch.rand(1, 3, 12, 20), torch.rand(1, 3, 12, 20)
+    with pytest.raises(InputError, match="engine 'numba' of MCCNNCost runs CPU tensors"):
+        cost.both_costs(left, right, 4, engine="numba")  # the network's weights need gradients
+    cost_left, *_ = cost.both_costs(left, right, 4)  # auto: the differentiable torch path
+    assert cost_left.requires_grad

@@ -319,7 +319,19 @@ def stereo_cost_volumes(
     Returns:
         :class:`StereoCostVolumes` with ``left`` and ``right`` :class:`MatchingCost`.
     """
-    left_features, right_features = network(left), network(right)
+    return _both_from_features(
+        network, network(left), network(right), max_disparity, border_fix, chunk_size
+    )
+
+
+def _both_from_features(
+    network: nn.Module,
+    left_features: torch.Tensor,
+    right_features: torch.Tensor,
+    max_disparity: int,
+    border_fix: bool,
+    chunk_size: int | None,
+) -> StereoCostVolumes:
     border_columns = _border_columns(network) if border_fix else 0
     return StereoCostVolumes(
         *(
@@ -389,6 +401,60 @@ class MCCNNCost(nn.Module):
             reference=reference,
             border_columns=border_columns,
             chunk_size=self.chunk_size,
+        )
+
+    def both_costs(
+        self, left: torch.Tensor, right: torch.Tensor, max_disparity: int, *, engine: str = "auto"
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(cost_left, cost_right, match_mask_left, match_mask_right)``: the ``cost`` fields of
+        :meth:`both` without the similarity volumes (what a pipeline's SGM reads).
+
+        ``engine``: ``"numba"`` computes each dot product once for both views in one compiled
+        pass (CPU, no gradients; equal to the torch path up to float32 summation order),
+        ``"torch"`` is :meth:`both`, ``"auto"`` the numba pass where it applies.
+        """
+        from crfstereo._engine import resolve_engine
+
+        left_features, right_features = self.network(left), self.network(right)
+        if resolve_engine(engine, left_features, right_features, what="MCCNNCost") == "torch":
+            volumes = _both_from_features(
+                self.network, left_features, right_features, max_disparity, self.border_fix,
+                self.chunk_size,
+            )  # fmt: skip
+            return (
+                volumes.left.cost,
+                volumes.right.cost,
+                volumes.left.match_mask,
+                volumes.right.match_mask,
+            )
+        from crfstereo.cost._numba import both_costs_kernel
+        from crfstereo.runtime import numba_threads
+
+        _check_features(left_features, right_features)
+        _check_max_disparity(max_disparity)
+        B, C, H, W = left_features.shape
+        border_columns = _border_columns(self.network) if self.border_fix else 0
+        if border_columns >= W:
+            raise InputError(
+                f"expected an image wider than the border fix's {border_columns} columns, got "
+                f"width {W}"
+            )
+        # (B, C, H, W) -> (B, H, W, C): a view for MC-CNN's own channels-last output
+        left_hwc = left_features.detach().permute(0, 2, 3, 1).contiguous()
+        right_hwc = right_features.detach().permute(0, 2, 3, 1).contiguous()
+        cost_left = left_features.new_empty(B, max_disparity, H, W)
+        cost_right = left_features.new_empty(B, max_disparity, H, W)
+        numba_threads()
+        both_costs_kernel(
+            left_hwc.numpy(), right_hwc.numpy(), max_disparity, border_columns,
+            cost_left.numpy(), cost_right.numpy(),
+        )  # fmt: skip
+        device = left_features.device
+        return (
+            cost_left,
+            cost_right,
+            match_mask(max_disparity, W, reference="left", device=device),
+            match_mask(max_disparity, W, reference="right", device=device),
         )
 
     def both(

@@ -164,9 +164,7 @@ def thresholded_gaussian_kernel(disparity, window, threshold, total, weight, out
                     # runs as a fused multiply-add on CPUs that have one: the product and sum
                     # in float64, rounded once, give its result (exact for float32 products).
                     keep = one if abs(neighbour - centres[x]) < threshold else zero
-                    totals[x] = np.float64(totals[x]) + np.float64(w * keep) * np.float64(
-                        neighbour
-                    )
+                    totals[x] = np.float64(totals[x]) + np.float64(w * keep) * np.float64(neighbour)
                     weights[x] += w * keep
         for x in range(W):
             out[b, y, x] = row_total[x] / row_weight[x]
