@@ -214,3 +214,22 @@ def test_reuse_memory_flag_reaches_the_benchmark_children(capsys):
     assert result["reuse_memory"] is True and result["seconds"] > 0
     glibc = sys.platform.startswith("linux") and platform.libc_ver()[0] == "glibc"
     assert result["reuse_memory_applied"] is glibc
+
+
+def test_bench_pipeline_reports_every_stage(tmp_path, capsys):
+    from PIL import Image
+
+    g = np.random.default_rng(0)
+    texture = (g.random((24, 48, 3)) * 255).astype(np.uint8)
+    Image.fromarray(texture).save(tmp_path / "left.png")
+    Image.fromarray(np.roll(texture, -2, axis=1)).save(tmp_path / "right.png")
+    arguments = ["bench", "pipeline", "--pipeline", "census", str(tmp_path / "left.png"),
+                 str(tmp_path / "right.png"), "--max-disparity", "6", "--competing-load", "1",
+                 "--json"]  # fmt: skip
+    assert main(arguments) == 0
+    result = json.loads(capsys.readouterr().out)
+    seconds = result["seconds"]
+    assert set(seconds) == {"cost", "crf", "sgm", "postprocessing", "other", "total"}
+    assert seconds["cost"] > 0 and seconds["total"] >= seconds["cost"]
+    assert set(result["stages"]) == {"cost", "readout"}
+    assert result["environment"]["competing_processes"] == 1

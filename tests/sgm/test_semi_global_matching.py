@@ -174,7 +174,9 @@ def _float32_inputs(B, D, H, W, seed):
 @pytest.mark.parametrize("reference", ["left", "right"])
 @pytest.mark.parametrize("mask_kind", ["none", "view", "random"])
 @pytest.mark.parametrize("num_disparities", [1, 2, 9])
-def test_numba_engine_equals_torch_scan(penalties, directions, reference, mask_kind, num_disparities):
+def test_numba_engine_equals_torch_scan(
+    penalties, directions, reference, mask_kind, num_disparities
+):
     cost, left, right, masks = _float32_inputs(2, num_disparities, 7, 11, seed=num_disparities)
     mask = masks[reference if mask_kind == "view" else mask_kind]
     kwargs = dict(
@@ -211,7 +213,10 @@ def test_engine_choice_and_bad_engine():
     out = semi_global_matching(tracked, penalties=CONSTANT)
     out.sum().backward()
     assert tracked.grad is not None
-    with pytest.raises(InputError, match="engine .numba. of semi_global_matching runs CPU tensors without gradients"):
+    with pytest.raises(
+        InputError,
+        match="engine .numba. of semi_global_matching runs CPU tensors without gradients",
+    ):
         semi_global_matching(tracked, penalties=CONSTANT, engine="numba")
     with pytest.raises(InputError, match="expected engine in"):
         semi_global_matching(cost, penalties=CONSTANT, engine="cuda")
