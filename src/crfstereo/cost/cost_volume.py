@@ -439,14 +439,14 @@ class MCCNNCost(nn.Module):
                 f"expected an image wider than the border fix's {border_columns} columns, got "
                 f"width {W}"
             )
-        # (B, C, H, W) -> (B, H, W, C): a view for MC-CNN's own channels-last output
-        left_hwc = left_features.detach().permute(0, 2, 3, 1).contiguous()
-        right_hwc = right_features.detach().permute(0, 2, 3, 1).contiguous()
+        # (B, C, H, W) -> (B, H, C, W): one row's channels, each over contiguous columns
+        left_rows = left_features.detach().permute(0, 2, 1, 3).contiguous()
+        right_rows = right_features.detach().permute(0, 2, 1, 3).contiguous()
         cost_left = left_features.new_empty(B, max_disparity, H, W)
         cost_right = left_features.new_empty(B, max_disparity, H, W)
         numba_threads()
         both_costs_kernel(
-            left_hwc.numpy(), right_hwc.numpy(), max_disparity, border_columns,
+            left_rows.numpy(), right_rows.numpy(), max_disparity, border_columns,
             cost_left.numpy(), cost_right.numpy(),
         )  # fmt: skip
         device = left_features.device
