@@ -8,7 +8,7 @@ per set the mean bad3 / bad1 / EPE of both, and per pair the largest disparity d
 
 Usage:
     PYTHONPATH=src .venv/bin/python tools/sgm_engine_check.py [--sets kitti2015-val ...]
-        [--output benchmarks/results/sgm_engine_check.json]
+        [--output benchmarks/results/sgm_engine_check.json] [--threads 1]
 """
 
 from __future__ import annotations
@@ -109,7 +109,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sets", nargs="+", default=list(SETS), choices=list(SETS))
     parser.add_argument("--output", type=Path)
+    parser.add_argument(
+        "--threads", type=int, default=1, help="CPU threads (default 1: the check is not timed)"
+    )
     args = parser.parse_args()
+    from crfstereo.runtime import set_num_threads
+
+    set_num_threads(args.threads)
     results = []
     for name in args.sets:
         result = check_set(name)

@@ -56,10 +56,10 @@ def _reference_run(shared_data, engine):
 
 @pytest.mark.shared_data
 @pytest.mark.slow
-@pytest.mark.parametrize("engine", ["numba", "torch"])
-def test_reproduces_reference_outputs(shared_data, engine):
+def test_reproduces_reference_outputs(shared_data):
+    # the default engine (numba); the torch stages equal it on this pair (the test below)
     root = shared_data / "mccnn-reference"
-    result = _reference_run(shared_data, engine)
+    result = _reference_run(shared_data, "auto")
     after_sgm = _png(root / "output/left.png") * MAX_DISPARITY / 255 - 1
     final = _png(root / "output/disp.png") * MAX_DISPARITY / 255
     ours_sgm = result.wta_left[0, 0].numpy()
