@@ -700,7 +700,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--engine",
         choices=("auto", "numba", "torch"),
         default="auto",
-        help="SGM scan to time (default auto: numba on CPU); the other engine is timed too",
+        help="SGM scan to time (default auto: numba on CPU); with numba, the torch scan's "
+        "result is compared after the timing",
     )
     bench_pipeline = bench_targets.add_parser(
         "pipeline",
