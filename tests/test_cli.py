@@ -245,3 +245,22 @@ def test_output_below_a_file_says_a_file_is_in_the_way(tmp_path, capsys):
     error = capsys.readouterr().err
     assert code == 2 and "a file of that name (or above it) is in the way" in error
     assert len(error.strip().splitlines()) == 1
+
+
+def test_bench_pipeline_reports_every_stage(tmp_path, capsys):
+    from PIL import Image
+
+    g = np.random.default_rng(0)
+    texture = (g.random((24, 48, 3)) * 255).astype(np.uint8)
+    Image.fromarray(texture).save(tmp_path / "left.png")
+    Image.fromarray(np.roll(texture, -2, axis=1)).save(tmp_path / "right.png")
+    arguments = ["bench", "pipeline", "--pipeline", "census", str(tmp_path / "left.png"),
+                 str(tmp_path / "right.png"), "--max-disparity", "6", "--competing-load", "1",
+                 "--json"]  # fmt: skip
+    assert main(arguments) == 0
+    result = json.loads(capsys.readouterr().out)
+    seconds = result["seconds"]
+    assert set(seconds) == {"cost", "crf", "sgm", "postprocessing", "other", "total"}
+    assert seconds["cost"] > 0 and seconds["total"] >= seconds["cost"]
+    assert set(result["stages"]) == {"cost", "readout"}
+    assert result["environment"]["competing_processes"] == 1

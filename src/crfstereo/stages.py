@@ -82,12 +82,15 @@ class MCCNNCostStage(nn.Module):
         cost: a :class:`crfstereo.cost.MCCNNCost`.
         both_views: also compute the right-referenced volume (for the left-right check), from
             the same descriptor pass.
+        engine: for both views, ``"auto"``, ``"numba"`` (one compiled pass for both volumes)
+            or ``"torch"`` (:meth:`crfstereo.cost.MCCNNCost.both_costs`).
     """
 
-    def __init__(self, cost: nn.Module, *, both_views: bool = False) -> None:
+    def __init__(self, cost: nn.Module, *, both_views: bool = False, engine: str = "auto") -> None:
         super().__init__()
         self.matching_cost = cost
         self.both_views = both_views
+        self.engine = engine
 
     def minimum_size(self, max_disparity: int):
         """The smallest image: with the border fix, ``W > n`` (``n`` = half the patch, the
@@ -109,12 +112,11 @@ class MCCNNCostStage(nn.Module):
         if not self.both_views:
             result = self.matching_cost(left, right, max_disparity)
             return CostVolume(cost=result.cost, match_mask=result.match_mask)
-        volumes = self.matching_cost.both(left, right, max_disparity)
+        cost, right_cost, mask, right_mask = self.matching_cost.both_costs(
+            left, right, max_disparity, engine=self.engine
+        )
         return CostVolume(
-            cost=volumes.left.cost,
-            match_mask=volumes.left.match_mask,
-            right_cost=volumes.right.cost,
-            right_match_mask=volumes.right.match_mask,
+            cost=cost, match_mask=mask, right_cost=right_cost, right_match_mask=right_mask
         )
 
 
@@ -136,6 +138,8 @@ class CRFRegularizer(nn.Module):
     """
 
     OUTPUTS = ("negative_log_q", "negative_q")
+    #: The name :class:`~crfstereo.pipeline.StereoPipeline` times this stage under.
+    stage_name = "crf"
 
     def __init__(self, crf: nn.Module, *, output: str = "negative_log_q", keep: bool = False):
         super().__init__()
@@ -260,6 +264,8 @@ class MCCNNPostProcessing(nn.Module):
             method of :data:`crfstereo.readout.SUBPIXEL_METHODS` for the subpixel step (with
             ``post=False``: applied to the WTA map).
         radius: window half-width in labels of the ``"expectation"`` and ``"sgm-window"`` methods.
+        engine: ``"auto"``, ``"numba"`` or ``"torch"`` for SGM and the compiled post-processing
+            stages (:func:`crfstereo.postprocess.mccnn_stereo_method`).
     """
 
     def __init__(
@@ -270,6 +276,7 @@ class MCCNNPostProcessing(nn.Module):
         sgm: bool = True,
         subpixel: str | None = None,
         radius: int = 1,
+        engine: str = "auto",
     ) -> None:
         super().__init__()
         from crfstereo.postprocess.presets import get_preset
@@ -280,6 +287,7 @@ class MCCNNPostProcessing(nn.Module):
         self.sgm = sgm
         self.subpixel = subpixel
         self.radius = radius
+        self.engine = engine
 
     @property
     def needs_right_view(self) -> bool:
@@ -309,6 +317,7 @@ class MCCNNPostProcessing(nn.Module):
             post=self.post,
             sgm=self.sgm,
             subpixel=refine,
+            engine=self.engine,
         )
         if not self.post and refine is not None:
             return refine(result.disparity, result.cost_left, volume.match_mask)

@@ -21,6 +21,7 @@ from crfstereo.postprocess.smoothing import median_filter, thresholded_gaussian_
 from crfstereo.postprocess.subpixel import subpixel_enhancement
 from crfstereo.readout import winner_take_all
 from crfstereo.sgm import semi_global_matching
+from crfstereo.timing import stage
 
 __all__ = ["MCCNNStereoResult", "mccnn_stereo_method"]
 
@@ -60,25 +61,30 @@ def _regularize(
     arms: tuple[torch.Tensor, torch.Tensor] | None,
     num_threads: int | None,
     sgm: bool = True,
+    engine: str = "auto",
 ) -> torch.Tensor:
     for _ in range(preset.cbca_iterations_before):
         assert arms is not None
-        cost = cross_based_cost_aggregation(cost, *arms, reference=reference)
+        with stage("cbca"):
+            cost = cross_based_cost_aggregation(cost, *arms, reference=reference)
     if not sgm:
         return cost
-    cost = semi_global_matching(
-        cost,
-        penalties=preset.sgm_penalties(),
-        match_mask=match_mask,
-        left_grey=left_grey,
-        right_grey=right_grey,
-        directions=4,
-        reference=reference,
-        num_threads=num_threads,
-    )
+    with stage("sgm"):
+        cost = semi_global_matching(
+            cost,
+            penalties=preset.sgm_penalties(),
+            match_mask=match_mask,
+            left_grey=left_grey,
+            right_grey=right_grey,
+            directions=4,
+            reference=reference,
+            num_threads=num_threads,
+            engine=engine,
+        )
     for _ in range(preset.cbca_iterations_after):
         assert arms is not None
-        cost = cross_based_cost_aggregation(cost, *arms, reference=reference)
+        with stage("cbca"):
+            cost = cross_based_cost_aggregation(cost, *arms, reference=reference)
     return cost
 
 
@@ -96,6 +102,7 @@ def mccnn_stereo_method(
     sgm: bool = True,
     subpixel: Callable[[torch.Tensor, torch.Tensor, torch.Tensor | None], torch.Tensor]
     | None = None,
+    engine: str = "auto",
 ) -> MCCNNStereoResult:
     """MC-CNN's regularisation and post-processing on given cost volumes.
 
@@ -109,12 +116,15 @@ def mccnn_stereo_method(
         preset: a :class:`PostProcessingPreset` or its name (``"kitti2012-fast"``, ...).
         post: False -> SGM and WTA only (no CBCA, no check, fills, subpixel or filters); the
             disparity is then the integer WTA map.
-        num_threads: torch threads for SGM (``None``: torch's setting).
+        num_threads: CPU threads for SGM (``None``: :func:`crfstereo.runtime.num_threads`).
         sgm: False skips SGM (e.g. after a dense CRF: MC-CNN–CRF with post-processing), keeping
             every other stage.
         subpixel: ``(disparity, final cost, match mask) -> refined disparity`` replacing MC-CNN's
             parabola (:func:`subpixel_enhancement`) in the subpixel step, e.g. a read-out of a
             dense CRF's output (:func:`crfstereo.readout.refine_subpixel`); ``None``: the parabola.
+        engine: ``"auto"``, ``"numba"`` or ``"torch"`` for SGM and every stage with a compiled
+            kernel (WTA, left-right check, mismatch fill, median, thresholded Gaussian);
+            ``"torch"`` runs the PyTorch reference of each (``docs/sgm.md``).
 
     Returns:
         :class:`MCCNNStereoResult`.
@@ -133,19 +143,22 @@ def mccnn_stereo_method(
     uses_cbca = post and (preset.cbca_iterations_before or preset.cbca_iterations_after)
     arms = None
     if uses_cbca:
-        arms = tuple(
-            cross_arms(
-                g,
-                max_arm_length=preset.cbca_max_arm_length,
-                intensity_threshold=preset.cbca_intensity_threshold,
+        with stage("cross"):
+            arms = tuple(
+                cross_arms(
+                    g,
+                    max_arm_length=preset.cbca_max_arm_length,
+                    intensity_threshold=preset.cbca_intensity_threshold,
+                )
+                for g in (left_grey, right_grey)
             )
-            for g in (left_grey, right_grey)
-        )
     run = preset if post else _without_cbca(preset)
     final_left = _regularize(
-        cost_left, match_mask_left, left_grey, right_grey, run, "left", arms, num_threads, sgm
-    )
-    wta_left = winner_take_all(final_left, match_mask_left)
+        cost_left, match_mask_left, left_grey, right_grey, run, "left", arms, num_threads, sgm,
+        engine,
+    )  # fmt: skip
+    with stage("wta"):
+        wta_left = winner_take_all(final_left, match_mask_left, engine=engine)
     if not post:
         return MCCNNStereoResult(wta_left, wta_left, None, None, None, None, None, final_left)
     disparity = wta_left
@@ -162,16 +175,26 @@ def mccnn_stereo_method(
             arms,
             num_threads,
             sgm,
+            engine,
         )
-        wta_right = winner_take_all(final_right, match_mask_right)
-        labels = left_right_check(wta_left, wta_right, max_disparity=D)
-        disparity = fill_occlusions(disparity, labels)
-        disparity = fill_mismatches(disparity, labels)
+        with stage("wta"):
+            wta_right = winner_take_all(final_right, match_mask_right, engine=engine)
+        with stage("left_right_check"):
+            labels = left_right_check(wta_left, wta_right, max_disparity=D, engine=engine)
+        with stage("fill_occlusions"):
+            disparity = fill_occlusions(disparity, labels)
+        with stage("fill_mismatches"):
+            disparity = fill_mismatches(disparity, labels, engine=engine)
         filled = disparity
     refine = subpixel_enhancement if subpixel is None else subpixel
-    subpixel = refine(disparity, final_left, match_mask_left)
-    median = median_filter(subpixel, kernel_size=5)
-    final = thresholded_gaussian_filter(median, sigma=preset.blur_sigma, threshold=preset.blur_t)
+    with stage("subpixel"):
+        subpixel = refine(disparity, final_left, match_mask_left)
+    with stage("median"):
+        median = median_filter(subpixel, kernel_size=5, engine=engine)
+    with stage("thresholded_gaussian"):
+        final = thresholded_gaussian_filter(
+            median, sigma=preset.blur_sigma, threshold=preset.blur_t, engine=engine
+        )
     return MCCNNStereoResult(
         final, wta_left, wta_right, labels, filled, subpixel, median, final_left
     )
