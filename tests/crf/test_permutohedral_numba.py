@@ -9,7 +9,7 @@ import torch
 from crfstereo import runtime
 from crfstereo.crf.compatibility import ToeplitzCompatibility, paper_compatibility
 from crfstereo.crf.mean_field import appearance_features, mean_field, smoothness_features
-from crfstereo.crf.permutohedral import PermutohedralLattice, resolve_engine
+from crfstereo.crf.permutohedral import PermutohedralLattice, resolve_lattice_engine
 from crfstereo.errors import InputError
 
 pytest.importorskip("numba")
@@ -175,9 +175,9 @@ def test_fused_mean_field_float32_close_to_the_reference(crop):
 
 def test_engine_selection_and_errors(crop):
     features = _features(crop, "appearance", torch.float32)
-    assert resolve_engine("auto", torch.device("cpu"), torch.float32) == "numba"
-    assert resolve_engine("auto", torch.device("cpu"), torch.float16) == "torch"
-    assert resolve_engine("auto", torch.device("cuda"), torch.float32) == "torch"
+    assert resolve_lattice_engine("auto", torch.device("cpu"), torch.float32) == "numba"
+    assert resolve_lattice_engine("auto", torch.device("cpu"), torch.float16) == "torch"
+    assert resolve_lattice_engine("auto", torch.device("cuda"), torch.float32) == "torch"
     with pytest.raises(InputError, match="no torch.float16 buffers"):
         PermutohedralLattice(features, engine="numba", value_dtype=torch.float16)
     with pytest.raises(InputError, match="lattice engine in"):

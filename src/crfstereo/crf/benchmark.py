@@ -105,7 +105,7 @@ def _run_ours(task: dict) -> dict:
 
     from crfstereo.crf.compatibility import ToeplitzCompatibility, paper_compatibility
     from crfstereo.crf.mean_field import mean_field
-    from crfstereo.crf.permutohedral import resolve_engine
+    from crfstereo.crf.permutohedral import resolve_lattice_engine
     from crfstereo.runtime import numba_threads
 
     reuse_memory_applied = _apply_memory_setting(task)
@@ -179,7 +179,7 @@ def _run_ours(task: dict) -> dict:
         threads=torch.get_num_threads(),
         reuse_memory_applied=reuse_memory_applied,
         warmup_seconds=warmup_seconds,
-        engine_used=resolve_engine(task["engine"], device, torch.float32),
+        engine_used=resolve_lattice_engine(task["engine"], device, torch.float32),
         numba_threads=numba_threads() if task["engine"] != "torch" else None,
     )
     if device.type == "cuda":

@@ -20,7 +20,7 @@ itself, ``(B, N, 1)`` or a scalar) so that mean field can exclude the self-conne
 
 The lattice filters run on an engine (``engine=`` of :func:`build_gaussian_filter`):
 ``"auto"`` (compiled Numba kernels on the CPU, PyTorch on CUDA), ``"numba"`` or ``"torch"``
-(the reference), see :func:`crfstereo.crf.permutohedral.resolve_engine`.
+(the reference), see :func:`crfstereo.crf.permutohedral.resolve_lattice_engine`.
 """
 
 from __future__ import annotations

@@ -41,18 +41,26 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from crfstereo._engine import ENGINES
 from crfstereo.crf._checks import check_filter_values
 from crfstereo.errors import InputError
 
-__all__ = ["ENGINES", "PermutohedralLattice", "permutohedral_filter", "resolve_engine"]
+__all__ = [
+    "ENGINES",
+    "PermutohedralLattice",
+    "permutohedral_filter",
+    "resolve_lattice_engine",
+]
 
-ENGINES = ("auto", "numba", "torch")
 _NUMBA_DTYPES = (torch.float32, torch.float64, torch.bfloat16)
 _warned_no_numba = False
 
 
-def resolve_engine(engine: str, device: torch.device, value_dtype: torch.dtype) -> str:
+def resolve_lattice_engine(engine: str, device: torch.device, value_dtype: torch.dtype) -> str:
     """The engine that runs a lattice: ``"numba"`` (compiled CPU kernels) or ``"torch"``.
+
+    Unlike the other operators' :func:`crfstereo._engine.resolve_engine`, gradients do not
+    matter: the Numba lattice has its exact adjoint behind a ``torch.autograd.Function``.
 
     ``"auto"`` takes Numba on the CPU when it imports and the buffers are float32, float64 or
     bfloat16 (Numba has no float16), else PyTorch (CUDA, float16, or no Numba: a one-line
@@ -203,9 +211,10 @@ class PermutohedralLattice:
         max_chunk_elements: upper bound on ``V * channels`` for one pass of the blur; channels
             are processed in chunks so that the lattice buffers stay below it (PyTorch engine).
         engine: ``"auto"`` (default: the compiled Numba kernels on the CPU, PyTorch elsewhere,
-            see :func:`resolve_engine`), ``"numba"`` or ``"torch"``. Both build the same lattice
-            (the same vertices and weights; vertex numbering differs) and apply the same
-            operator, to float rounding; the PyTorch engine is the reference and the CUDA path.
+            see :func:`resolve_lattice_engine`), ``"numba"`` or ``"torch"``. Both build the same
+            lattice (the same vertices and weights; vertex numbering differs) and apply the
+            same operator, to float rounding; the PyTorch engine is the reference and the CUDA
+            path.
         block_channels: channels per pass of the Numba engine; default: the fewest equal
             blocks whose two (symmetric: three) ``(V, c)`` buffers fit in 1 GiB. The buffers
             are reused by every filtering of the lattice.
@@ -249,7 +258,7 @@ class PermutohedralLattice:
         if not self.value_dtype.is_floating_point:
             raise InputError(f"expected a floating-point value_dtype, got {self.value_dtype}")
         self.symmetric = bool(symmetric)
-        self.engine = resolve_engine(engine, features.device, self.value_dtype)
+        self.engine = resolve_lattice_engine(engine, features.device, self.value_dtype)
         self._numba = None
         if self.engine == "numba":
             if block_channels is not None and block_channels < 1:
