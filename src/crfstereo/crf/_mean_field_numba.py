@@ -129,6 +129,19 @@ def band_of(matrix: Tensor, max_width: int = 33) -> np.ndarray | None:
     return diagonals
 
 
+def _borrow_workspace(plans: list, M: int, D: int, dtype: np.dtype) -> np.ndarray:
+    """An ``(M, D)`` scratch volume for the separable filter: a view of a lattice's workspace
+    buffer where one is large enough (the two kernels run one after the other, so the lattice's
+    buffers are free meanwhile: one 425 MB volume less at KITTI size), else a new array."""
+    for kind, operator, *_ in plans:
+        if kind != "lattice":
+            continue
+        buffer = operator._workspace(operator._block_width(D))[0]
+        if buffer.dtype == dtype and buffer.size >= M * D:
+            return buffer.reshape(-1)[: M * D].reshape(M, D)
+    return np.empty((M, D), dtype)
+
+
 def fused_mean_field(
     energy: Tensor,
     invalid: Tensor | None,
@@ -172,8 +185,8 @@ def fused_mean_field(
         else:
             scale = kernel.scale.reshape(M).to(dtype).contiguous().numpy()
             plans.append(("separable", kernel.gaussian, own, label_weight, scale))
-            if scratch is None:
-                scratch = np.empty((M, D), flat_energy.dtype)
+    if any(plan[0] == "separable" for plan in plans):
+        scratch = _borrow_workspace(plans, M, D, flat_energy.dtype)
     message = logits  # the logits of one iteration become the next one's message buffer
     spare = None if band is not None else torch.empty_like(logits)  # the GEMM's output
     q_np = q.numpy()
