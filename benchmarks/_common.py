@@ -13,16 +13,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-
-def status_kib(field: str) -> int | None:
-    """A ``kB`` field of ``/proc/self/status`` (``VmRSS``, ``VmHWM``), ``None`` off Linux."""
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith(field + ":"):
-                return int(line.split()[1])
-    except OSError:
-        return None
-    return None
+from crfstereo.benchmarking import status_kib  # noqa: F401  (used by the scripts)
 
 
 def memory_record(rss_before_kib: int | None, peak_kib: int | None) -> dict:

@@ -16,7 +16,13 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-__all__ = ["benchmark_pipeline", "competing_load", "environment", "summarize_stages"]
+__all__ = [
+    "benchmark_pipeline",
+    "competing_load",
+    "environment",
+    "status_kib",
+    "summarize_stages",
+]
 
 # A pure-Python busy loop: one process keeps one core busy and allocates nothing.
 _BUSY_LOOP = "while True:\n    pass\n"
@@ -51,7 +57,8 @@ def competing_load(processes: int) -> Iterator[list[int]]:
             child.wait()
 
 
-def _status_kib(field: str) -> int | None:
+def status_kib(field: str) -> int | None:
+    """A ``kB`` field of ``/proc/self/status`` (``VmRSS``, ``VmHWM``), ``None`` off Linux."""
     try:
         for line in Path("/proc/self/status").read_text().splitlines():
             if line.startswith(field + ":"):
@@ -191,7 +198,7 @@ def benchmark_pipeline(
     predict_disparity(model, left, right, max_disparity, device=device)
     warm_up = time.perf_counter() - start
     runs = []
-    rss_before = _status_kib("VmRSS")
+    rss_before = status_kib("VmRSS")
     peak_reset = _reset_peak_rss()
     with competing_load(competing_processes):
         environment_record = environment(competing_processes)
@@ -201,7 +208,7 @@ def benchmark_pipeline(
                 disparity = predict_disparity(model, left, right, max_disparity, device=device)
                 total = time.perf_counter() - start
             runs.append({"stages": dict(stages), "seconds": summarize_stages(stages, total)})
-    peak = _status_kib("VmHWM")
+    peak = status_kib("VmHWM")
     keys = runs[0]["seconds"].keys()
     seconds = {key: statistics.median(run["seconds"][key] for run in runs) for key in keys}
     stage_paths = sorted({path for run in runs for path in run["stages"]})
