@@ -1,13 +1,14 @@
 """Does a lattice variant change the CRF's results? The shipped pipeline run twice per pair.
 
 ``--compare fp16`` (default): float32 appearance lattice (the symmetric ``permutohedral`` of the
-shipped CRF configs) vs its float16-buffer twin. ``--compare engine``: the PyTorch lattice and
+shipped CRF configs) vs its float16-buffer twin (PyTorch engine: Numba has no float16);
+``--compare bf16``: vs its bfloat16-buffer twin (Numba engine on the CPU). ``--compare engine``: the PyTorch lattice and
 mean field (``engine="torch"``, the reference) vs the compiled Numba kernels (``"numba"``, the
 CPU default). For each dev validation pair (KITTI 2015 / 2012 and FlyingThings3D split "val",
 synthetic seed 0) prints bad3 / bad1 (all valid pixels) of both, the share of pixels whose
 disparity changed by more than 0.5 px, and both times (the whole pipeline: cost, CRF, read-out).
 
-    python tools/lattice_variant_check.py [--compare fp16|engine] [--pipeline crf|crf-sgm] [--post]
+    python tools/lattice_variant_check.py [--compare fp16|bf16|engine] [--pipeline crf|crf-sgm] [--post]
         [--threads 1] [--output runs/fp16-check.json]
 """
 
@@ -44,7 +45,7 @@ def _datasets():
     )
 
 
-VARIANTS = {"fp16": ("fp32", "fp16"), "engine": ("torch", "numba")}
+VARIANTS = {"fp16": ("fp32", "fp16"), "bf16": ("fp32", "bf16"), "engine": ("torch", "numba")}
 
 
 def _predict(
@@ -53,9 +54,9 @@ def _predict(
     pipeline = build_pipeline(pipeline_name, post=post)
     for module in pipeline.modules():  # label-count copies inherit the config
         if isinstance(module, MeanFieldCRF):
-            if variant == "fp16":  # the same lattice with float16 buffers
+            if variant in ("fp16", "bf16"):  # the same lattice with half-precision buffers
                 name = module.config.bilateral_filter
-                module.config = replace(module.config, bilateral_filter=name + "-fp16")
+                module.config = replace(module.config, bilateral_filter=f"{name}-{variant}")
             elif variant in ("torch", "numba"):
                 module.config = replace(module.config, engine=variant)
     start = time.perf_counter()
