@@ -4,9 +4,10 @@
 shipped CRF configs) vs its float16-buffer twin (PyTorch engine: Numba has no float16);
 ``--compare bf16``: vs its bfloat16-buffer twin (Numba engine on the CPU). ``--compare engine``:
 the PyTorch lattice and mean field (``engine="torch"``, the reference) vs the compiled Numba
-kernels (``"numba"``, the CPU default). For each dev validation pair (KITTI 2015 / 2012 and FlyingThings3D split "val",
-synthetic seed 0) prints bad3 / bad1 (all valid pixels) of both, the share of pixels whose
-disparity changed by more than 0.5 px, and both times (the whole pipeline: cost, CRF, read-out).
+kernels (``"numba"``, the CPU default). For each dev validation pair (KITTI 2015 / 2012 and
+FlyingThings3D split "val", synthetic seed 0) prints bad3 / bad1 (all valid pixels) of both,
+the share of pixels whose disparity changed by more than 0.5 px, and both times (the whole
+pipeline: cost, CRF, read-out).
 
     python tools/lattice_variant_check.py [--compare fp16|bf16|engine] [--pipeline crf|crf-sgm]
         [--post] [--threads 1] [--output runs/fp16-check.json]
