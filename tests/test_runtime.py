@@ -71,6 +71,7 @@ def test_thread_count_defaults_to_the_process_affinity_and_sets_torch_and_numba(
             import numba
 
             assert runtime.numba_threads() == 1 == numba.get_num_threads()
+            assert torch.get_num_threads() == 1  # launching Numba's pool must not reset torch's
         with pytest.raises(ValueError, match="threads >= 1"):
             runtime.set_num_threads(0)
     finally:

@@ -278,6 +278,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             engine=args.engine,
             bilateral_filter=args.bilateral_filter,
             device=args.device,
+            threads=args.threads,  # crfstereo --threads N reaches the benchmark's children
         )
     elif args.target == "sgm":
         from crfstereo.sgm.benchmark import benchmark_sgm

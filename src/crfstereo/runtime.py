@@ -81,9 +81,15 @@ def numba_threads() -> int:
     follows :func:`set_num_threads` without a global set behind the caller's back.
     """
     import numba
+    import torch
 
+    torch_threads = torch.get_num_threads()
     threads = min(num_threads(), numba.config.NUMBA_NUM_THREADS)
     numba.set_num_threads(threads)
+    if torch.get_num_threads() != torch_threads:
+        # Numba's OpenMP pool, launched by its first call, resets the OpenMP runtime it shares
+        # with torch to all cores: put torch's count back (crfstereo --threads must hold)
+        torch.set_num_threads(torch_threads)
     # Dynamic scheduling: the kernels' parallel loops run over blocks of rows, handed out one
     # block at a time, so a thread that shares its core with another process does fewer blocks
     # instead of holding up the loop's end (static halves would run at the slower core's pace).
