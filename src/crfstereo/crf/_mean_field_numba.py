@@ -184,20 +184,20 @@ def fused_mean_field(
             plans.append(("lattice", kernel.fused._numba, own, label_weight, None))
         else:
             scale = kernel.scale.reshape(M).to(dtype).contiguous().numpy()
-            plans.append(("separable", kernel.gaussian, own, label_weight, scale))
+            taps = kernel.gaussian._taps.to(dtype).numpy()
+            plans.append(("separable", kernel.gaussian, own, label_weight, (scale, taps)))
     if any(plan[0] == "separable" for plan in plans):
         scratch = _borrow_workspace(plans, M, D, flat_energy.dtype)
     message = logits  # the logits of one iteration become the next one's message buffer
     spare = None if band is not None else torch.empty_like(logits)  # the GEMM's output
     q_np = q.numpy()
     for _ in range(num_iterations):
-        numba_threads()
         message_np = message.numpy()
-        for index, (kind, operator, own, label_weight, scale) in enumerate(plans):
+        for index, (kind, operator, own, label_weight, extra) in enumerate(plans):
             if kind == "lattice":
                 operator.message(q_np, message_np, own, label_weight, accumulate=index > 0)
             else:
-                taps = operator._taps.to(dtype).numpy()
+                scale, taps = extra
                 separable_message(
                     q_np,
                     operator.height,

@@ -100,85 +100,53 @@ def embed(positions, elevation_scale, keys, weights):
         rem0_int = np.empty(d + 1, np.int64)
         barycentric = np.empty(d + 2)
         for pixel in range(block * _BLOCK, min(M, (block + 1) * _BLOCK)):
-            _embed_pixel(
-                positions,
-                pixel,
-                elevation_scale,
-                scaled,
-                elevated,
-                rem0,
-                residual,
-                rank,
-                rem0_int,
-                barycentric,
-                keys,
-                weights,
-            )
-
-
-@njit(cache=True, inline="always")
-def _embed_pixel(
-    positions,
-    pixel,
-    elevation_scale,
-    scaled,
-    elevated,
-    rem0,
-    residual,
-    rank,
-    rem0_int,
-    barycentric,
-    keys,
-    weights,
-):
-    d = positions.shape[1]
-    barycentric[:] = 0.0
-    for i in range(d):
-        scaled[i] = positions[pixel, i] * elevation_scale[i]
-    # elevated[i] = sum_{k >= i} scaled_k - i * scaled_{i-1}
-    tail = 0.0
-    for i in range(d - 1, -1, -1):
-        tail += scaled[i]
-        elevated[i] = tail
-    elevated[d] = 0.0
-    for i in range(1, d + 1):
-        elevated[i] -= i * scaled[i - 1]
-    total = 0.0
-    for i in range(d + 1):
-        down = np.floor(elevated[i] / (d + 1)) * (d + 1)
-        up = down + (d + 1)
-        rem0[i] = up if up - elevated[i] < elevated[i] - down else down
-        total += rem0[i]
-        residual[i] = elevated[i] - rem0[i]
-    coordinate_sum = np.int64(np.round(total / (d + 1)))
-    for i in range(d + 1):
-        count = 0
-        for j in range(d + 1):
-            if residual[j] > residual[i] or (residual[j] == residual[i] and j < i):
-                count += 1
-        rank[i] = count
-    for i in range(d + 1):
-        value = np.int64(np.round(rem0[i]))
-        r = rank[i]
-        if coordinate_sum > 0 and r >= d + 1 - coordinate_sum:
-            value -= d + 1
-            r -= d + 1
-        elif coordinate_sum < 0 and r < -coordinate_sum:
-            value += d + 1
-            r += d + 1
-        rem0_int[i] = value
-        rank[i] = r + coordinate_sum
-    for i in range(d + 1):
-        residual[i] = (elevated[i] - rem0_int[i]) / (d + 1)
-    for i in range(d + 1):
-        barycentric[d - rank[i]] += residual[i]
-    for i in range(d + 1):
-        barycentric[d - rank[i] + 1] -= residual[i]
-    barycentric[0] += 1.0 + barycentric[d + 1]
-    for k in range(d + 1):
-        weights[pixel, k] = barycentric[k]
-        for i in range(d):
-            keys[pixel, k, i] = rem0_int[i] + k - (d + 1) * (rank[i] > d - k)
+            barycentric[:] = 0.0
+            for i in range(d):
+                scaled[i] = positions[pixel, i] * elevation_scale[i]
+            # elevated[i] = sum_{k >= i} scaled_k - i * scaled_{i-1}
+            tail = 0.0
+            for i in range(d - 1, -1, -1):
+                tail += scaled[i]
+                elevated[i] = tail
+            elevated[d] = 0.0
+            for i in range(1, d + 1):
+                elevated[i] -= i * scaled[i - 1]
+            total = 0.0
+            for i in range(d + 1):
+                down = np.floor(elevated[i] / (d + 1)) * (d + 1)
+                up = down + (d + 1)
+                rem0[i] = up if up - elevated[i] < elevated[i] - down else down
+                total += rem0[i]
+                residual[i] = elevated[i] - rem0[i]
+            coordinate_sum = np.int64(np.round(total / (d + 1)))
+            for i in range(d + 1):
+                count = 0
+                for j in range(d + 1):
+                    if residual[j] > residual[i] or (residual[j] == residual[i] and j < i):
+                        count += 1
+                rank[i] = count
+            for i in range(d + 1):
+                value = np.int64(np.round(rem0[i]))
+                r = rank[i]
+                if coordinate_sum > 0 and r >= d + 1 - coordinate_sum:
+                    value -= d + 1
+                    r -= d + 1
+                elif coordinate_sum < 0 and r < -coordinate_sum:
+                    value += d + 1
+                    r += d + 1
+                rem0_int[i] = value
+                rank[i] = r + coordinate_sum
+            for i in range(d + 1):
+                residual[i] = (elevated[i] - rem0_int[i]) / (d + 1)
+            for i in range(d + 1):
+                barycentric[d - rank[i]] += residual[i]
+            for i in range(d + 1):
+                barycentric[d - rank[i] + 1] -= residual[i]
+            barycentric[0] += 1.0 + barycentric[d + 1]
+            for k in range(d + 1):
+                weights[pixel, k] = barycentric[k]
+                for i in range(d):
+                    keys[pixel, k, i] = rem0_int[i] + k - (d + 1) * (rank[i] > d - k)
 
 
 @njit(cache=True)
@@ -272,7 +240,8 @@ def splat_lists(vertex_of, num_vertices, points_per_pixel):
 # (crfstereo.runtime.numba_threads sets Numba's chunk size to 1): a thread that the OS
 # deschedules on a busy machine holds up one block, not half the work. Inner loops run over
 # 1-D row views (``buffer[row]``): LLVM then vectorises them without
-# aliasing or negative-index checks (2-3x faster than 2-D indexing, measured).
+# aliasing or negative-index checks: splat 0.37 -> 0.21 and slice 0.37 -> 0.15 CPU-s for
+# 114 channels at KITTI size against 2-D indexing, measured in one process, bit-identical.
 @njit(cache=True, parallel=True)
 def splat(values, start, rows, entries, entry_weights, points_per_pixel, out):
     """``out[v, c] = sum_(pixel, k) w * values[pixel, start + c]`` over vertex ``v``'s list.

@@ -53,6 +53,17 @@ def _round_half_away(value):
     return -np.int64(np.floor(-value + 0.5))
 
 
+@njit(cache=True, inline="always")
+def _insert_sorted(values, n, value):
+    """Insert ``value`` into the sorted ``values[:n]`` (insertion sort step); returns ``n + 1``."""
+    position = n
+    while position > 0 and values[position - 1] > value:
+        values[position] = values[position - 1]
+        position -= 1
+    values[position] = value
+    return n + 1
+
+
 @njit(cache=True, parallel=True)
 def fill_mismatches_kernel(disparity, labels, directions, out):
     """:func:`crfstereo.postprocess.fill_mismatches` (``disparity`` ``(B, H, W)``; ``labels``
@@ -80,14 +91,7 @@ def fill_mismatches_kernel(disparity, labels, directions, out):
                         break
                     count += 1.0
                 if inside:
-                    # insertion into the sorted values met so far
-                    value = np.float64(disparity[b, yi, xi])
-                    position = n
-                    while position > 0 and values[position - 1] > value:
-                        values[position] = values[position - 1]
-                        position -= 1
-                    values[position] = value
-                    n += 1
+                    n = _insert_sorted(values, n, np.float64(disparity[b, yi, xi]))
             if n > 0:
                 out[b, y0, x0] = values[n // 2]
 
@@ -106,13 +110,7 @@ def median_kernel(disparity, radius, out):
             n = 0
             for yy in range(max(0, y - radius), min(H, y + radius + 1)):
                 for xx in range(max(0, x - radius), min(W, x + radius + 1)):
-                    value = disparity[b, yy, xx]
-                    position = n
-                    while position > 0 and values[position - 1] > value:
-                        values[position] = values[position - 1]
-                        position -= 1
-                    values[position] = value
-                    n += 1
+                    n = _insert_sorted(values, n, disparity[b, yy, xx])
             out[b, y, x] = values[n // 2]
 
 
