@@ -222,3 +222,225 @@ def fused_mean_field(
                 message.masked_fill_(mask_tensor, fill)
         torch.softmax(message, dim=-1, out=q)
     return q.reshape(B, N, D), message.reshape(B, N, D)
+
+
+# ---------------------------------------------------------------------------- training
+# Mean field with autograd as ONE torch.autograd.Function: the forward runs the Numba kernels
+# (no autograd graph, no per-operation volumes) and saves the marginals of every iteration
+# (and, unless recomputing, each kernel's message); the backward is the exact adjoint of the
+# iteration, written out (docs/crf.md, "Training: the fused backward"):
+#
+#   logits_{t+1} = -E - M_t mu^T,   M_t = sum_k w_k * m_k(q_t),   m_k(q) = Kt_k q - c_k q,
+#   q_{t+1} = softmax(logits_{t+1}) (masked labels: logit = fill, q = 0),
+#
+# so with g_l the gradient at logits_{t+1}:  dE -= g_l,  g_M = -g_l mu,  dmu -= g_l^T M_t,
+# dw_k += sum_p g_M * m_k,  g_q_t = sum_k w_k * (Kt_k^T g_M - c_k g_M)  (Kt_k^T: the lattice's
+# reverse blur order; the separable Gaussian is symmetric), and the softmax's adjoint
+# g_l = q * (g_q - <g_q, q>) gives the gradient at logits_t.
+_SAVED_MESSAGE_BYTES = 2 << 30  # keep every iteration's messages up to this size, else recompute
+
+
+@njit(cache=True, parallel=True)
+def combine_messages(messages, weights, grad_message, combined, grad_weights, with_grads):
+    """``combined = sum_k weights[k] * messages[k]`` and, when ``with_grads``, ``grad_weights[k]
+    += sum_p grad_message[p] * messages[k, p]``, in one pass over the ``(K, M, D)``
+    ``messages`` (``weights``, ``grad_weights`` ``(K, D)``; ``combined``, ``grad_message``
+    ``(M, D)``)."""
+    K, M, D = messages.shape
+    blocks = (M + _BLOCK - 1) // _BLOCK
+    # no array expressions outside the prange body: Numba would run each as its own parallel
+    # loop, handed out one element at a time (chunk size 1), measured 10x slower
+    partial = np.empty((blocks, K, D), grad_weights.dtype)
+    for block in prange(blocks):
+        sums = partial[block]
+        sums[:] = 0.0
+        for pixel in range(block * _BLOCK, min(M, (block + 1) * _BLOCK)):
+            target = combined[pixel]
+            for k in range(K):
+                source, weight = messages[k, pixel], weights[k]
+                if k == 0:
+                    for label in range(D):
+                        target[label] = weight[label] * source[label]
+                else:
+                    for label in range(D):
+                        target[label] += weight[label] * source[label]
+                if with_grads:
+                    gradient, total = grad_message[pixel], sums[k]
+                    for label in range(D):
+                        total[label] += gradient[label] * source[label]
+    if with_grads:
+        for block in range(blocks):  # fixed order: the same sums for any thread count
+            for k in range(K):
+                for label in range(D):
+                    grad_weights[k, label] += partial[block, k, label]
+
+
+@njit(cache=True, parallel=True)
+def softmax_adjoint(q, grad_q, grad_energy):
+    """``grad_q <- q * (grad_q - <grad_q, q>)`` per pixel (the gradient at the logits of ``q =
+    softmax(logits)``; 0 where ``q`` is 0, i.e. on masked labels) and ``grad_energy -=`` it
+    (``logits = -energy - ...``). All ``(M, D)``."""
+    M, D = q.shape
+    for block in prange((M + _BLOCK - 1) // _BLOCK):
+        for pixel in range(block * _BLOCK, min(M, (block + 1) * _BLOCK)):
+            marginal, gradient, energy = q[pixel], grad_q[pixel], grad_energy[pixel]
+            inner = 0.0
+            for label in range(D):
+                inner += gradient[label] * marginal[label]
+            for label in range(D):
+                value = marginal[label] * (gradient[label] - inner)
+                gradient[label] = value
+                energy[label] -= value
+
+
+def _kernel_plans(kernels: list, M: int, dtype: torch.dtype) -> list:
+    """``(kind, operator, self_coefficient (M,), extra)`` per kernel, as NumPy buffers; ``extra``
+    is ``(scale (M,), taps)`` for the separable Gaussian, None for a lattice."""
+    plans = []
+    for kernel, _ in kernels:
+        own = kernel.self_coefficient.reshape(M).to(dtype).contiguous().numpy()
+        if kernel.fused is not None:
+            plans.append(("lattice", kernel.fused._numba, own, None))
+        else:
+            scale = kernel.scale.reshape(M).to(dtype).contiguous().numpy()
+            taps = kernel.gaussian._taps.to(dtype).numpy()
+            plans.append(("separable", kernel.gaussian, own, (scale, taps)))
+    return plans
+
+
+def _kernel_message(plan, values, out, label_weight, scratch, *, accumulate, transpose=False):
+    """``out (+)= label_weight * (Kt x - c x)`` for ``x = values`` ``(M, D)`` (NumPy), with the
+    lattice's adjoint when ``transpose`` (the separable Gaussian is its own adjoint)."""
+    kind, operator, own, extra = plan
+    if kind == "lattice":
+        operator.apply(
+            values, out, transpose=transpose, epilogue=(values, own, label_weight, accumulate)
+        )
+    else:
+        scale, taps = extra
+        separable_message(
+            values,
+            operator.height,
+            operator.width,
+            taps,
+            scale,
+            own,
+            label_weight,
+            scratch,
+            out,
+            accumulate,
+        )
+
+
+def _masked_softmax(logits: Tensor, invalid: Tensor | None, fill: float, out: Tensor) -> Tensor:
+    if invalid is not None:
+        logits.masked_fill_(invalid, fill)
+    return torch.softmax(logits, dim=-1, out=out)
+
+
+class FusedMeanFieldFunction(torch.autograd.Function):
+    """``(energy (M, D), mu (D, D), setup, *weights) -> (q (M, D), logits (M, D))`` of
+    ``num_iterations`` mean-field iterations; ``weights``: one per kernel, a scalar or ``(D,)``
+    tensor. ``setup`` holds what is not differentiated: the kernels' ``plans``
+    (:func:`_kernel_plans`), the mask ``invalid`` ``(M, D)`` bool or None, ``num_iterations``,
+    the mask ``fill`` and ``recompute`` (the backward recomputes the messages from the saved
+    marginals instead of keeping them: one ``(M, D)`` volume per iteration instead of ``1 + K``).
+    """
+
+    @staticmethod
+    def forward(ctx, energy: Tensor, matrix: Tensor, setup: dict, *weights: Tensor):  # type: ignore[override]
+        from crfstereo.runtime import numba_threads
+
+        plans, invalid, fill = setup["plans"], setup["invalid"], setup["fill"]
+        M, D = energy.shape
+        K = len(plans)
+        dtype = energy.dtype
+        numba_threads()
+        ones = np.ones(D, energy.numpy().dtype)
+        scratch = None
+        if any(plan[0] == "separable" for plan in plans):
+            scratch = _borrow_workspace([plan[:2] for plan in plans], M, D, ones.dtype)
+        stacked = torch.stack([w.detach().to(dtype).expand(D) for w in weights]).numpy()
+        unused = np.zeros((K, D), ones.dtype)
+        marginals = [_masked_softmax(-energy, invalid, fill, torch.empty(M, D, dtype=dtype))]
+        messages: list[Tensor] = []
+        reused = torch.empty(K, M, D, dtype=dtype) if setup["recompute"] else None
+        combined = torch.empty(M, D, dtype=dtype)
+        mu_t = matrix.detach().t()
+        for _ in range(setup["num_iterations"]):
+            q = marginals[-1].numpy()
+            current = reused if reused is not None else torch.empty(K, M, D, dtype=dtype)
+            for plan, buffer in zip(plans, current.numpy(), strict=True):
+                _kernel_message(plan, q, buffer, ones, scratch, accumulate=False)
+            combine_messages(current.numpy(), stacked, q, combined.numpy(), unused, False)
+            # logits = -E - M mu^T, then the mask and the softmax
+            logits = torch.addmm(energy, combined, mu_t, beta=-1, alpha=-1)
+            marginals.append(_masked_softmax(logits, invalid, fill, torch.empty_like(logits)))
+            if reused is None:
+                messages.append(current)
+        ctx.setup = setup
+        ctx.messages = messages
+        ctx.scratch = scratch
+        ctx.weight_shapes = [w.shape for w in weights]
+        ctx.save_for_backward(matrix, *marginals, *weights)
+        return marginals[-1], logits
+
+    @staticmethod
+    def backward(ctx, grad_q: Tensor | None, grad_logits: Tensor | None):  # type: ignore[override]
+        from crfstereo.runtime import numba_threads
+
+        setup = ctx.setup
+        plans, invalid, T = setup["plans"], setup["invalid"], setup["num_iterations"]
+        saved = ctx.saved_tensors
+        matrix, marginals, weights = saved[0], saved[1 : T + 2], saved[T + 2 :]
+        M, D = marginals[0].shape
+        K = len(plans)
+        dtype = marginals[0].dtype
+        numba_threads()
+        mu = matrix.detach().to(dtype)
+        stacked = torch.stack([w.detach().to(dtype).expand(D) for w in weights]).numpy()
+        ones = np.ones(D, stacked.dtype)
+        grad_energy = torch.zeros(M, D, dtype=dtype)
+        grad_matrix = torch.zeros(D, D, dtype=dtype)
+        grad_weights = np.zeros((K, D), stacked.dtype)
+        grad_message = torch.empty(M, D, dtype=dtype)
+        combined = torch.empty(M, D, dtype=dtype)
+        recomputed = torch.empty(K, M, D, dtype=dtype) if not ctx.messages else None
+        # g_l: the gradient at the last logits (the masked ones are constants)
+        g_logits = torch.zeros(M, D, dtype=dtype)
+        if grad_logits is not None:
+            g_logits += grad_logits
+            if invalid is not None:
+                g_logits.masked_fill_(invalid, 0.0)
+            grad_energy -= g_logits
+        if grad_q is not None:
+            g_q = grad_q.contiguous().clone()
+            softmax_adjoint(marginals[T].numpy(), g_q.numpy(), grad_energy.numpy())
+            g_logits += g_q
+        for t in range(T - 1, -1, -1):
+            torch.mm(g_logits, mu, out=grad_message).neg_()  # g_M = -g_l mu
+            if recomputed is None:
+                messages = ctx.messages[t]
+            else:
+                messages = recomputed
+                q = marginals[t].numpy()
+                for plan, buffer in zip(plans, messages.numpy(), strict=True):
+                    _kernel_message(plan, q, buffer, ones, ctx.scratch, accumulate=False)
+            combine_messages(
+                messages.numpy(), stacked, grad_message.numpy(), combined.numpy(), grad_weights,
+                True,
+            )  # fmt: skip
+            grad_matrix.addmm_(g_logits.t(), combined, alpha=-1)  # dmu -= g_l^T M_t
+            # g_q_t = sum_k w_k * (Kt_k^T g_M - c_k g_M), written over g_logits (free now)
+            for index, plan in enumerate(plans):
+                _kernel_message(
+                    plan, grad_message.numpy(), g_logits.numpy(), stacked[index], ctx.scratch,
+                    accumulate=index > 0, transpose=True,
+                )  # fmt: skip
+            # the gradient at logits_t (t = 0: q_0 = softmax(-E)), and dE -= it
+            softmax_adjoint(marginals[t].numpy(), g_logits.numpy(), grad_energy.numpy())
+        ctx.messages = None
+        results = [grad_energy, grad_matrix.to(matrix.dtype), None]
+        for grad, shape in zip(torch.from_numpy(grad_weights), ctx.weight_shapes, strict=True):
+            results.append(grad.sum().reshape(shape) if len(shape) == 0 else grad)
+        return tuple(results)

@@ -168,7 +168,7 @@ def _label_weight(weight, D: int, like: Tensor, name: str) -> Tensor | None:
         return None
     weight = torch.as_tensor(weight, dtype=like.dtype, device=like.device)
     if weight.ndim == 0:
-        return None if float(weight) == 0.0 else weight
+        return None if float(weight.detach()) == 0.0 else weight
     if weight.shape != (D,):
         raise InputError(
             f"expected {name} to be a scalar or a ({D},) tensor (one weight per label), got "
@@ -341,6 +341,27 @@ def mean_field(
         q = q.reshape(B, H, W, D).permute(0, 3, 1, 2)  # (B, N, D) -> (B, D, H, W) views
         logits = logits.reshape(B, H, W, D).permute(0, 3, 1, 2)
         return MeanFieldResult(q, logits)
+    if torch.is_grad_enabled() and matrix is not None and kernels and _can_fuse(kernels, energy):
+        # training on the CPU: the whole unrolled mean field as one autograd Function
+        from crfstereo.crf import _mean_field_numba as fused
+
+        M = B * N
+        if checkpoint is None:
+            saved = num_iterations * len(kernels) * M * D * energy.element_size()
+            checkpoint = saved > fused._SAVED_MESSAGE_BYTES
+        setup = {
+            "plans": fused._kernel_plans(kernels, M, energy.dtype),
+            "invalid": None if invalid is None else invalid.reshape(M, D).contiguous(),
+            "num_iterations": num_iterations,
+            "fill": fill,
+            "recompute": bool(checkpoint),
+        }
+        q, logits = fused.FusedMeanFieldFunction.apply(
+            energy.reshape(M, D).contiguous(), matrix, setup, *[w for _, w in kernels]
+        )
+        q = q.reshape(B, H, W, D).permute(0, 3, 1, 2)
+        logits = logits.reshape(B, H, W, D).permute(0, 3, 1, 2)
+        return MeanFieldResult(q, logits)
     if checkpoint is None:
         checkpoint = torch.is_grad_enabled() and B * N * D > _CHECKPOINT_ELEMENTS
 
@@ -507,9 +528,12 @@ class MeanFieldCRF(nn.Module):
         def compatibility(message: Tensor) -> Tensor:
             return self.compatibility(message.to(dtype))
 
-        if not torch.is_grad_enabled():
-            # inference: the (D, D) matrix lets mean_field fuse the compatibility (banded for
-            # the label-difference prior) with the unary and the softmax
+        if not torch.is_grad_enabled() or (
+            similarity.device.type == "cpu" and config.engine != "torch"
+        ):
+            # the (D, D) matrix (differentiable in the parameters) lets mean_field fuse the
+            # compatibility with the unary and the softmax: in inference (banded for the
+            # label-difference prior) and in CPU training (the fused autograd Function)
             compatibility = self.compatibility.as_matrix(self.num_labels).to(dtype)
 
         return mean_field(
