@@ -383,6 +383,7 @@ class FusedMeanFieldFunction(torch.autograd.Function):
         ctx.scratch = scratch
         ctx.weight_shapes = [w.shape for w in weights]
         ctx.save_for_backward(matrix, *marginals, *weights)
+        ctx.set_materialize_grads(False)  # an unused output's gradient stays None
         return marginals[-1], logits
 
     @staticmethod
@@ -400,19 +401,20 @@ class FusedMeanFieldFunction(torch.autograd.Function):
         mu = matrix.detach().to(dtype)
         stacked = torch.stack([w.detach().to(dtype).expand(D) for w in weights]).numpy()
         ones = np.ones(D, stacked.dtype)
-        grad_energy = torch.zeros(M, D, dtype=dtype)
         grad_matrix = torch.zeros(D, D, dtype=dtype)
         grad_weights = np.zeros((K, D), stacked.dtype)
         grad_message = torch.empty(M, D, dtype=dtype)
         combined = torch.empty(M, D, dtype=dtype)
         recomputed = torch.empty(K, M, D, dtype=dtype) if not ctx.messages else None
-        # g_l: the gradient at the last logits (the masked ones are constants)
-        g_logits = torch.zeros(M, D, dtype=dtype)
+        # g_l: the gradient at the last logits (the masked ones are constants); dE = -sum g_l
         if grad_logits is not None:
-            g_logits += grad_logits
+            g_logits = grad_logits.contiguous().clone()
             if invalid is not None:
                 g_logits.masked_fill_(invalid, 0.0)
-            grad_energy -= g_logits
+            grad_energy = -g_logits
+        else:
+            g_logits = torch.zeros(M, D, dtype=dtype)
+            grad_energy = torch.zeros(M, D, dtype=dtype)
         if grad_q is not None:
             g_q = grad_q.contiguous().clone()
             softmax_adjoint(marginals[T].numpy(), g_q.numpy(), grad_energy.numpy())

@@ -1,0 +1,148 @@
+"""The fused mean field with autograd (``FusedMeanFieldFunction``, CPU training) against the
+PyTorch engine's unrolled iteration (the reference): values and every parameter's gradient."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from crfstereo.crf import _mean_field_numba as fused
+from crfstereo.crf.compatibility import ToeplitzCompatibility, paper_compatibility
+from crfstereo.crf.mean_field import MeanFieldConfig, MeanFieldCRF, mean_field
+
+pytest.importorskip("numba")
+
+
+def _inputs(crop, labels: int = 9, batch: int = 2, dtype=torch.float64):
+    torch.manual_seed(labels + batch)
+    image = torch.cat([crop(40 + 25 * b, 50, 12, 15, dtype=dtype) for b in range(batch)])
+    unary = torch.randn(batch, labels, 12, 15, dtype=dtype) * 2
+    mask = torch.rand(batch, labels, 12, 15) > 0.25
+    mask[:, 0] = True  # every pixel keeps a label
+    matrix = paper_compatibility(labels, dtype=dtype) + 0.1 * torch.randn(
+        labels, labels, dtype=dtype
+    )
+    return unary, image, mask, matrix
+
+
+def _run(engine, unary, image, matrix, weights, loss_on, **options):
+    leaves = [t.detach().clone().requires_grad_(True) for t in (unary, matrix, *weights)]
+    result = mean_field(
+        leaves[0],
+        image,
+        compatibility=leaves[1],
+        kernel_weights=tuple(leaves[2:]),
+        theta_alpha=3.0,
+        theta_beta=20.0,
+        theta_gamma=1.5,
+        num_iterations=3,
+        engine=engine,
+        **options,
+    )
+    torch.manual_seed(7)
+    loss = 0.0
+    if "q" in loss_on:
+        loss = loss + (result.q * torch.randn_like(result.q)).sum()
+    if "logits" in loss_on:
+        loss = loss + (torch.log_softmax(result.logits, 1) * torch.randn_like(result.q)).sum()
+    loss.backward()
+    return [result.q.detach(), result.logits.detach()] + [leaf.grad for leaf in leaves]
+
+
+@pytest.mark.parametrize("bilateral_filter", ["permutohedral-onepass", "permutohedral"])
+@pytest.mark.parametrize("checkpoint", [False, True])
+@pytest.mark.parametrize("masked", [False, True])
+def test_fused_gradients_equal_the_reference(crop, bilateral_filter, checkpoint, masked):
+    unary, image, mask, matrix = _inputs(crop)
+    D = unary.shape[1]
+    weights = (torch.linspace(1, 4, D, dtype=torch.float64), torch.tensor(2.5, dtype=torch.float64))
+    options = dict(
+        bilateral_filter=bilateral_filter,
+        checkpoint=checkpoint,
+        match_mask=mask if masked else None,
+    )
+    got = _run("numba", unary, image, matrix, weights, ("q", "logits"), **options)
+    expected = _run("torch", unary, image, matrix, weights, ("q", "logits"), **options)
+    names = ["q", "logits", "d unary", "d mu", "d w1", "d w2"]
+    for name, a, b in zip(names, got, expected, strict=True):
+        if name == "logits" and masked:
+            a, b = a[mask], b[mask]  # the masked logits are the same large constant
+        scale = float(b.abs().max())
+        assert a.shape == b.shape, name
+        assert float((a - b).abs().max()) <= 1e-11 * max(scale, 1.0), name
+    assert got[5].shape == ()  # a scalar weight gets a scalar gradient
+
+
+@pytest.mark.parametrize("loss_on", [("q",), ("logits",)])
+def test_fused_gradients_with_one_output_used(crop, loss_on):
+    unary, image, _, matrix = _inputs(crop, batch=1)
+    weights = (torch.tensor(3.0, dtype=torch.float64), torch.tensor(2.0, dtype=torch.float64))
+    got = _run("numba", unary, image, matrix, weights, loss_on)
+    expected = _run("torch", unary, image, matrix, weights, loss_on)
+    for a, b in zip(got[2:], expected[2:], strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
+
+
+def test_fused_function_passes_gradcheck(crop):
+    unary, image, mask, matrix = _inputs(crop, labels=4, batch=1)
+    image = image[:, :, :5, :6]
+    unary, mask = unary[:, :, :5, :6], mask[:, :, :5, :6]
+    w1 = torch.rand(4, dtype=torch.float64) + 0.5
+    w2 = torch.tensor(1.5, dtype=torch.float64)
+
+    def function(unary, matrix, w1, w2):
+        result = mean_field(
+            unary, image, compatibility=matrix, kernel_weights=(w1, w2), match_mask=mask,
+            theta_alpha=3.0, theta_beta=20.0, theta_gamma=1.5, num_iterations=2, engine="numba",
+        )  # fmt: skip
+        return result.q, result.logits
+
+    inputs = [t.clone().requires_grad_(True) for t in (unary, matrix, w1, w2)]
+    assert torch.autograd.gradcheck(function, inputs, eps=1e-6, atol=1e-6)
+
+
+def test_fused_float32_at_228_labels_close_to_the_reference(crop):
+    unary, image, mask, matrix = _inputs(crop, labels=228, batch=1, dtype=torch.float32)
+    weights = (torch.full((228,), 4.0), torch.full((228,), 3.0))
+    got = _run("numba", unary, image, matrix, weights, ("logits",), match_mask=mask)
+    expected = _run("torch", unary, image, matrix, weights, ("logits",), match_mask=mask)
+    for name, a, b in zip(["d unary", "d mu", "d w1", "d w2"], got[2:], expected[2:], strict=True):
+        relative = float((a - b).norm() / b.norm())
+        assert relative < 1e-4, (name, relative)
+
+
+def test_fused_backward_is_deterministic(crop):
+    unary, image, mask, matrix = _inputs(crop)
+    weights = (torch.tensor(3.0, dtype=torch.float64), torch.tensor(2.0, dtype=torch.float64))
+    first = _run("numba", unary, image, matrix, weights, ("logits",), match_mask=mask)
+    second = _run("numba", unary, image, matrix, weights, ("logits",), match_mask=mask)
+    for a, b in zip(first, second, strict=True):
+        assert torch.equal(a, b)
+
+
+@pytest.mark.parametrize("compatibility", ["full", "toeplitz"])
+def test_crf_module_trains_through_the_fused_function(crop, monkeypatch, compatibility):
+    calls = []
+    original = fused.FusedMeanFieldFunction.apply
+
+    def counting(*args):
+        calls.append(1)
+        return original(*args)
+
+    monkeypatch.setattr(fused.FusedMeanFieldFunction, "apply", counting)
+    unary, image, mask, _ = _inputs(crop, batch=1, dtype=torch.float32)
+    similarity = -unary
+    grads = {}
+    for engine in ("numba", "torch"):
+        config = MeanFieldConfig(num_iterations=2, compatibility=compatibility, engine=engine)
+        crf = MeanFieldCRF(config, num_labels=unary.shape[1])
+        if compatibility == "toeplitz":
+            with torch.no_grad():
+                crf.compatibility.prior.copy_(ToeplitzCompatibility(4).prior * 1.3)
+        logits = crf(similarity, image, mask).logits
+        torch.log_softmax(logits, 1)[mask].sum().backward()
+        grads[engine] = {name: p.grad for name, p in crf.named_parameters()}
+    assert len(calls) == 1  # the numba module used it, the torch one did not
+    for name, expected in grads["torch"].items():
+        got = grads["numba"][name]
+        assert float((got - expected).norm()) <= 1e-4 * float(expected.norm()) + 1e-6, name
