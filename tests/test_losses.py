@@ -137,3 +137,34 @@ def test_pixels_whose_ground_truth_has_no_match_are_left_out():
     # Only x = 4 has both bins (3 and 4) matchable; there Q is uniform over 5 labels.
     assert loss.item() == pytest.approx(math.log(5) + 0.1 * math.log(5), rel=1e-5)
     assert disparity_distribution_loss(log_q, disparity, valid).item() > 1e8
+
+
+@pytest.mark.parametrize("kind", ["ce", "pl", "tolerance"])
+def test_losses_equal_a_row_by_row_reference(kind):
+    logits, disparity, valid = _inputs(seed=3, labels=7)
+    log_q = torch.log_softmax(logits, 1)
+    log_q[0, 2, 1, 1] = -math.inf  # log 0 inside the mask: the entropy term is 0, gradient finite
+    log_q.requires_grad_(True)
+    loss = disparity_distribution_loss(log_q, disparity, valid, kind=kind, entropy_weight=0.3)
+    loss.backward()
+    assert torch.isfinite(log_q.grad).all()
+    # the same loss pixel by pixel
+    total, count = 0.0, 0
+    rows = log_q.detach()
+    for b, _, y, x in torch.nonzero(valid):
+        row, d = rows[b, :, y, x], float(disparity[b, 0, y, x])
+        if not 0 <= d <= 6:
+            continue
+        if kind == "ce":
+            term = -row[round(d)]
+        elif kind == "pl":
+            k = min(math.floor(d), 6)
+            f = d - k
+            term = -((1 - f) * row[k] + f * row[min(k + 1, 6)])
+        else:
+            band = [label for label in range(7) if abs(label - d) <= 3.0 or label == round(d)]
+            term = -torch.logsumexp(row[band], 0)
+        q = row.exp()
+        entropy = -(q[q > 0] * row[q > 0]).sum()
+        total, count = total + term + 0.3 * entropy, count + 1
+    torch.testing.assert_close(loss.detach(), total / count)

@@ -69,6 +69,15 @@ def training_mask(
     return mask
 
 
+def _picked(log_probabilities: torch.Tensor, mask: torch.Tensor, labels: torch.Tensor):
+    """``log_probabilities[b, labels[i], y, x]`` ``(N,)`` at the ``N`` pixels of ``mask``
+    ``(B, 1, H, W)`` (``labels`` ``(N,)`` in mask order): one gather over the volume, whose
+    backward scatters N values instead of copying N rows of D labels."""
+    index = torch.zeros(mask.shape, dtype=torch.long, device=mask.device)
+    index[mask] = labels
+    return log_probabilities.gather(1, index)[mask]
+
+
 def _selected(log_probabilities: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """``(B, D, H, W)`` and ``(B, 1, H, W)`` mask -> ``(N, D)`` rows of the selected pixels."""
     D = log_probabilities.shape[1]
@@ -99,10 +108,8 @@ def cross_entropy_loss(
     """
     _check(log_probabilities, disparity, valid_mask)
     mask = training_mask(disparity, valid_mask, log_probabilities.shape[1], match_mask)
-    rows = _selected(log_probabilities, mask)
     target = disparity[mask].round().long()
-    picked = rows.gather(1, target[:, None])[:, 0]
-    return _mean(-picked, log_probabilities)
+    return _mean(-_picked(log_probabilities, mask, target), log_probabilities)
 
 
 def piecewise_linear_loss(
@@ -119,13 +126,12 @@ def piecewise_linear_loss(
     _check(log_probabilities, disparity, valid_mask)
     D = log_probabilities.shape[1]
     mask = training_mask(disparity, valid_mask, D, match_mask)
-    rows = _selected(log_probabilities, mask)
     target = disparity[mask]
     lower = target.floor().long().clamp(max=D - 1)
     upper = (lower + 1).clamp(max=D - 1)
     fraction = (target - lower.to(target.dtype)).clamp(0, 1)
-    log_lower = rows.gather(1, lower[:, None])[:, 0]
-    log_upper = rows.gather(1, upper[:, None])[:, 0]
+    log_lower = _picked(log_probabilities, mask, lower)
+    log_upper = _picked(log_probabilities, mask, upper)
     # At d_gt = D - 1 exactly, fraction is 0 and both bins are the last one.
     return _mean(-((1 - fraction) * log_lower + fraction * log_upper), log_probabilities)
 
@@ -165,10 +171,13 @@ def entropy_penalty(log_probabilities: torch.Tensor, valid_mask: torch.Tensor) -
     """Mean over ``valid_mask`` pixels of ``H(Q) = -sum_l Q(l) log Q(l)`` (``0 log 0 = 0``)."""
     if valid_mask.dim() != 4 or valid_mask.shape[1] != 1:
         raise InputError(f"expected valid_mask (B, 1, H, W), got {tuple(valid_mask.shape)}")
-    rows = _selected(log_probabilities, valid_mask)
-    probabilities = rows.exp()
-    terms = torch.where(probabilities > 0, probabilities * rows, torch.zeros_like(rows))
-    return _mean(-terms.sum(dim=1), log_probabilities)
+    # over the whole volume, then the mask's pixels: no (N, D) copy of the selected rows (and
+    # no scatter of them in the backward)
+    probabilities = log_probabilities.exp()
+    # 0 log 0 = 0, with a finite gradient also where log Q = -inf
+    safe_log = torch.where(probabilities > 0, log_probabilities, 0.0)
+    terms = (probabilities * safe_log).sum(dim=1, keepdim=True)
+    return _mean(-terms[valid_mask], log_probabilities)
 
 
 def disparity_distribution_loss(
