@@ -47,6 +47,18 @@ def _add_rows8(target, a, b, c, d, e, f, g, h, taps, t, overwrite):
 
 
 @njit(cache=True, fastmath={"contract"})
+def _add_rows3(target, a, b, c, taps, t, overwrite):
+    """``target (+)= taps[t] * a + taps[t + 1] * b + taps[t + 2] * c``."""
+    w0, w1, w2 = taps[t], taps[t + 1], taps[t + 2]
+    if overwrite:
+        for i in range(target.shape[0]):
+            target[i] = w0 * a[i] + w1 * b[i] + w2 * c[i]
+    else:
+        for i in range(target.shape[0]):
+            target[i] += w0 * a[i] + w1 * b[i] + w2 * c[i]
+
+
+@njit(cache=True, fastmath={"contract"})
 def _add_rows2(target, a, b, taps, t, overwrite):
     """``target (+)= taps[t] * a + taps[t + 1] * b``."""
     w0, w1 = taps[t], taps[t + 1]
@@ -95,7 +107,18 @@ def _horizontal(target, padded, taps, D):
             t == 0,
         )
         t += 8
-    while t + 2 <= K:
+    while t + 3 <= K:
+        _add_rows3(
+            target,
+            padded[t * D : t * D + size],
+            padded[(t + 1) * D : (t + 1) * D + size],
+            padded[(t + 2) * D : (t + 2) * D + size],
+            taps,
+            t,
+            t == 0,
+        )
+        t += 3
+    if t + 2 <= K:
         _add_rows2(
             target,
             padded[t * D : t * D + size],
@@ -136,7 +159,12 @@ def _vertical(target, ring, taps, row, height):
         )
         first = False
         t += 8
-    while t + 2 <= end:
+    while t + 3 <= end:
+        s = row + t - radius
+        _add_rows3(target, ring[s % K], ring[(s + 1) % K], ring[(s + 2) % K], taps, t, first)
+        first = False
+        t += 3
+    if t + 2 <= end:
         s = row + t - radius
         _add_rows2(target, ring[s % K], ring[(s + 1) % K], taps, t, first)
         first = False
