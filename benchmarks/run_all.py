@@ -1,7 +1,7 @@
 """Run every benchmark at the size its target is stated for (``make bench``).
 
     python benchmarks/run_all.py [--output-dir benchmarks/results]
-        [--only cost crf crf-breakdown sgm train]
+        [--only cost crf crf-breakdown separable sgm train]
 
 Writes one JSON per benchmark into ``--output-dir`` (the files docs/results.md quotes) and stops
 at the first benchmark that fails its correctness checks. The CRF run compares pydensecrf2 and
@@ -36,6 +36,7 @@ BENCHMARKS = {
         ["--height", "375", "--width", "1242", "--labels", "228", "--iterations", "5"],
         "crf_breakdown_375x1242x228.json",
     ),
+    "separable": ("bench_separable.py", ["--repeats", "7"], "separable_375x1242x228.json"),
     "sgm": ("bench_sgm.py", ["--directions", "8", "--threads", "0"], "sgm_375x1242x228.json"),
     "train": ("bench_train_step.py", ["--repeats", "3"], "train_step_256x512x228_crf.json"),
 }
