@@ -2,7 +2,8 @@
 gradient and the appearance lattice runs on the Numba engine.
 
 One iteration (``docs/crf.md``, "Mean field without autograd") touches each ``(B, N, D)`` volume
-only a few times and allocates nothing:
+only a few times and allocates no volume (the smoothness kernel's buffers are per column strip,
+about 1 MB each):
 
 1. appearance message, fused into the lattice's slice:
    ``message = w1 * (n^-1/2 K n^-1/2 q - c1 q)`` (``_permutohedral_numba.slice_message``);
