@@ -455,7 +455,7 @@ def _kernel_plans(kernels: list, M: int, dtype: torch.dtype) -> list:
     return plans
 
 
-def _kernel_message(plan, values, out, label_weight, scratch, *, accumulate, transpose=False):
+def _kernel_message(plan, values, out, label_weight, *, accumulate, transpose=False):
     """``out (+)= label_weight * (Kt x - c x)`` for ``x = values`` ``(M, D)`` (NumPy), with the
     lattice's adjoint when ``transpose`` (the separable Gaussian is its own adjoint)."""
     kind, operator, own, extra = plan
@@ -473,9 +473,9 @@ def _kernel_message(plan, values, out, label_weight, scratch, *, accumulate, tra
             scale,
             own,
             label_weight,
-            scratch,
             out,
             accumulate,
+            0,
         )
 
 
@@ -504,9 +504,6 @@ class FusedMeanFieldFunction(torch.autograd.Function):
         dtype = energy.dtype
         numba_threads()
         ones = np.ones(D, energy.numpy().dtype)
-        scratch = None
-        if any(plan[0] == "separable" for plan in plans):
-            scratch = _borrow_workspace([plan[:2] for plan in plans], M, D, ones.dtype)
         stacked = torch.stack([w.detach().to(dtype).expand(D) for w in weights]).numpy()
         unused = np.zeros((K, D), ones.dtype)
         marginals = [_masked_softmax(-energy, invalid, fill, torch.empty(M, D, dtype=dtype))]
@@ -518,7 +515,7 @@ class FusedMeanFieldFunction(torch.autograd.Function):
             q = marginals[-1].numpy()
             current = reused if reused is not None else torch.empty(K, M, D, dtype=dtype)
             for plan, buffer in zip(plans, current.numpy(), strict=True):
-                _kernel_message(plan, q, buffer, ones, scratch, accumulate=False)
+                _kernel_message(plan, q, buffer, ones, accumulate=False)
             combine_messages(current.numpy(), stacked, q, combined.numpy(), unused, False)
             # logits = -E - M mu^T, then the mask and the softmax
             logits = torch.addmm(energy, combined, mu_t, beta=-1, alpha=-1)
@@ -527,7 +524,6 @@ class FusedMeanFieldFunction(torch.autograd.Function):
                 messages.append(current)
         ctx.setup = setup
         ctx.messages = messages
-        ctx.scratch = scratch
         ctx.weight_shapes = [w.shape for w in weights]
         ctx.save_for_backward(matrix, *marginals, *weights)
         ctx.set_materialize_grads(False)  # an unused output's gradient stays None
@@ -574,7 +570,7 @@ class FusedMeanFieldFunction(torch.autograd.Function):
                 messages = recomputed
                 q = marginals[t].numpy()
                 for plan, buffer in zip(plans, messages.numpy(), strict=True):
-                    _kernel_message(plan, q, buffer, ones, ctx.scratch, accumulate=False)
+                    _kernel_message(plan, q, buffer, ones, accumulate=False)
             combine_messages(
                 messages.numpy(), stacked, grad_message.numpy(), combined.numpy(), grad_weights,
                 True,
@@ -583,7 +579,7 @@ class FusedMeanFieldFunction(torch.autograd.Function):
             # g_q_t = sum_k w_k * (Kt_k^T g_M - c_k g_M), written over g_logits (free now)
             for index, plan in enumerate(plans):
                 _kernel_message(
-                    plan, grad_message.numpy(), g_logits.numpy(), stacked[index], ctx.scratch,
+                    plan, grad_message.numpy(), g_logits.numpy(), stacked[index],
                     accumulate=index > 0, transpose=True,
                 )  # fmt: skip
             # the gradient at logits_t (t = 0: q_0 = softmax(-E)), and dE -= it
