@@ -184,3 +184,41 @@ def test_engine_selection_and_errors(crop):
         PermutohedralLattice(features, engine="fast")
     with pytest.raises(InputError, match="block_channels"):
         PermutohedralLattice(features, engine="numba", block_channels=0)
+
+
+@pytest.mark.parametrize("dtype, tolerance", [(np.float32, 1e-6), (np.float64, 1e-13)])
+@pytest.mark.parametrize("labels", [1, 17, 228])
+def test_banded_softmax_equals_logits_then_torch_softmax(dtype, tolerance, labels):
+    from crfstereo.crf._mean_field_numba import band_of, banded_logits, banded_softmax
+    from crfstereo.crf.mean_field import _masked_logit
+
+    rng = np.random.default_rng(labels)
+    rows = 64
+    energy = (rng.standard_normal((rows, labels)) * 30).astype(dtype)
+    energy[1] *= 1e6  # logits far apart: all but the largest underflow
+    energy[2] -= 1e30 if dtype == np.float64 else 1e20  # huge logits
+    message = rng.standard_normal((rows, labels)).astype(dtype)
+    invalid = rng.random((rows, labels)) < 0.3
+    invalid[3] = True  # all but one masked
+    invalid[3, -1] = False
+    invalid[4] = True  # all masked: uniform, as torch
+    torch_dtype = torch.float32 if dtype == np.float32 else torch.float64
+    fill = _masked_logit(torch_dtype)
+    band = band_of(paper_compatibility(labels, dtype=torch_dtype)).astype(dtype)
+    for diagonals in (band, band[:0]):  # the iteration's logits, and q0 = softmax(-energy)
+        for masked in (False, True):
+            expected = message.copy()
+            banded_logits(expected, energy, diagonals, invalid, masked, fill)
+            logits, q = message.copy(), np.empty_like(message)
+            banded_softmax(logits, energy, diagonals, invalid, masked, fill, q)
+            assert np.array_equal(logits, expected)
+            reference = torch.softmax(torch.from_numpy(expected), dim=-1).numpy()
+            assert np.isfinite(q).all()
+            assert np.abs(q - reference).max() <= tolerance
+            large = reference > 1e-30
+            assert (np.abs(q - reference)[large] / reference[large]).max() <= tolerance
+            assert np.abs(q.sum(axis=1) - 1).max() <= tolerance
+            if masked:  # masked labels exactly 0 where an unmasked label has a real logit
+                rows_with_a_match = ~invalid.all(axis=1)
+                rows_with_a_match[2] = False  # its logits lie below the mask's fill
+                assert not q[rows_with_a_match[:, None] & invalid].any()

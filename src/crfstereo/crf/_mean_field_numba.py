@@ -8,19 +8,23 @@ only a few times and allocates nothing:
    ``message = w1 * (n^-1/2 K n^-1/2 q - c1 q)`` (``_permutohedral_numba.slice_message``);
 2. smoothness message, the separable Gaussian with the normalisation, the self term and the
    label weights fused into its two passes: ``message += w2 * (...)`` (:func:`separable_message`);
-3. compatibility, unary and mask in one pass per pixel (:func:`banded_logits` when ``mu`` is
-   banded, as the paper's and the label-difference priors are; otherwise one GEMM), written
-   over the message, then ``torch.softmax`` into ``q`` (its vectorised ``exp`` is 4x faster
-   than a Numba loop calling ``expf``: 0.12 against 0.52 CPU-s at 465750 x 228, measured).
+3. compatibility, unary, mask and softmax in one pass per pixel when ``mu`` is banded, as the
+   paper's and the label-difference priors are (:func:`banded_softmax`: the logits written
+   over the message, ``q`` from them while the row is in cache, with a polynomial ``exp`` that
+   LLVM vectorises, as fast as torch's; Numba's ``np.exp`` calls a scalar ``expf``, 4x slower);
+   a dense ``mu`` is one GEMM, then ``torch.softmax``.
 
 Every kernel computes exactly what the PyTorch path computes, in another summation order.
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
-from numba import njit, prange
+from numba import njit, prange, types
+from numba.extending import overload
 from torch import Tensor
 
 _BLOCK = 256  # pixels per parallel task
@@ -79,6 +83,31 @@ def separable_message(
                     )
 
 
+@njit(cache=True, inline="always")
+def _logits_row(target, padded, unary, diagonals, row_mask, masked, fill):
+    # target (D,) = -unary - the band of mu applied to target (copied into padded first)
+    D = target.shape[0]
+    K = diagonals.shape[0]
+    half = K // 2
+    padded[half : half + D] = target
+    for label in range(D):
+        target[label] = -unary[label]
+    # two diagonals per pass over the row: half the loads and stores of target
+    for offset in range(0, K - 1, 2):
+        first, second = diagonals[offset], diagonals[offset + 1]
+        shifted, next_shifted = padded[offset : offset + D], padded[offset + 1 : offset + 1 + D]
+        for label in range(D):
+            target[label] -= first[label] * shifted[label] + second[label] * next_shifted[label]
+    if K % 2 == 1:
+        coefficients, shifted = diagonals[K - 1], padded[K - 1 : K - 1 + D]
+        for label in range(D):
+            target[label] -= coefficients[label] * shifted[label]
+    if masked:
+        for label in range(D):
+            if row_mask[label]:
+                target[label] = fill
+
+
 @njit(cache=True, parallel=True)
 def banded_logits(message, energy, diagonals, invalid, masked, fill):
     """``logits[p, l] = -energy[p, l] - sum_o diagonals[o, l] * message[p, l + o - K // 2]``,
@@ -90,26 +119,150 @@ def banded_logits(message, energy, diagonals, invalid, masked, fill):
     """
     M, D = message.shape
     K = diagonals.shape[0]
-    half = K // 2
     last = invalid.shape[0] - 1
     for block in prange((M + _BLOCK - 1) // _BLOCK):
-        padded = np.zeros(D + 2 * half, message.dtype)  # the message row with zero margins
+        padded = np.zeros(D + 2 * (K // 2), message.dtype)  # the message row, zero margins
+        for pixel in range(block * _BLOCK, min(M, (block + 1) * _BLOCK)):
+            row_mask = invalid[min(pixel, last)]
+            _logits_row(message[pixel], padded, energy[pixel], diagonals, row_mask, masked, fill)
+
+
+# ---------------------------------------------------------------------------- softmax
+# exp(x) = 2^n exp(r), n = round(x / ln 2), r = x - n ln 2 (ln 2 split in a head, exact in
+# n * head, and a tail), exp(r) by its Taylor series on |r| <= ln(2) / 2: degree 7 leaves a
+# truncation error of 8e-9 relative (< 0.1 ulp of float32), degree 12 one of 2e-16 (float64);
+# 2^n from its exponent bits. Every step is arithmetic that LLVM vectorises (no libm call, unlike
+# np.exp / math.exp in Numba). Below exp(_EXP_FLOOR) (1.8e-35 in float32, 1e-304 in float64) the
+# result is 0: no subnormal number is ever formed, neither here nor in q = exp / sum (D < 1500
+# in float32), since arithmetic on subnormals costs ~100 cycles per operation on x86.
+_LOG2E = 1.4426950408889634
+_LN2_HEAD_32, _LN2_TAIL_32 = 0.693359375, -2.12194440e-4
+_LN2_HEAD_64, _LN2_TAIL_64 = 6.93147180369123816490e-01, 1.90821492927058770002e-10
+_EXP_FLOOR_32, _EXP_FLOOR_64 = -80.0, -700.0
+
+
+def _exp(x):
+    """``exp(x)`` for ``x <= 0`` (a vectorisable polynomial; float32 or float64)."""
+
+
+def _make_exp(ftype, itype, utype, degree, head, tail, floor, mantissa_bits, bias):
+    # the implementation for one float type (every constant typed as it, so nothing widens)
+    log2e, head, tail, floor = ftype(_LOG2E), ftype(head), ftype(tail), ftype(floor)
+    half, zero = ftype(0.5), ftype(0.0)
+    coefficients = tuple(ftype(1.0 / math.factorial(k)) for k in range(degree, -1, -1))
+    shift, bias = utype(mantissa_bits), itype(bias)
+
+    def exp(x):
+        clamped = x if x > floor else floor
+        n = np.floor(clamped * log2e + half)
+        r = (clamped - n * head) - n * tail
+        p = coefficients[0]
+        for k in range(1, degree + 1):
+            p = p * r + coefficients[k]
+        scale = utype(utype(itype(n) + bias) << shift).view(ftype)  # 2^n
+        return p * scale if x > floor else zero
+
+    return exp
+
+
+@overload(_exp, inline="always")
+def _exp_typed(x):
+    if x == types.float32:
+        return _make_exp(
+            np.float32, np.int32, np.uint32, 7, _LN2_HEAD_32, _LN2_TAIL_32, _EXP_FLOOR_32, 23, 127
+        )
+    if x == types.float64:
+        return _make_exp(
+            np.float64, np.int64, np.uint64, 12, _LN2_HEAD_64, _LN2_TAIL_64, _EXP_FLOOR_64, 52, 1023
+        )
+    return None
+
+
+def _reciprocal(x):
+    """``1 / x`` in the type of ``x``."""
+
+
+@overload(_reciprocal, inline="always")
+def _reciprocal_typed(x):
+    if isinstance(x, types.Float):
+        one = np.float32(1.0) if x == types.float32 else np.float64(1.0)
+        return lambda x: one / x
+    return None
+
+
+def _row_max(row):
+    """The largest entry of a finite ``(D,)`` float32 or float64 row."""
+
+
+@overload(_row_max, inline="always")
+def _row_max_typed(row):
+    # On the bits as signed integers, with the magnitude bits of negative numbers flipped, the
+    # order of finite floats is the integers' order: LLVM vectorises that integer max (not a
+    # float max reduction): the fused kernel took 436 against 458 ns per 228-label float32 row
+    # (in cache, one thread) with eight scalar running maxima instead, 475 with one.
+    if row.dtype == types.float32:
+        ftype, itype, sign, magnitude = np.float32, np.int32, 31, 0x7FFFFFFF
+    elif row.dtype == types.float64:
+        ftype, itype, sign, magnitude = np.float64, np.int64, 63, 0x7FFFFFFFFFFFFFFF
+    else:
+        return None
+    sign, magnitude, lowest = itype(sign), itype(magnitude), np.iinfo(itype).min
+
+    def row_max(row):
+        bits = row.view(itype)
+        peak = itype(lowest)
+        for label in range(bits.shape[0]):
+            value = bits[label]
+            key = itype(value ^ itype(itype(value >> sign) & magnitude))
+            peak = key if key > peak else peak
+        return itype(peak ^ itype(itype(peak >> sign) & magnitude)).view(ftype)
+
+    return row_max
+
+
+# The row's sum may be taken in any order (reassociation lets LLVM keep vector partial sums;
+# every order gives q to a few ulp): a function of its own, so that the flags touch nothing
+# else (the exp's range reduction must stay exact).
+@njit(cache=True, fastmath={"reassoc", "nsz", "nnan", "ninf"})
+def _row_sum(row):
+    total = row[0]
+    for label in range(1, row.shape[0]):
+        total += row[label]
+    return total
+
+
+@njit(cache=True, fastmath={"contract"})
+def _exp_shifted(row, shift, out):
+    # out = exp(row - shift); multiply-adds fused (one rounding fewer: as exact or more)
+    for label in range(row.shape[0]):
+        out[label] = _exp(row[label] - shift)
+
+
+@njit(cache=True, inline="always")
+def _softmax_row(logits, out):
+    """``out = softmax(logits)`` for one ``(D,)`` row."""
+    _exp_shifted(logits, _row_max(logits), out)
+    inverse = _reciprocal(_row_sum(out))  # the sum is >= 1 (the peak's own term): finite
+    for label in range(logits.shape[0]):
+        out[label] *= inverse
+
+
+@njit(cache=True, parallel=True)
+def banded_softmax(message, energy, diagonals, invalid, masked, fill, q):
+    """:func:`banded_logits` (the logits written over ``message``, bit for bit) and ``q =
+    softmax(logits)`` over labels in the same pass, while each row is in cache. ``q``
+    ``(M, D)``; with no diagonals (``(0, D)``) the logits are ``-energy`` (masked), as for the
+    initial marginals."""
+    M, D = message.shape
+    K = diagonals.shape[0]
+    last = invalid.shape[0] - 1
+    for block in prange((M + _BLOCK - 1) // _BLOCK):
+        padded = np.zeros(D + 2 * (K // 2), message.dtype)
         for pixel in range(block * _BLOCK, min(M, (block + 1) * _BLOCK)):
             target = message[pixel]
-            padded[half : half + D] = target
-            unary = energy[pixel]
-            for label in range(D):
-                target[label] = -unary[label]
-            for offset in range(K):
-                coefficients = diagonals[offset]
-                shifted = padded[offset : offset + D]
-                for label in range(D):
-                    target[label] -= coefficients[label] * shifted[label]
-            if masked:
-                row_mask = invalid[min(pixel, last)]
-                for label in range(D):
-                    if row_mask[label]:
-                        target[label] = fill
+            row_mask = invalid[min(pixel, last)]
+            _logits_row(target, padded, energy[pixel], diagonals, row_mask, masked, fill)
+            _softmax_row(target, q[pixel])
 
 
 def band_of(matrix: Tensor, max_width: int = 33) -> np.ndarray | None:
@@ -169,10 +322,10 @@ def fused_mean_field(
     scratch = None
     numba_threads()
     mask_tensor = torch.from_numpy(mask) if masked else None
-    torch.neg(torch.from_numpy(flat_energy), out=logits)
-    if masked:
-        logits.masked_fill_(mask_tensor, fill)
-    torch.softmax(logits, dim=-1, out=q)
+    q_np = q.numpy()
+    # q0 = softmax(-U) (masked): the fused kernel with no diagonals
+    no_band = np.zeros((0, D), flat_energy.dtype)
+    banded_softmax(logits.numpy(), flat_energy, no_band, mask, masked, fill, q_np)
     band = band_of(matrix)
     if band is not None:
         band = band.astype(flat_energy.dtype)
@@ -190,7 +343,6 @@ def fused_mean_field(
         scratch = _borrow_workspace(plans, M, D, flat_energy.dtype)
     message = logits  # the logits of one iteration become the next one's message buffer
     spare = None if band is not None else torch.empty_like(logits)  # the GEMM's output
-    q_np = q.numpy()
     for _ in range(num_iterations):
         message_np = message.numpy()
         for index, (kind, operator, own, label_weight, extra) in enumerate(plans):
@@ -211,7 +363,7 @@ def fused_mean_field(
                     index > 0,
                 )
         if band is not None:
-            banded_logits(message_np, flat_energy, band, mask, masked, fill)
+            banded_softmax(message_np, flat_energy, band, mask, masked, fill, q_np)
         else:
             # -U - message mu^T as one GEMM into the spare buffer, then the mask
             torch.addmm(
@@ -220,5 +372,5 @@ def fused_mean_field(
             message, spare = spare, message
             if masked:
                 message.masked_fill_(mask_tensor, fill)
-        torch.softmax(message, dim=-1, out=q)
+            torch.softmax(message, dim=-1, out=q)
     return q.reshape(B, N, D), message.reshape(B, N, D)
