@@ -89,7 +89,10 @@ def _logits_row(target, padded, unary, diagonals, row_mask, masked, fill):
     D = target.shape[0]
     K = diagonals.shape[0]
     half = K // 2
-    padded[half : half + D] = target
+    if K > 0:  # target is not read otherwise: q0 writes fresh buffers, and reading a fresh
+        # page before writing it (two faults: the zero page, then a copy) took q0 at KITTI size
+        # from 0.4-0.5 s to 1.4-1.6 s here
+        padded[half : half + D] = target
     for label in range(D):
         target[label] = -unary[label]
     # two diagonals per pass over the row: half the loads and stores of target

@@ -25,12 +25,15 @@ from __future__ import annotations
 import copy
 
 import numpy as np
+from llvmlite import ir
 from numba import njit, prange, types
-from numba.extending import overload
+from numba.core import cgutils
+from numba.extending import intrinsic, overload
 
 _EMPTY = -1
 _BLOCK = 1024  # pixels or vertices per parallel task (scratch buffers are per block)
 _WORKSPACE_BYTES = 1 << 30  # default bound on a lattice's value buffers
+_AHEAD = 2  # rows (vertices, pixels) ahead whose gathered rows are prefetched
 
 
 # ---------------------------------------------------------------------------- bfloat16
@@ -76,6 +79,54 @@ def _put_typed(row, index, value):
         row[index] = value
 
     return put
+
+
+# ---------------------------------------------------------------------------- prefetch
+@intrinsic
+def _prefetch(typingctx, array, row, column):
+    """Hint the CPU to load the cache line of ``array[row, column]`` (2-D, no bounds check:
+    an address outside the array is harmless, prefetches never fault)."""
+    if not isinstance(array, types.Array) or array.ndim != 2:
+        return None
+
+    def codegen(context, builder, signature, args):
+        array_type = signature.args[0]
+        data = context.make_array(array_type)(context, builder, args[0])
+        indices = [
+            context.cast(builder, value, kind, types.intp)
+            for value, kind in zip(args[1:], signature.args[1:], strict=True)
+        ]
+        pointer = cgutils.get_item_pointer2(
+            context,
+            builder,
+            data.data,
+            cgutils.unpack_tuple(builder, data.shape),
+            cgutils.unpack_tuple(builder, data.strides),
+            array_type.layout,
+            indices,
+            wraparound=False,
+            boundscheck=False,
+        )
+        i32 = ir.IntType(32)
+        prefetch = cgutils.get_or_insert_function(
+            builder.module,
+            ir.FunctionType(ir.VoidType(), [pointer.type, i32, i32, i32]),
+            "llvm.prefetch.p0",
+        )
+        # read, keep in all cache levels, data cache
+        builder.call(prefetch, [pointer, i32(0), i32(3), i32(1)])
+        return context.get_dummy_value()
+
+    return types.void(array, row, column), codegen
+
+
+@njit(cache=True, inline="always")
+def _prefetch_row(array, row, start, count):
+    # every cache line of array[row, start : start + count]
+    step = max(1, 64 // array.itemsize)
+    for column in range(start, start + count, step):
+        _prefetch(array, row, column)
+    _prefetch(array, row, start + count - 1)
 
 
 # ---------------------------------------------------------------------------- build
@@ -274,6 +325,11 @@ def blur_step(source, neighbours, direction, half, out):
     V, c = out.shape
     for block in prange((V + _BLOCK - 1) // _BLOCK):
         for vertex in range(block * _BLOCK, min(V, (block + 1) * _BLOCK)):
+            # the neighbours' rows are random gathers: ask for those of a later vertex now
+            later = min(vertex + _AHEAD, V - 1)
+            for side in range(2):
+                if neighbours[later, direction, side] >= 0:
+                    _prefetch_row(source, neighbours[later, direction, side], 0, c)
             forward = neighbours[vertex, direction, 0]
             backward = neighbours[vertex, direction, 1]
             centre = source[vertex]
@@ -289,6 +345,16 @@ def blur_step(source, neighbours, direction, half, out):
                     _put(target, channel, _get(centre, channel) + half * _get(side, channel))
             else:
                 target[:] = centre
+
+
+@njit(cache=True, inline="always")
+def _prefetch_slice(first, second, vertex_of, points_per_pixel, pixel):
+    # the rows that _slice_pixel will gather for this pixel
+    for k in range(points_per_pixel):
+        vertex = vertex_of[pixel * points_per_pixel + k]
+        _prefetch_row(first, vertex, 0, first.shape[1])
+        if second.shape[0] > 0:
+            _prefetch_row(second, vertex, 0, second.shape[1])
 
 
 @njit(cache=True, inline="always")
@@ -323,6 +389,7 @@ def slice_(first, second, vertex_of, entry_weights, points_per_pixel, half, out,
     for block in prange((M + _BLOCK - 1) // _BLOCK):
         acc = np.empty(c, entry_weights.dtype)
         for pixel in range(block * _BLOCK, min(M, (block + 1) * _BLOCK)):
+            _prefetch_slice(first, second, vertex_of, points_per_pixel, min(pixel + _AHEAD, M - 1))
             _slice_pixel(
                 first, second, vertex_of, entry_weights, points_per_pixel, half, pixel, acc
             )
@@ -352,6 +419,7 @@ def slice_message(
     for block in prange((M + _BLOCK - 1) // _BLOCK):
         acc = np.empty(c, entry_weights.dtype)
         for pixel in range(block * _BLOCK, min(M, (block + 1) * _BLOCK)):
+            _prefetch_slice(first, second, vertex_of, points_per_pixel, min(pixel + _AHEAD, M - 1))
             _slice_pixel(
                 first, second, vertex_of, entry_weights, points_per_pixel, half, pixel, acc
             )
