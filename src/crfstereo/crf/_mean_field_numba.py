@@ -14,7 +14,8 @@ only a few times and allocates nothing:
    LLVM vectorises, as fast as torch's; Numba's ``np.exp`` calls a scalar ``expf``, 4x slower);
    a dense ``mu`` is one GEMM, then ``torch.softmax``.
 
-Every kernel computes exactly what the PyTorch path computes, in another summation order.
+Every kernel computes exactly what the PyTorch path computes, in another summation order
+(and, for the softmax, with an ``exp`` of max relative error 0.85 eps in float32, 2.1 in float64).
 """
 
 from __future__ import annotations
@@ -137,7 +138,7 @@ def banded_logits(message, energy, diagonals, invalid, masked, fill):
 # 2^n from its exponent bits. Every step is arithmetic that LLVM vectorises (no libm call, unlike
 # np.exp / math.exp in Numba). Below exp(_EXP_FLOOR) (1.8e-35 in float32, 1e-304 in float64) the
 # result is 0: no subnormal number is ever formed, neither here nor in q = exp / sum (D < 1500
-# in float32), since arithmetic on subnormals costs ~100 cycles per operation on x86.
+# in float32): x86 handles subnormals in slow microcode (docs/crf.md, fused softmax).
 _LOG2E = 1.4426950408889634
 _LN2_HEAD_32, _LN2_TAIL_32 = 0.693359375, -2.12194440e-4
 _LN2_HEAD_64, _LN2_TAIL_64 = 6.93147180369123816490e-01, 1.90821492927058770002e-10
