@@ -25,7 +25,7 @@ from __future__ import annotations
 import copy
 
 import numpy as np
-from llvmlite import ir
+from llvmlite import binding, ir
 from numba import njit, prange, types
 from numba.core import cgutils
 from numba.extending import intrinsic, overload
@@ -82,6 +82,11 @@ def _put_typed(row, index, value):
 
 
 # ---------------------------------------------------------------------------- prefetch
+# llvm.prefetch is named for opaque pointers ("p0"), as in the LLVM of numba 0.68 (LLVM 22, the
+# only one tested); with an older LLVM the hint is left out (same results, no prefetch).
+_EMIT_PREFETCH = binding.llvm_version_info >= (16,)
+
+
 @intrinsic
 def _prefetch(typingctx, array, row, column):
     """Hint the CPU to load the cache line of ``array[row, column]`` (2-D, no bounds check:
@@ -90,6 +95,8 @@ def _prefetch(typingctx, array, row, column):
         return None
 
     def codegen(context, builder, signature, args):
+        if not _EMIT_PREFETCH:
+            return context.get_dummy_value()
         array_type = signature.args[0]
         data = context.make_array(array_type)(context, builder, args[0])
         indices = [
