@@ -186,26 +186,6 @@ def test_engine_selection_and_errors(crop):
         PermutohedralLattice(features, engine="numba", block_channels=0)
 
 
-@pytest.mark.parametrize("tile", [0, 3, 16])
-def test_vertex_numbering_order_changes_no_result(crop, monkeypatch, tile):
-    from crfstereo.crf import _permutohedral_numba as kernels
-    from crfstereo.crf import permutohedral
-
-    order = kernels.tile_order(2, 5, 7, tile)
-    assert np.array_equal(np.sort(order), np.arange(70))  # a permutation, image by image
-    assert order[:35].max() == 34
-    features = _features(crop, "appearance", torch.float32, batch=2)
-    values = torch.rand(2, 9, 18, 22)
-    results = []
-    for numbering in (0, tile):
-        monkeypatch.setattr(permutohedral, "_NUMBERING_TILE", numbering)
-        lattice = PermutohedralLattice(features, engine="numba")
-        flat = values.permute(0, 2, 3, 1).reshape(-1, 9)
-        results.append((lattice.filter(values), lattice._apply(flat, transpose=True)))
-    for got, expected in zip(results[1], results[0], strict=True):
-        assert torch.equal(got, expected)  # the same sums in the same order: bit for bit
-
-
 @pytest.mark.parametrize("dtype, tolerance", [(np.float32, 1e-6), (np.float64, 1e-13)])
 @pytest.mark.parametrize("labels", [1, 17, 228])
 def test_banded_softmax_equals_logits_then_torch_softmax(dtype, tolerance, labels):

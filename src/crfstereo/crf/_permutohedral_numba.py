@@ -9,8 +9,7 @@ floating-point sums:
 - :func:`embed`: per pixel, the enclosing simplex's ``d + 1`` vertex codes and barycentric
   weights (the PyTorch build's arithmetic, in float64, pixel by pixel);
 - :func:`number_vertices`: a hash table of the codes, vertices numbered in order of first
-  appearance (pixels in a given order, by default :func:`tile_order`'s tiles, then
-  remainder-minor), so the same input always gives the same lattice;
+  appearance (pixel-major, remainder-minor), so the same input always gives the same lattice;
 - :func:`neighbour_table`: for every vertex and each of the ``d + 1`` lattice directions, the
   vertex one step forward and one step back (``-1`` where the lattice has none);
 - :func:`splat_lists`: the vertex -> (pixel, weight) lists of the splat (CSR, pixel order);
@@ -229,10 +228,8 @@ def _find(table_codes, table_vertices, code, mask):
 
 
 @njit(cache=True)
-def number_vertices(codes, order, points, table_codes, table_vertices, vertex_codes):
-    """Number the distinct ``codes`` ``(E,)`` (``E = M * points``, pixel-major) in order of first
-    appearance, visiting the pixels in ``order`` ``(M,)`` (a permutation) and each pixel's
-    ``points`` vertices in turn.
+def number_vertices(codes, table_codes, table_vertices, vertex_codes):
+    """Number the distinct ``codes`` ``(E,)`` in order of first appearance.
 
     ``table_codes`` / ``table_vertices`` (capacity a power of two > ``E``, vertices ``-1``) are
     the open-addressing hash table; ``vertex_codes`` ``(E,)`` receives each vertex's code.
@@ -241,40 +238,23 @@ def number_vertices(codes, order, points, table_codes, table_vertices, vertex_co
     mask = table_codes.shape[0] - 1
     vertex_of = np.empty(codes.shape[0], np.int32)
     count = 0
-    for position in range(order.shape[0]):
-        pixel = order[position]
-        for k in range(points):
-            entry = pixel * points + k
-            code = codes[entry]
-            slot = _hash(code, mask)
-            while True:
-                vertex = table_vertices[slot]
-                if vertex == _EMPTY:
-                    table_codes[slot] = code
-                    table_vertices[slot] = count
-                    vertex_codes[count] = code
-                    vertex = count
-                    count += 1
-                    break
-                if table_codes[slot] == code:
-                    break
-                slot = (slot + 1) & mask
-            vertex_of[entry] = vertex
+    for entry in range(codes.shape[0]):
+        code = codes[entry]
+        slot = _hash(code, mask)
+        while True:
+            vertex = table_vertices[slot]
+            if vertex == _EMPTY:
+                table_codes[slot] = code
+                table_vertices[slot] = count
+                vertex_codes[count] = code
+                vertex = count
+                count += 1
+                break
+            if table_codes[slot] == code:
+                break
+            slot = (slot + 1) & mask
+        vertex_of[entry] = vertex
     return vertex_of, count
-
-
-def tile_order(batch: int, height: int, width: int, tile: int) -> np.ndarray:
-    """Pixel indices ``(B * H * W,)`` image by image, ``tile x tile`` tiles in row-major order,
-    row-major inside each tile (``tile`` 0 or 1: plain row-major order)."""
-    if tile <= 1:
-        return np.arange(batch * height * width, dtype=np.int64)
-    ys, xs = np.divmod(np.arange(height * width, dtype=np.int64), width)
-    tiles_per_row = -(-width // tile)
-    key = (
-        ((ys // tile) * tiles_per_row + xs // tile) * (tile * tile) + (ys % tile) * tile + xs % tile
-    )
-    one = np.argsort(key, kind="stable")
-    return (one[None, :] + height * width * np.arange(batch, dtype=np.int64)[:, None]).reshape(-1)
 
 
 @njit(cache=True, parallel=True)
@@ -485,9 +465,7 @@ class NumbaLattice:
     the embedding's ``elevation_scale`` ``(d,)``;
     :meth:`apply` filters ``(M, C)`` values in channel blocks of ``block_channels``.
     ``weight_dtype`` (float32 or float64) is the accumulation dtype, ``storage`` the dtype of
-    the lattice buffers: the same, or ``"bfloat16"`` (float32 accumulation). ``pixel_order``
-    ``(M,)``: the order in which pixels number their vertices (default: row-major); a
-    permutation of the vertices only, so it changes no result, only where rows lie in memory.
+    the lattice buffers: the same, or ``"bfloat16"`` (float32 accumulation).
     """
 
     def __init__(
@@ -500,7 +478,6 @@ class NumbaLattice:
         weight_dtype: np.dtype,
         storage: str,
         block_channels: int | None,
-        pixel_order: np.ndarray | None = None,
     ) -> None:
         M, d = positions.shape
         self.dimension = d
@@ -532,11 +509,7 @@ class NumbaLattice:
         table_codes = np.empty(capacity, np.int64)
         table_vertices = np.full(capacity, _EMPTY, np.int32)
         vertex_codes = np.empty(codes.shape[0], np.int64)
-        if pixel_order is None:
-            pixel_order = np.arange(M, dtype=np.int64)
-        self.vertex_of, V = number_vertices(
-            codes, pixel_order, d + 1, table_codes, table_vertices, vertex_codes
-        )
+        self.vertex_of, V = number_vertices(codes, table_codes, table_vertices, vertex_codes)
         del codes
         self.num_vertices = V
         # u_j = (-1, ..., +d at j, ..., -1) restricted to the first d coordinates

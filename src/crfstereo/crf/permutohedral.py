@@ -53,9 +53,6 @@ __all__ = [
 ]
 
 _NUMBA_DTYPES = (torch.float32, torch.float64, torch.bfloat16)
-# The Numba build numbers vertices tile by tile (16 x 16 pixels): rows of vertices that are
-# neighbours in the lattice then lie closer in memory (docs/crf.md; 0 = row-major order).
-_NUMBERING_TILE = 16
 _warned_no_numba = False
 
 
@@ -420,7 +417,7 @@ class PermutohedralLattice:
 
     def _build_numba(self, features: Tensor, block_channels: int | None) -> None:
         """The same lattice built by the compiled kernels (``engine="numba"``, CPU)."""
-        from crfstereo.crf._permutohedral_numba import NumbaLattice, tile_order
+        from crfstereo.crf._permutohedral_numba import NumbaLattice
         from crfstereo.runtime import numba_threads
 
         B, F, H, W = features.shape
@@ -436,7 +433,6 @@ class PermutohedralLattice:
                 weight_dtype=np.float64 if self.dtype == torch.float64 else np.float32,
                 storage="bfloat16" if self.value_dtype == torch.bfloat16 else "native",
                 block_channels=block_channels,
-                pixel_order=tile_order(B, H, W, _NUMBERING_TILE),
             )
         except OverflowError as error:
             raise InputError(
