@@ -222,3 +222,17 @@ def test_banded_softmax_equals_logits_then_torch_softmax(dtype, tolerance, label
                 rows_with_a_match = ~invalid.all(axis=1)
                 rows_with_a_match[2] = False  # its logits lie below the mask's fill
                 assert not q[rows_with_a_match[:, None] & invalid].any()
+
+
+def test_fused_mean_field_reads_either_unary_layout(crop):
+    # label-major (B, D, H, W) as given, or pixel-major (a channels-last unary): the same
+    # numbers bit for bit; 16 x 20 pixels per image, so one 256-pixel block spans both images
+    unary, image, mask = _mean_field_inputs(crop)
+    pixel_major = unary.permute(0, 2, 3, 1).contiguous().permute(0, 3, 1, 2)
+    assert not pixel_major.is_contiguous()
+    with torch.no_grad():
+        for match_mask in (None, mask):
+            first = mean_field(unary, image, engine="numba", match_mask=match_mask)
+            second = mean_field(pixel_major, image, engine="numba", match_mask=match_mask)
+            assert torch.equal(first.q, second.q)
+            assert torch.equal(first.logits, second.logits)

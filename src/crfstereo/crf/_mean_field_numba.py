@@ -419,17 +419,53 @@ def banded_softmax(message, energy, diagonals, invalid, masked, fill, q):
     """:func:`banded_logits` (the logits written over ``message``, bit for bit) and ``q =
     softmax(logits)`` over labels in the same pass, while each row is in cache. ``q``
     ``(M, D)``; with no diagonals (``(0, D)``) the logits are ``-energy`` (masked), as for the
-    initial marginals."""
+    initial marginals. ``energy``: pixel-major ``(M, D)``, or label-major ``(B, D, N)`` (the
+    caller's ``(B, D, H, W)`` unary as it is: no pixel-major copy of it), see
+    :func:`_energy_rows`."""
     M, D = message.shape
     K = diagonals.shape[0]
     last = invalid.shape[0] - 1
     for block in prange((M + _BLOCK - 1) // _BLOCK):
         padded = np.zeros(D + 2 * (K // 2), message.dtype)
-        for pixel in range(block * _BLOCK, min(M, (block + 1) * _BLOCK)):
+        local = np.empty((_BLOCK, D), message.dtype)
+        start, stop = block * _BLOCK, min(M, (block + 1) * _BLOCK)
+        rows = _energy_rows(energy, start, stop, local)
+        for pixel in range(start, stop):
             target = message[pixel]
             row_mask = invalid[min(pixel, last)]
-            _logits_row(target, padded, energy[pixel], diagonals, row_mask, masked, fill)
+            _logits_row(target, padded, rows[pixel - start], diagonals, row_mask, masked, fill)
             _softmax_row(target, q[pixel])
+
+
+def _energy_rows(energy, start, stop, local):
+    """The unary energy of pixels ``start ... stop - 1`` as ``(stop - start, D)`` rows: a view
+    of a pixel-major ``(M, D)`` energy, or a label-major ``(B, D, N)`` one's block transposed
+    into ``local`` ``(>= stop - start, D)`` (contiguous runs of pixels per label)."""
+
+
+@overload(_energy_rows, inline="always")
+def _energy_rows_typed(energy, start, stop, local):
+    # chosen at compile time from the energy's layout
+    if energy.ndim == 2:
+        return lambda energy, start, stop, local: energy[start:stop]
+
+    def transposed(energy, start, stop, local):
+        N, D = energy.shape[2], energy.shape[1]
+        count = stop - start
+        image, first = start // N, start % N
+        if first + count <= N:  # the block lies in one image
+            for label in range(D):
+                source = energy[image, label, first : first + count]
+                for i in range(count):
+                    local[i, label] = source[i]
+        else:
+            for i in range(count):
+                pixel = start + i
+                for label in range(D):
+                    local[i, label] = energy[pixel // N, label, pixel % N]
+        return local[:count]
+
+    return transposed
 
 
 def band_of(matrix: Tensor, max_width: int = 33) -> np.ndarray | None:
@@ -450,7 +486,7 @@ def band_of(matrix: Tensor, max_width: int = 33) -> np.ndarray | None:
 
 
 def fused_mean_field(
-    energy: Tensor,
+    unary: Tensor,
     invalid: Tensor | None,
     kernels: list,
     matrix: Tensor,
@@ -459,16 +495,23 @@ def fused_mean_field(
 ) -> tuple[Tensor, Tensor]:
     """Run ``num_iterations`` fused iterations; returns ``(q, logits)`` ``(B, N, D)``.
 
-    ``energy`` ``(B, N, D)`` contiguous CPU; ``kernels``: ``(kernel, weight)`` pairs of
-    :class:`~crfstereo.crf.mean_field._Kernel` whose filter is a Numba lattice (``fused``) or a
-    :class:`~crfstereo.crf.separable.SeparableGaussian`; ``matrix`` the ``(D, D)`` ``mu``.
+    ``unary`` ``(B, D, H, W)`` CPU energy, read in its own layout (pixel-major when its
+    ``(B, H, W, D)`` permutation is contiguous, else label-major: no ``(B, N, D)`` copy);
+    ``kernels``: ``(kernel, weight)`` pairs of :class:`~crfstereo.crf.mean_field._Kernel` whose
+    filter is a Numba lattice (``fused``) or a :class:`~crfstereo.crf.separable.SeparableGaussian`;
+    ``matrix`` the ``(D, D)`` ``mu``.
     """
     from crfstereo.runtime import numba_threads
 
-    B, N, D = energy.shape
+    B, D, H, W = unary.shape
+    N = H * W
     M = B * N
-    dtype = energy.dtype
-    flat_energy = energy.reshape(M, D).contiguous().numpy()
+    dtype = unary.dtype
+    pixel_major = unary.permute(0, 2, 3, 1)
+    if pixel_major.is_contiguous():
+        flat_energy = pixel_major.reshape(M, D).numpy()
+    else:  # (B, D, N), read block by block by the kernels
+        flat_energy = unary.contiguous().reshape(B, D, N).numpy()
     masked = invalid is not None
     mask = invalid.reshape(M, D).contiguous().numpy() if masked else np.zeros((1, D), np.bool_)
     q = torch.empty(M, D, dtype=dtype)
@@ -497,7 +540,7 @@ def fused_mean_field(
         else:
             # -U - message mu^T as one GEMM into the spare buffer, then the mask
             torch.addmm(
-                torch.from_numpy(flat_energy), message, matrix.t(), beta=-1, alpha=-1, out=spare
+                pixel_major.reshape(M, D), message, matrix.t(), beta=-1, alpha=-1, out=spare
             )
             message, spare = spare, message
             if masked:

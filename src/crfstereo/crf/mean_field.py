@@ -280,7 +280,9 @@ def mean_field(
     B, D, H, W = unary.shape
     N = H * W
     image = image.to(unary.dtype)
-    energy = unary.permute(0, 2, 3, 1).reshape(B, N, D)  # (B, D, H, W) -> (B, N, D)
+    # (B, D, H, W) -> (B, N, D): a copy unless the unary is pixel-major; made only where needed
+    pixel_major = unary.permute(0, 2, 3, 1)
+    like = torch.empty((), dtype=unary.dtype, device=unary.device).expand(B, N, D)
     invalid = None  # (B, N, D) bool, True = no match
     if match_mask is not None:
         # (.., D?, H, W) -> (B, N, D)
@@ -315,7 +317,7 @@ def mean_field(
             gaussian = build_gaussian_filter(spatial_filter, features, engine=engine)
             kernels.append((gaussian, weight_smoothness))
         kernels = [
-            (_Kernel(gaussian, normalization, self_connection, energy), weight)
+            (_Kernel(gaussian, normalization, self_connection, like), weight)
             for gaussian, weight in kernels
         ]
 
@@ -334,13 +336,14 @@ def mean_field(
 
     # Without autograd the iteration reuses its buffers in place (peak memory, not results).
     inplace = not torch.is_grad_enabled()
-    if inplace and matrix is not None and kernels and _can_fuse(kernels, energy):
+    if inplace and matrix is not None and kernels and _can_fuse(kernels, like):
         from crfstereo.crf._mean_field_numba import fused_mean_field
 
-        q, logits = fused_mean_field(energy, invalid, kernels, matrix, num_iterations, fill)
+        q, logits = fused_mean_field(unary, invalid, kernels, matrix, num_iterations, fill)
         q = q.reshape(B, H, W, D).permute(0, 3, 1, 2)  # (B, N, D) -> (B, D, H, W) views
         logits = logits.reshape(B, H, W, D).permute(0, 3, 1, 2)
         return MeanFieldResult(q, logits)
+    energy = pixel_major.reshape(B, N, D)
     if torch.is_grad_enabled() and matrix is not None and kernels and _can_fuse(kernels, energy):
         # training on the CPU: the whole unrolled mean field as one autograd Function
         from crfstereo.crf import _mean_field_numba as fused
