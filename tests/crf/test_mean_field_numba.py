@@ -146,3 +146,16 @@ def test_crf_module_trains_through_the_fused_function(crop, monkeypatch, compati
     for name, expected in grads["torch"].items():
         got = grads["numba"][name]
         assert float((got - expected).norm()) <= 1e-4 * float(expected.norm()) + 1e-6, name
+
+
+def test_grad_mode_without_trainable_inputs_takes_the_inference_path(crop, monkeypatch):
+    def refuse(*args):
+        raise AssertionError("the autograd Function ran although nothing needs a gradient")
+
+    monkeypatch.setattr(fused.FusedMeanFieldFunction, "apply", refuse)
+    unary, image, mask, matrix = _inputs(crop, batch=1)
+    options = dict(compatibility=matrix, match_mask=mask, engine="numba", num_iterations=2)
+    recorded = mean_field(unary, image, **options)  # grad mode on, no input requires grad
+    with torch.no_grad():
+        expected = mean_field(unary, image, **options)
+    assert torch.equal(recorded.q, expected.q) and not recorded.q.requires_grad

@@ -258,11 +258,15 @@ def mean_field(
         checkpoint: recompute each iteration in the backward pass instead of storing its
             intermediates (``torch.utils.checkpoint``): memory ~ one volume per iteration
             instead of ~8, for ~1.5x the backward time. None (default): on when autograd is
-            recording and ``B * N * D > 2^24``.
+            recording and ``B * N * D > 2^24``. On the fused CPU path (below) it means
+            recomputing the kernels' messages from the kept marginals (one volume per
+            iteration instead of ``1 + K``); None: on when keeping them would exceed 2 GiB.
         engine: the lattice filters' engine, ``"auto"`` (Numba kernels on the CPU, PyTorch on
-            CUDA), ``"numba"`` or ``"torch"``. Without autograd, with the Numba lattice and the
-            symmetric normalisation, each iteration runs fused in Numba (message, compatibility,
-            unary and softmax in a few passes, no fresh volumes; ``docs/crf.md``).
+            CUDA), ``"numba"`` or ``"torch"``. With the Numba lattice, the symmetric
+            normalisation and a ``(D, D)`` compatibility the iterations run fused in Numba:
+            without gradients, message, compatibility, unary and softmax in a few passes and no
+            fresh volumes; with gradients, the whole mean field is one autograd Function whose
+            backward is the written-out adjoint (``docs/crf.md``).
 
     Returns:
         :class:`MeanFieldResult` ``(q, logits)``, both ``(B, D, H, W)``.
@@ -336,15 +340,18 @@ def mean_field(
 
     # Without autograd the iteration reuses its buffers in place (peak memory, not results).
     inplace = not torch.is_grad_enabled()
-    if inplace and matrix is not None and kernels and _can_fuse(kernels, like):
+    tracked = [unary, *([matrix] if matrix is not None else []), *[w for _, w in kernels]]
+    recording = torch.is_grad_enabled() and any(t.requires_grad for t in tracked)
+    if not recording and matrix is not None and kernels and _can_fuse(kernels, like):
         from crfstereo.crf._mean_field_numba import fused_mean_field
 
-        q, logits = fused_mean_field(unary, invalid, kernels, matrix, num_iterations, fill)
+        with torch.no_grad():  # nothing to differentiate: the inference path
+            q, logits = fused_mean_field(unary, invalid, kernels, matrix, num_iterations, fill)
         q = q.reshape(B, H, W, D).permute(0, 3, 1, 2)  # (B, N, D) -> (B, D, H, W) views
         logits = logits.reshape(B, H, W, D).permute(0, 3, 1, 2)
         return MeanFieldResult(q, logits)
     energy = pixel_major.reshape(B, N, D)
-    if torch.is_grad_enabled() and matrix is not None and kernels and _can_fuse(kernels, energy):
+    if recording and matrix is not None and kernels and _can_fuse(kernels, energy):
         # training on the CPU: the whole unrolled mean field as one autograd Function
         from crfstereo.crf import _mean_field_numba as fused
 
