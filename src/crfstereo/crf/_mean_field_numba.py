@@ -1,7 +1,9 @@
-"""Fused mean-field iteration on the CPU (Numba), used by ``mean_field`` when nothing needs a
-gradient and the appearance lattice runs on the Numba engine.
+"""Fused mean-field iterations on the CPU (Numba), used by ``mean_field`` when the appearance
+lattice runs on the Numba engine: :func:`fused_mean_field` when nothing needs a gradient, and
+:class:`FusedMeanFieldFunction` (the whole unrolled mean field as one autograd Function, its
+backward written out) when training.
 
-One iteration (``docs/crf.md``, "Mean field without autograd") touches each ``(B, N, D)`` volume
+One inference iteration (``docs/crf.md``, "Engines") touches each ``(B, N, D)`` volume
 only a few times and allocates no volume (the smoothness kernel's buffers are per column strip,
 about 1 MB each):
 
@@ -553,15 +555,16 @@ def fused_mean_field(
 # Mean field with autograd as ONE torch.autograd.Function: the forward runs the Numba kernels
 # (no autograd graph, no per-operation volumes) and saves the marginals of every iteration
 # (and, unless recomputing, each kernel's message); the backward is the exact adjoint of the
-# iteration, written out (docs/crf.md, "Training: the fused backward"):
+# iteration, written out (docs/crf.md, "Training: the whole unrolled mean field as one
+# autograd Function"):
 #
 #   logits_{t+1} = -E - M_t mu^T,   M_t = sum_k w_k * m_k(q_t),   m_k(q) = Kt_k q - c_k q,
 #   q_{t+1} = softmax(logits_{t+1}) (masked labels: logit = fill, q = 0),
 #
 # so with g_l the gradient at logits_{t+1}:  dE -= g_l,  g_M = -g_l mu,  dmu -= g_l^T M_t,
 # dw_k += sum_p g_M * m_k,  g_q_t = sum_k w_k * (Kt_k^T g_M - c_k g_M)  (Kt_k^T: the lattice's
-# reverse blur order; the separable Gaussian is symmetric), and the softmax's adjoint
-# g_l = q * (g_q - <g_q, q>) gives the gradient at logits_t.
+# reverse blur order; the symmetrised lattice and the separable Gaussian are symmetric), and
+# the softmax's adjoint g_l = q * (g_q - <g_q, q>) gives the gradient at logits_t.
 _SAVED_MESSAGE_BYTES = 2 << 30  # keep every iteration's messages up to this size, else recompute
 
 
