@@ -1,5 +1,6 @@
 """Benchmark: the fused compatibility + unary + mask + softmax kernel of the Numba mean field
-against the previous two passes (``banded_logits`` then ``torch.softmax``).
+against the previous two passes (the logits kernel that preceded it, kept here as
+``_banded_logits_reference``, then ``torch.softmax``).
 
     python benchmarks/bench_fused_softmax.py [--height 375 --width 1242 --labels 228]
         [--iterations 5] [--image PATH] [--repeats 3] [--no-forward] [--output result.json]
@@ -24,6 +25,33 @@ import time
 from _common import add_crf_arguments, environment, run_benchmark
 
 
+def _banded_logits_reference():
+    """The previous logits kernel (``banded_logits``, removed from the package when
+    ``banded_softmax`` replaced it), compiled here: the "old" of this benchmark."""
+    import numpy as np
+    from numba import njit, prange
+
+    from crfstereo.crf._mean_field_numba import _BLOCK, _energy_rows, _logits_row
+
+    @njit(parallel=True)
+    def banded_logits(message, energy, diagonals, invalid, masked, fill):
+        M, D = message.shape
+        K = diagonals.shape[0]
+        last = invalid.shape[0] - 1
+        for block in prange((M + _BLOCK - 1) // _BLOCK):
+            padded = np.zeros(D + 2 * (K // 2), message.dtype)
+            local = np.empty((_BLOCK, D), message.dtype)
+            start, stop = block * _BLOCK, min(M, (block + 1) * _BLOCK)
+            rows = _energy_rows(energy, start, stop, local)
+            for pixel in range(start, stop):
+                row_mask = invalid[min(pixel, last)]
+                _logits_row(
+                    message[pixel], padded, rows[pixel - start], diagonals, row_mask, masked, fill
+                )
+
+    return banded_logits
+
+
 def _worker(args: argparse.Namespace) -> dict:
     import numpy as np
     import torch
@@ -35,6 +63,7 @@ def _worker(args: argparse.Namespace) -> dict:
     from crfstereo.runtime import numba_threads
 
     torch.set_grad_enabled(False)
+    banded_logits = _banded_logits_reference()
     D, H, W = args.labels, args.height, args.width
     rgb = load_benchmark_image(args.image, H, W)
     image = torch.from_numpy(rgb).permute(2, 0, 1)[None].float() / 255.0
@@ -73,7 +102,7 @@ def _worker(args: argparse.Namespace) -> dict:
     q_tensor, message_tensor = torch.from_numpy(q), torch.from_numpy(message)
 
     def old(invalid, masked):
-        fused.banded_logits(message, energy, band, invalid, masked, fill)
+        banded_logits(message, energy, band, invalid, masked, fill)
         torch.softmax(message_tensor, dim=-1, out=q_tensor)
 
     def new(invalid, masked):
@@ -127,7 +156,7 @@ def _worker(args: argparse.Namespace) -> dict:
     if args.forward:
 
         def two_passes(message, energy, diagonals, invalid, masked, fill, q):
-            fused.banded_logits(message, energy, diagonals, invalid, masked, fill)
+            banded_logits(message, energy, diagonals, invalid, masked, fill)
             torch.softmax(torch.from_numpy(message), dim=-1, out=torch.from_numpy(q))
 
         forward = {"old": [], "new": []}

@@ -188,8 +188,8 @@ def test_engine_selection_and_errors(crop):
 
 @pytest.mark.parametrize("dtype, tolerance", [(np.float32, 1e-6), (np.float64, 1e-13)])
 @pytest.mark.parametrize("labels", [1, 17, 228])
-def test_banded_softmax_equals_logits_then_torch_softmax(dtype, tolerance, labels):
-    from crfstereo.crf._mean_field_numba import band_of, banded_logits, banded_softmax
+def test_banded_softmax_equals_torch_logits_and_softmax(dtype, tolerance, labels):
+    from crfstereo.crf._mean_field_numba import band_of, banded_softmax
     from crfstereo.crf.mean_field import _masked_logit
 
     rng = np.random.default_rng(labels)
@@ -204,15 +204,25 @@ def test_banded_softmax_equals_logits_then_torch_softmax(dtype, tolerance, label
     invalid[4] = True  # all masked: uniform, as torch
     torch_dtype = torch.float32 if dtype == np.float32 else torch.float64
     fill = _masked_logit(torch_dtype)
-    band = band_of(paper_compatibility(labels, dtype=torch_dtype)).astype(dtype)
-    for diagonals in (band, band[:0]):  # the iteration's logits, and q0 = softmax(-energy)
+    mu = paper_compatibility(labels, dtype=torch_dtype)
+    band = band_of(mu).astype(dtype)
+    for diagonals, matrix in ((band, mu), (band[:0], 0 * mu)):  # an iteration; q0 = softmax(-U)
         for masked in (False, True):
-            expected = message.copy()
-            banded_logits(expected, energy, diagonals, invalid, masked, fill)
+            # the reference: -U - message mu^T (the PyTorch path's GEMM), the mask, softmax
+            expected = torch.addmm(
+                torch.from_numpy(energy), torch.from_numpy(message), matrix.t(), beta=-1, alpha=-1
+            )
+            if masked:
+                expected.masked_fill_(torch.from_numpy(invalid), fill)
             logits, q = message.copy(), np.empty_like(message)
             banded_softmax(logits, energy, diagonals, invalid, masked, fill, q)
-            assert np.array_equal(logits, expected)
-            reference = torch.softmax(torch.from_numpy(expected), dim=-1).numpy()
+            # the logits: the GEMM's, up to the order of the 9 products' sum
+            scale = np.abs(expected.numpy()).max(axis=1, keepdims=True)
+            assert (np.abs(logits - expected.numpy()) <= tolerance * scale).all()
+            if len(diagonals) == 0:
+                assert np.array_equal(logits, expected.numpy())  # -energy, exactly
+            # q: torch.softmax of those logits, up to the kernel's own exp
+            reference = torch.softmax(torch.from_numpy(logits), dim=-1).numpy()
             assert np.isfinite(q).all()
             assert np.abs(q - reference).max() <= tolerance
             large = reference > 1e-30

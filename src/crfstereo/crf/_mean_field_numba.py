@@ -277,25 +277,6 @@ def _logits_row(target, padded, unary, diagonals, row_mask, masked, fill):
                 target[label] = fill
 
 
-@njit(cache=True, parallel=True)
-def banded_logits(message, energy, diagonals, invalid, masked, fill):
-    """``logits[p, l] = -energy[p, l] - sum_o diagonals[o, l] * message[p, l + o - K // 2]``,
-    written over ``message`` ``(M, D)``, and ``fill`` where ``invalid`` (read only when
-    ``masked``).
-
-    ``diagonals`` ``(K, D)``: ``diagonals[o, l] = mu[l, l + o - K // 2]`` (0 outside the
-    matrix), the band of ``mu`` by diagonal so that the inner loops run over labels.
-    """
-    M, D = message.shape
-    K = diagonals.shape[0]
-    last = invalid.shape[0] - 1
-    for block in prange((M + _BLOCK - 1) // _BLOCK):
-        padded = np.zeros(D + 2 * (K // 2), message.dtype)  # the message row, zero margins
-        for pixel in range(block * _BLOCK, min(M, (block + 1) * _BLOCK)):
-            row_mask = invalid[min(pixel, last)]
-            _logits_row(message[pixel], padded, energy[pixel], diagonals, row_mask, masked, fill)
-
-
 # ---------------------------------------------------------------------------- softmax
 # exp(x) = 2^n exp(r), n = round(x / ln 2), r = x - n ln 2 (ln 2 split in a head, exact in
 # n * head, and a tail), exp(r) by its Taylor series on |r| <= ln(2) / 2: degree 7 leaves a
@@ -418,8 +399,11 @@ def _softmax_row(logits, out):
 
 @njit(cache=True, parallel=True)
 def banded_softmax(message, energy, diagonals, invalid, masked, fill, q):
-    """:func:`banded_logits` (the logits written over ``message``, bit for bit) and ``q =
-    softmax(logits)`` over labels in the same pass, while each row is in cache. ``q``
+    """``logits[p, l] = -energy[p, l] - sum_o diagonals[o, l] * message[p, l + o - K // 2]``
+    written over ``message`` ``(M, D)`` (``fill`` where ``invalid``, read only when ``masked``),
+    and ``q = softmax(logits)`` over labels in the same pass, while each row is in cache;
+    ``diagonals`` ``(K, D)``: ``diagonals[o, l] = mu[l, l + o - K // 2]`` (0 outside the
+    matrix), the band of ``mu`` by diagonal so that the inner loops run over labels. ``q``
     ``(M, D)``; with no diagonals (``(0, D)``) the logits are ``-energy`` (masked), as for the
     initial marginals. ``energy``: pixel-major ``(M, D)``, or label-major ``(B, D, N)`` (the
     caller's ``(B, D, H, W)`` unary as it is: no pixel-major copy of it), see

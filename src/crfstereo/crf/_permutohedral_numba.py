@@ -418,7 +418,8 @@ def slice_message(
     label_weight,
     accumulate,
 ):
-    """The mean-field message of one kernel, fused into the slice (inference only):
+    """The mean-field message of one kernel, fused into the slice (the fused mean field's
+    forward, and its backward with the adjoint lattice):
     ``out[p, l] (+)= label_weight[l] * (slice[p, l] - self_coefficient[p] * q[p, l])`` for the
     labels ``l = start ... start + c - 1``; ``out``, ``q`` ``(M, D)``."""
     M = out.shape[0]
