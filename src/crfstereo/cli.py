@@ -151,17 +151,13 @@ def _cmd_predict(args: argparse.Namespace) -> int:
     )
     if args.dataset is not None:
         return _predict_dataset(args, config)
-    batch_only = [
-        option
-        for option, value in (
-            ("--output-dir", args.output_dir),
-            ("--root", args.root),
-            ("--split", args.split),
-            ("--format", args.format),
-            ("--shard", args.shard),
-        )
-        if value is not None
-    ]
+    batch_only = _given(
+        ("--output-dir", args.output_dir),
+        ("--root", args.root),
+        ("--split", args.split),
+        ("--format", args.format),
+        ("--shard", args.shard),
+    )
     if batch_only:
         raise InputError(
             f"{', '.join(batch_only)} need(s) --dataset NAME; for one pair pass LEFT RIGHT "
@@ -185,6 +181,11 @@ def _cmd_predict(args: argparse.Namespace) -> int:
     return 0
 
 
+def _given(*options: tuple[str, object]) -> list[str]:
+    """The names of the ``(name, value)`` options that were given (value not None)."""
+    return [name for name, value in options if value is not None]
+
+
 def _predict_dataset(args: argparse.Namespace, config) -> int:
     import signal
 
@@ -192,16 +193,12 @@ def _predict_dataset(args: argparse.Namespace, config) -> int:
     from crfstereo.devices import resolve_device
     from crfstereo.predict import parse_shard, predict_dataset
 
-    single = [
-        option
-        for option, value in (
-            ("LEFT", args.left),
-            ("RIGHT", args.right),
-            ("--output", args.output),
-            ("--color", args.color),
-        )
-        if value is not None
-    ]
+    single = _given(
+        ("LEFT", args.left),
+        ("RIGHT", args.right),
+        ("--output", args.output),
+        ("--color", args.color),
+    )
     if single:
         raise InputError(
             f"{', '.join(single)} belong(s) to one-pair prediction; with --dataset the maps go to "
