@@ -32,7 +32,7 @@ from numba.extending import intrinsic, overload
 
 _EMPTY = -1
 _BLOCK = 1024  # pixels or vertices per parallel task (scratch buffers are per block)
-_WORKSPACE_BYTES = 3 << 29  # default bound on a lattice's value buffers (1.5 GiB, docs/crf.md)
+_WORKSPACE_BYTES = 1 << 30  # default bound on a lattice's value buffers (docs/crf.md)
 _AHEAD = 2  # rows (vertices, pixels) ahead whose gathered rows are prefetched
 
 

@@ -216,7 +216,7 @@ class PermutohedralLattice:
             same operator, to float rounding; the PyTorch engine is the reference and the CUDA
             path.
         block_channels: channels per pass of the Numba engine; default: the fewest equal
-            blocks whose two (symmetric: three) ``(V, c)`` buffers fit in 1.5 GiB. The buffers
+            blocks whose two (symmetric: three) ``(V, c)`` buffers fit in 1 GiB. The buffers
             are reused by every filtering of the lattice.
 
     Example:
