@@ -328,8 +328,9 @@ def benchmark_crf(
     (``crfstereo --reuse-memory``); recorded as ``reuse_memory`` in the result.
 
     Returns a JSON-ready dict: ``seconds`` (forward median), ``peak_mb`` (child's max RSS),
-    ``backward_seconds`` (forward + backward median minus the forward median) and
-    ``backward_peak_mb``, ``pydensecrf`` (``seconds``, ``peak_mb``), ``argmax_agreement`` with
+    ``backward_seconds`` (forward + backward median minus the forward median),
+    ``backward_peak_mb`` and ``backward_warmup_seconds`` (that process's first call, with
+    autograd too), ``pydensecrf`` (``seconds``, ``peak_mb``), ``argmax_agreement`` with
     pydensecrf, the settings, ``threads`` and ``versions``.
     """
     for name, value in (("height", height), ("width", width), ("num_labels", num_labels)):
@@ -403,6 +404,9 @@ def benchmark_crf(
         report["forward_backward_seconds"] = both["seconds_forward_backward"]
         report["backward_seconds"] = both["seconds_forward_backward"] - ours["seconds"]
         report["backward_peak_mb"] = both["peak_mb"]
+        # that process's first call (inference and autograd paths): the training kernels'
+        # compilation, or their load from the cache, on top of the inference ones
+        report["backward_warmup_seconds"] = both["warmup_seconds"]
         report["backward_grad_finite"] = both["grad_finite"]
     check = {"finite": ours["finite"], "max_sum_error": ours["max_sum_error"]}
     if backward:
