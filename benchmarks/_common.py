@@ -5,6 +5,7 @@ every JSON records the same environment (threads, versions, machine, load averag
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import platform
@@ -42,6 +43,16 @@ def environment(torch, device) -> dict:
         record["cuda_peak_allocated_gib"] = torch.cuda.max_memory_allocated() / 2**30
         record["gpu"] = torch.cuda.get_device_name(device)
     return record
+
+
+def load_module(path: Path, name: str):
+    """Import the Python file ``path`` as module ``name`` (another version of a kernel module,
+    to time against this checkout's in the same process)."""
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # Numba's on-disk cache re-imports it by name
+    spec.loader.exec_module(module)
+    return module
 
 
 def run_benchmark(

@@ -17,21 +17,12 @@ blur steps (seconds per step), one splat and one fused slice (``slice_message``)
 from __future__ import annotations
 
 import argparse
-import importlib.util
+import inspect
 import statistics
-import sys
 import time
 from pathlib import Path
 
-from _common import environment, run_benchmark
-
-
-def _load(path: Path):
-    spec = importlib.util.spec_from_file_location("old_permutohedral_kernels", path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # Numba's on-disk cache re-imports it by name
-    spec.loader.exec_module(module)
-    return module
+from _common import environment, load_module, run_benchmark
 
 
 def _run(module, part: str, lattice, buffers, out, inputs) -> None:
@@ -50,24 +41,24 @@ def _run(module, part: str, lattice, buffers, out, inputs) -> None:
             splatted,
         )
     elif part == "blur":
+        # since the symmetrised blur's mean moved into its last step, blur_step takes the
+        # other order's buffer (none here) and the slice takes one buffer and no factor
+        other = (splatted[:0],) if _parameters(module.blur_step) == 6 else ()
         for direction in range(points):
             source, target = (splatted, blurred) if direction % 2 == 0 else (blurred, splatted)
-            module.blur_step(source, lattice.neighbours, direction, half, target)
+            module.blur_step(source, lattice.neighbours, direction, half, *other, target)
     else:
+        two_buffers = _parameters(module.slice_message) == 12
+        blurred_rows = (splatted, splatted[:0]) if two_buffers else (splatted,)
+        common = (lattice.vertex_of, lattice.slice_weights, points)
+        factor = (half,) if two_buffers else ()
         module.slice_message(
-            splatted,
-            splatted[:0],
-            lattice.vertex_of,
-            lattice.slice_weights,
-            points,
-            half,
-            out,
-            0,
-            values,
-            own,
-            label_weight,
-            False,
+            *blurred_rows, *common, *factor, out, 0, values, own, label_weight, False
         )
+
+
+def _parameters(kernel) -> int:
+    return len(inspect.signature(kernel.py_func).parameters)
 
 
 def _worker(args: argparse.Namespace) -> dict:
@@ -80,7 +71,7 @@ def _worker(args: argparse.Namespace) -> dict:
     from crfstereo.crf.permutohedral import PermutohedralLattice
     from crfstereo.runtime import numba_threads
 
-    old = _load(args.old_module)
+    old = load_module(args.old_module, "old_permutohedral_kernels")
     D, H, W = 228, args.height, args.width
     rgb = load_benchmark_image(args.image, H, W)
     image = torch.from_numpy(np.array(rgb)).permute(2, 0, 1)[None].float() / 255.0

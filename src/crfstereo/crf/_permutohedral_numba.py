@@ -325,11 +325,14 @@ def splat(values, start, rows, entries, entry_weights, points_per_pixel, out):
 
 
 @njit(cache=True, parallel=True)
-def blur_step(source, neighbours, direction, half, out):
+def blur_step(source, neighbours, direction, half, other, out):
     """One ``[1/2, 1, 1/2]`` step along ``direction``: ``out[v] = source[v] + (source[v + u] +
     source[v - u]) / 2``, missing neighbours contributing 0. ``source``, ``out``: ``(V, c)``;
-    ``half`` is 0.5 in the accumulation dtype."""
+    ``half`` is 0.5 in the accumulation dtype. With ``other`` ``(V, c)`` (not ``(0, c)``), the
+    mean of that and ``other[v]`` is written instead: the symmetrised blur's last step averages
+    its two orders there, so that the slice gathers from one buffer, not two."""
     V, c = out.shape
+    mean = other.shape[0] > 0
     for block in prange((V + _BLOCK - 1) // _BLOCK):
         for vertex in range(block * _BLOCK, min(V, (block + 1) * _BLOCK)):
             # the neighbours' rows are random gathers: ask for those of a later vertex now
@@ -341,7 +344,21 @@ def blur_step(source, neighbours, direction, half, out):
             backward = neighbours[vertex, direction, 1]
             centre = source[vertex]
             target = out[vertex]
-            if forward >= 0 and backward >= 0:
+            if mean:
+                average = other[vertex]
+                if forward >= 0 and backward >= 0:
+                    ahead, behind = source[forward], source[backward]
+                    for channel in range(c):
+                        value = _get(ahead, channel) + _get(behind, channel)
+                        step = _get(centre, channel) + half * value
+                        _put(target, channel, half * (step + _get(average, channel)))
+                else:
+                    side = source[max(forward, backward)]
+                    present = half if forward >= 0 or backward >= 0 else half * 0
+                    for channel in range(c):
+                        step = _get(centre, channel) + present * _get(side, channel)
+                        _put(target, channel, half * (step + _get(average, channel)))
+            elif forward >= 0 and backward >= 0:
                 ahead, behind = source[forward], source[backward]
                 for channel in range(c):
                     value = _get(ahead, channel) + _get(behind, channel)
@@ -355,62 +372,44 @@ def blur_step(source, neighbours, direction, half, out):
 
 
 @njit(cache=True, inline="always")
-def _prefetch_slice(first, second, vertex_of, points_per_pixel, pixel):
+def _prefetch_slice(blurred, vertex_of, points_per_pixel, pixel):
     # the rows that _slice_pixel will gather for this pixel
     for k in range(points_per_pixel):
-        vertex = vertex_of[pixel * points_per_pixel + k]
-        _prefetch_row(first, vertex, 0, first.shape[1])
-        if second.shape[0] > 0:
-            _prefetch_row(second, vertex, 0, second.shape[1])
+        _prefetch_row(blurred, vertex_of[pixel * points_per_pixel + k], 0, blurred.shape[1])
 
 
 @njit(cache=True, inline="always")
-def _slice_pixel(first, second, vertex_of, entry_weights, points_per_pixel, half, pixel, acc):
-    # acc (c,) = sum_k w_k * blurred[v_k] for one pixel (mean of both buffers when symmetric)
+def _slice_pixel(blurred, vertex_of, entry_weights, points_per_pixel, pixel, acc):
+    # acc (c,) = sum_k w_k * blurred[v_k] for one pixel
     acc[:] = 0.0
     base = pixel * points_per_pixel
     for k in range(points_per_pixel):
-        vertex = vertex_of[base + k]
         weight = entry_weights[base + k]
-        row = first[vertex]
-        if second.shape[0] > 0:
-            weight = weight * half
-            other = second[vertex]
-            for channel in range(acc.shape[0]):
-                acc[channel] += weight * (_get(row, channel) + _get(other, channel))
-        else:
-            for channel in range(acc.shape[0]):
-                acc[channel] += weight * _get(row, channel)
+        row = blurred[vertex_of[base + k]]
+        for channel in range(acc.shape[0]):
+            acc[channel] += weight * _get(row, channel)
 
 
 @njit(cache=True, parallel=True)
-def slice_(first, second, vertex_of, entry_weights, points_per_pixel, half, out, start):
-    """``out[pixel, start + c] = sum_k w * (first[v_k, c] (+ second[v_k, c]) / 2)``.
-
-    ``second`` with zero rows means one blurred buffer (``first``); otherwise the mean of both
-    (the symmetrised blur). ``entry_weights`` already hold the slice factor; ``half`` is 0.5 in
-    their dtype.
-    """
+def slice_(blurred, vertex_of, entry_weights, points_per_pixel, out, start):
+    """``out[pixel, start + c] = sum_k w * blurred[v_k, c]`` (``entry_weights`` already hold the
+    slice factor)."""
     M = out.shape[0]
-    c = first.shape[1]
+    c = blurred.shape[1]
     for block in prange((M + _BLOCK - 1) // _BLOCK):
         acc = np.empty(c, entry_weights.dtype)
         for pixel in range(block * _BLOCK, min(M, (block + 1) * _BLOCK)):
-            _prefetch_slice(first, second, vertex_of, points_per_pixel, min(pixel + _AHEAD, M - 1))
-            _slice_pixel(
-                first, second, vertex_of, entry_weights, points_per_pixel, half, pixel, acc
-            )
+            _prefetch_slice(blurred, vertex_of, points_per_pixel, min(pixel + _AHEAD, M - 1))
+            _slice_pixel(blurred, vertex_of, entry_weights, points_per_pixel, pixel, acc)
             out[pixel, start : start + c] = acc
 
 
 @njit(cache=True, parallel=True)
 def slice_message(
-    first,
-    second,
+    blurred,
     vertex_of,
     entry_weights,
     points_per_pixel,
-    half,
     out,
     start,
     q,
@@ -423,14 +422,12 @@ def slice_message(
     ``out[p, l] (+)= label_weight[l] * (slice[p, l] - self_coefficient[p] * q[p, l])`` for the
     labels ``l = start ... start + c - 1``; ``out``, ``q`` ``(M, D)``."""
     M = out.shape[0]
-    c = first.shape[1]
+    c = blurred.shape[1]
     for block in prange((M + _BLOCK - 1) // _BLOCK):
         acc = np.empty(c, entry_weights.dtype)
         for pixel in range(block * _BLOCK, min(M, (block + 1) * _BLOCK)):
-            _prefetch_slice(first, second, vertex_of, points_per_pixel, min(pixel + _AHEAD, M - 1))
-            _slice_pixel(
-                first, second, vertex_of, entry_weights, points_per_pixel, half, pixel, acc
-            )
+            _prefetch_slice(blurred, vertex_of, points_per_pixel, min(pixel + _AHEAD, M - 1))
+            _slice_pixel(blurred, vertex_of, entry_weights, points_per_pixel, pixel, acc)
             target = out[pixel, start : start + c]
             marginal = q[pixel, start : start + c]
             weights = label_weight[start : start + c]
@@ -616,21 +613,23 @@ class NumbaLattice:
             orders = [directions[::-1] if transpose else directions]
             if self.symmetric:
                 orders = [directions, directions[::-1]]
-            results: list[np.ndarray] = []
+            result = None  # the first order's result, while the second one runs
             for order in orders:
                 # ping-pong between two buffers; the splat stays intact for the second order,
-                # whose first step writes the buffer that does not hold the first result
+                # whose first step writes the buffer that does not hold the first result, and
+                # whose last step averages the two orders (blur_step's ``other``)
                 source = splatted
                 targets = [first, second]
-                if results:
-                    targets = [b for b in (first, second) if b is not results[0]] + [splatted]
+                if result is not None:
+                    targets = [b for b in (first, second) if b is not result] + [splatted]
                 for step, direction in enumerate(order):
                     target = targets[step % 2]
-                    blur_step(source, self.neighbours, direction, half, target)
+                    last = step == len(order) - 1
+                    other = result if last and result is not None else splatted[:0]
+                    blur_step(source, self.neighbours, direction, half, other, target)
                     source = target
-                results.append(source)
-            other = results[1] if len(results) == 2 else results[0][:0]
-            common = (results[0], other, self.vertex_of, self.slice_weights, self.points, half)
+                result = source
+            common = (result, self.vertex_of, self.slice_weights, self.points)
             if epilogue is None:
                 slice_(*common, out, start)
             else:

@@ -1,0 +1,105 @@
+"""Benchmark: one whole mean-field filtering (splat, blur, fused slice: ``NumbaLattice.message``)
+of this checkout against another version of ``_permutohedral_numba.py``, in the same process.
+
+    git show COMMIT:src/crfstereo/crf/_permutohedral_numba.py > /tmp/old_kernels.py
+    python benchmarks/bench_lattice_filtering.py --old-module /tmp/old_kernels.py \\
+        --image ../shared/data/kitti2015/training/image_2/000000_10.png [--repeats 5] \\
+        [--output result.json]
+
+Both versions filter on the same lattice (built once by this checkout; the old version's
+``NumbaLattice`` methods run on a copy of it), the image resized to H x W (375 x 1242). Cases:
+the paper's one-pass appearance lattice (V ~ 1.04 M) and the shipped CRF's symmetrised one
+(theta_alpha = 45, V ~ 0.38 M), each with float32 and bfloat16 buffers; values ``(N, 228)``
+float32 uniform random. Each round times the two versions alternately; medians over
+``--repeats`` rounds (the first round, which compiles or loads the kernels, is not kept). After
+timing, the two versions' messages are compared: the largest difference relative to the largest
+value.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import statistics
+import time
+from pathlib import Path
+
+from _common import environment, load_module, run_benchmark
+
+
+def _worker(args: argparse.Namespace) -> dict:
+    import numpy as np
+    import torch
+
+    from crfstereo.crf.benchmark import PAPER, crf_settings, load_benchmark_image
+    from crfstereo.crf.mean_field import appearance_features
+    from crfstereo.crf.permutohedral import PermutohedralLattice
+    from crfstereo.runtime import numba_threads
+
+    old = load_module(args.old_module, "old_permutohedral_kernels")
+    D, H, W = 228, args.height, args.width
+    rgb = load_benchmark_image(args.image, H, W)
+    image = torch.from_numpy(np.array(rgb)).permute(2, 0, 1)[None].float() / 255.0
+    rng = np.random.default_rng(0)
+    q = rng.random((H * W, D), dtype=np.float32)
+    own = rng.random(H * W, dtype=np.float32)
+    label_weight = rng.random(D, dtype=np.float32)
+    numba_threads()
+    shipped = crf_settings("shipped")
+    record = {"pixels": H * W, "cases": {}}
+    for lattice_name, widths, symmetric in [
+        ("paper_onepass", PAPER, False),
+        ("shipped_symmetric", shipped, True),
+    ]:
+        features = appearance_features(
+            image, theta_alpha=widths["theta_alpha"], theta_beta=widths["theta_beta"]
+        )
+        built = PermutohedralLattice(features, engine="numba", symmetric=symmetric)._numba
+        for storage in ("float32", "bfloat16"):
+            new_lattice = copy.copy(built)
+            new_lattice.storage, new_lattice._buffers = storage, []
+            old_lattice = old.NumbaLattice.__new__(old.NumbaLattice)
+            old_lattice.__dict__.update(new_lattice.__dict__)
+            old_lattice._buffers = []
+            versions = {"old": old_lattice, "new": new_lattice}
+            outs = {key: np.zeros((H * W, D), np.float32) for key in versions}
+            times: dict[str, list[float]] = {key: [] for key in versions}
+            for _ in range(args.repeats + 1):
+                for key, lattice in versions.items():
+                    start = time.perf_counter()
+                    lattice.message(q, outs[key], own, label_weight, accumulate=False)
+                    times[key].append(time.perf_counter() - start)
+            old_s, new_s = (statistics.median(times[key][1:]) for key in ("old", "new"))
+            scale = float(np.abs(outs["old"]).max())
+            record["cases"][f"{lattice_name}_{storage}"] = {
+                "vertices": built.num_vertices,
+                "symmetric": symmetric,
+                "storage": storage,
+                "old_seconds": times["old"][1:],
+                "new_seconds": times["new"][1:],
+                "old_median_s": old_s,
+                "new_median_s": new_s,
+                "new_over_old": new_s / old_s,
+                "max_relative_difference": float(np.abs(outs["new"] - outs["old"]).max()) / scale,
+            }
+            del versions, old_lattice, new_lattice, outs
+    record.update(
+        old_module=str(args.old_module),
+        size={"height": H, "width": W, "labels": D},
+        environment=environment(torch, torch.device("cpu")),
+    )
+    return record
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--old-module", type=Path, required=True, help="the version to compare")
+    parser.add_argument("--image", required=True, help="image path (the lattice's features)")
+    parser.add_argument("--height", type=int, default=375, help="resized height (375)")
+    parser.add_argument("--width", type=int, default=1242, help="resized width (1242)")
+    parser.add_argument("--repeats", type=int, default=5, help="timed rounds (5)")
+    run_benchmark(parser, _worker, __file__)
+
+
+if __name__ == "__main__":
+    main()
