@@ -25,6 +25,7 @@ Every kernel computes exactly what the PyTorch path computes, in another summati
 from __future__ import annotations
 
 import math
+import threading
 
 import numpy as np
 import torch
@@ -552,6 +553,54 @@ def fused_mean_field(
 _SAVED_MESSAGE_BYTES = 2 << 30  # keep every iteration's messages up to this size, else recompute
 
 
+class BufferPool:
+    """Large scratch tensors handed from one training step to the next.
+
+    Every tensor above glibc's mmap threshold (32 MiB at most) comes from fresh pages, which
+    the kernel zeroes on first touch: on this project's VM that was 1.3 s of a 7.2 s training
+    step at 256x512x228 (docs/crf.md). The fused Function takes its kept messages and its
+    temporaries from here and gives them back when its backward ends (or, for temporaries,
+    when the pass ends), so the next step writes pages that are already mapped. A tensor is
+    only ever held by one pass: ``take`` removes it from the pool, so two graphs built before
+    either backward get distinct buffers. The marginals are saved for autograd and never pooled
+    (a second backward with ``retain_graph`` reads them). At most ``limit_bytes`` are kept
+    between passes, the oldest dropped first; :meth:`clear` frees them all.
+    """
+
+    def __init__(self, limit_bytes: int) -> None:
+        self.limit_bytes = limit_bytes
+        self._free: list[Tensor] = []
+        self._lock = threading.Lock()
+
+    def take(self, *shape: int, dtype: torch.dtype) -> Tensor:
+        """A tensor of this shape and dtype (uninitialised): a pooled one, else a new one."""
+        size = torch.Size(shape)
+        with self._lock:
+            for index, tensor in enumerate(self._free):
+                if tensor.shape == size and tensor.dtype == dtype:
+                    return self._free.pop(index)
+        return torch.empty(size, dtype=dtype)
+
+    def give(self, *tensors: Tensor | None) -> None:
+        """Return tensors for a later :meth:`take` (None is skipped)."""
+        with self._lock:
+            self._free.extend(t for t in tensors if t is not None)
+            while self._free and sum(t.nbytes for t in self._free) > self.limit_bytes:
+                self._free.pop(0)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._free.clear()
+
+    @property
+    def nbytes(self) -> int:
+        with self._lock:
+            return sum(t.nbytes for t in self._free)
+
+
+POOL = BufferPool(_SAVED_MESSAGE_BYTES + (1 << 30))
+
+
 @njit(cache=True, parallel=True)
 def combine_messages(messages, weights, grad_message, combined, grad_weights, with_grads):
     """``combined = sum_k weights[k] * messages[k]`` and, when ``with_grads``, ``grad_weights[k]
@@ -671,14 +720,13 @@ class FusedMeanFieldFunction(torch.autograd.Function):
         logits, q_first = torch.empty(M, D, dtype=dtype), torch.empty(M, D, dtype=dtype)
         banded_softmax(logits.numpy(), energy.numpy(), no_band, mask, masked, fill, q_first.numpy())
         marginals = [q_first]
-        total = torch.empty(M, D, dtype=dtype)
+        total, combined = POOL.take(M, D, dtype=dtype), POOL.take(M, D, dtype=dtype)
         messages: list[Tensor] = []
-        reused = torch.empty(K, M, D, dtype=dtype) if setup["recompute"] else None
-        combined = torch.empty(M, D, dtype=dtype)
+        reused = POOL.take(K, M, D, dtype=dtype) if setup["recompute"] else None
         mu_t = matrix.detach().t()
         for _ in range(setup["num_iterations"]):
             q = marginals[-1].numpy()
-            current = reused if reused is not None else torch.empty(K, M, D, dtype=dtype)
+            current = reused if reused is not None else POOL.take(K, M, D, dtype=dtype)
             for plan, buffer in zip(plans, current.numpy(), strict=True):
                 _kernel_message(plan, q, buffer, ones, accumulate=False)
             combine_messages(current.numpy(), stacked, q, combined.numpy(), unused, False)
@@ -692,6 +740,7 @@ class FusedMeanFieldFunction(torch.autograd.Function):
             marginals.append(q_next)
             if reused is None:
                 messages.append(current)
+        POOL.give(total, combined, reused)
         ctx.setup = setup
         ctx.messages = messages
         ctx.weight_shapes = [w.shape for w in weights]
@@ -716,20 +765,21 @@ class FusedMeanFieldFunction(torch.autograd.Function):
         ones = np.ones(D, stacked.dtype)
         grad_matrix = torch.zeros(D, D, dtype=dtype)
         grad_weights = np.zeros((K, D), stacked.dtype)
-        grad_message = torch.empty(M, D, dtype=dtype)
-        combined = torch.empty(M, D, dtype=dtype)
-        recomputed = torch.empty(K, M, D, dtype=dtype) if not ctx.messages else None
+        grad_message, combined = POOL.take(M, D, dtype=dtype), POOL.take(M, D, dtype=dtype)
+        recomputed = POOL.take(K, M, D, dtype=dtype) if not ctx.messages else None
         # g_l: the gradient at the last logits (the masked ones are constants); dE = -sum g_l
+        g_logits = POOL.take(M, D, dtype=dtype)
         if grad_logits is not None:
-            g_logits = grad_logits.contiguous().clone()
+            g_logits.copy_(grad_logits)
             if invalid is not None:
                 g_logits.masked_fill_(invalid, 0.0)
             grad_energy = -g_logits
         else:
-            g_logits = torch.zeros(M, D, dtype=dtype)
+            g_logits.zero_()
             grad_energy = torch.zeros(M, D, dtype=dtype)
         if grad_q is not None:
-            g_q = grad_q.contiguous().clone()
+            g_q = grad_message  # free until the first iteration below
+            g_q.copy_(grad_q)
             softmax_adjoint(marginals[T].numpy(), g_q.numpy(), grad_energy.numpy())
             g_logits += g_q
         for t in range(T - 1, -1, -1):
@@ -754,6 +804,7 @@ class FusedMeanFieldFunction(torch.autograd.Function):
                 )  # fmt: skip
             # the gradient at logits_t (t = 0: q_0 = softmax(-E)), and dE -= it
             softmax_adjoint(marginals[t].numpy(), g_logits.numpy(), grad_energy.numpy())
+        POOL.give(grad_message, combined, recomputed, g_logits, *(ctx.messages or []))
         ctx.messages = None
         results = [grad_energy, grad_matrix.to(matrix.dtype), None]
         for grad, shape in zip(torch.from_numpy(grad_weights), ctx.weight_shapes, strict=True):
