@@ -159,3 +159,56 @@ def test_grad_mode_without_trainable_inputs_takes_the_inference_path(crop, monke
     with torch.no_grad():
         expected = mean_field(unary, image, **options)
     assert torch.equal(recorded.q, expected.q) and not recorded.q.requires_grad
+
+
+def test_buffer_pool_hands_out_each_buffer_once_and_keeps_its_bound():
+    pool = fused.BufferPool(limit_bytes=3 * 8 * 4)  # three (2, 4) float32 tensors
+    first = pool.take(2, 4, dtype=torch.float32)
+    pool.give(first, None)
+    assert pool.take(2, 4, dtype=torch.float32) is first  # reused
+    assert pool.take(2, 4, dtype=torch.float32) is not first  # taken: a new one
+    assert pool.take(2, 4, dtype=torch.float64).dtype == torch.float64  # no dtype mix-up
+    tensors = [torch.empty(2, 4) for _ in range(4)]
+    pool.give(*tensors)
+    assert pool.nbytes == 3 * 8 * 4  # the oldest was dropped
+    assert pool.take(2, 4, dtype=torch.float32) is tensors[1]
+    pool.clear()
+    assert pool.nbytes == 0
+
+
+def test_pooled_buffers_keep_graphs_apart_and_retain_graph_works(crop):
+    # two graphs built before either backward (their messages must not share buffers), and
+    # a second backward through a retained graph (the marginals are never pooled)
+    unary, image, _, matrix = _inputs(crop, batch=1)
+    weights = (torch.tensor(3.0, dtype=torch.float64), torch.tensor(2.0, dtype=torch.float64))
+    expected = _run("torch", unary, image, matrix, weights, ("q",))
+    fused.POOL.clear()
+    leaves = [[t.detach().clone().requires_grad_(True) for t in (unary, matrix)] for _ in "ab"]
+    results = [
+        mean_field(
+            energy,
+            image,
+            compatibility=mu,
+            kernel_weights=weights,
+            theta_alpha=3.0,
+            theta_beta=20.0,
+            theta_gamma=1.5,
+            num_iterations=3,
+            engine="numba",
+        )
+        for energy, mu in leaves
+    ]
+    losses = []
+    for result in results:
+        torch.manual_seed(7)
+        losses.append((result.q * torch.randn_like(result.q)).sum())
+    losses[1].backward(retain_graph=True)
+    losses[0].backward()
+    assert fused.POOL.nbytes > 0  # the first backward gave its buffers back
+    first_grad = leaves[1][0].grad.clone()
+    losses[1].backward()  # again, through the retained graph: the gradient doubles
+    for (energy, mu), grad in [(leaves[0], None), (leaves[1], first_grad)]:
+        got = energy.grad if grad is None else energy.grad - grad
+        scale = float(expected[2].abs().max())
+        assert float((got - expected[2]).abs().max()) <= 1e-11 * scale
+        assert mu.grad is not None
