@@ -2,7 +2,8 @@
 
     python benchmarks/bench_train_step.py [--height 256 --width 512 --labels 228]
         [--stage crf|joint] [--compatibility full|toeplitz] [--repeats 3] [--threads N]
-        [--device cpu|cuda] [--engine auto|numba|torch] [--reuse-memory] [--output result.json]
+        [--device cpu|cuda] [--engine auto|numba|torch] [--loss-engine auto|numba|torch]
+        [--reuse-memory] [--output result.json]
 
 A step is forward (descriptors, cost volume, 5 mean-field iterations), the PL loss with the
 entropy penalty, backward and an Adagrad update, exactly as ``crfstereo train`` runs it
@@ -34,7 +35,7 @@ def _worker(args: argparse.Namespace) -> dict:
 
     from crfstereo.cost import load_mccnn
     from crfstereo.data.synthetic import make_synthetic_pair
-    from crfstereo.losses import disparity_distribution_loss
+    from crfstereo.losses import disparity_distribution_loss_from_logits
     from crfstereo.pipeline import load_crf_config
     from crfstereo.runtime import reuse_freed_memory, set_num_threads
     from crfstereo.training.crf import StereoCRFNet
@@ -67,9 +68,9 @@ def _worker(args: argparse.Namespace) -> dict:
         start = time.perf_counter()
         optimizer.zero_grad(set_to_none=True)
         logits, match_mask = model(left, right)
-        loss = disparity_distribution_loss(
-            torch.log_softmax(logits, dim=1), truth, valid, kind="pl", entropy_weight=0.1,
-            match_mask=match_mask,
+        loss = disparity_distribution_loss_from_logits(
+            logits, truth, valid, kind="pl", entropy_weight=0.1, match_mask=match_mask,
+            engine=args.loss_engine,
         )  # fmt: skip
         synchronize()
         timings["forward_s"] = time.perf_counter() - start
@@ -105,6 +106,7 @@ def _worker(args: argparse.Namespace) -> dict:
         "stage": args.stage,
         "compatibility": args.compatibility,
         "engine": args.engine,
+        "loss_engine": args.loss_engine,
         "trainable_parameters": sum(p.numel() for p in trainable),
         "device": str(device),
         "repeats": args.repeats,
@@ -133,6 +135,12 @@ def main() -> None:
     )
     parser.add_argument(
         "--engine", choices=["auto", "numba", "torch"], default="auto", help="lattice engine"
+    )
+    parser.add_argument(
+        "--loss-engine",
+        choices=["auto", "numba", "torch"],
+        default="auto",
+        help="the loss's engine (disparity_distribution_loss_from_logits; auto as crfstereo train)",
     )
     add_reuse_memory_argument(parser)
     run_benchmark(parser, _worker, __file__)

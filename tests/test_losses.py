@@ -9,6 +9,7 @@ from crfstereo.losses import (
     DisparityDistributionLoss,
     cross_entropy_loss,
     disparity_distribution_loss,
+    disparity_distribution_loss_from_logits,
     entropy_penalty,
     piecewise_linear_loss,
     tolerance_loss,
@@ -109,7 +110,8 @@ def test_loss_gradcheck():
 def test_module_equals_function():
     logits, disparity, valid = _inputs(3)
     expected = disparity_distribution_loss(F.log_softmax(logits, 1), disparity, valid, kind="ce")
-    assert DisparityDistributionLoss(kind="ce")(logits, disparity, valid) == expected
+    got = DisparityDistributionLoss(kind="ce")(logits, disparity, valid)  # the fused path
+    assert float(got) == pytest.approx(float(expected), rel=1e-12)
 
 
 def test_bad_input():
@@ -168,3 +170,66 @@ def test_losses_equal_a_row_by_row_reference(kind):
         entropy = -(q[q > 0] * row[q > 0]).sum()
         total, count = total + term + 0.3 * entropy, count + 1
     torch.testing.assert_close(loss.detach(), total / count)
+
+
+def _from_logits(logits, disparity, valid, engine, **options):
+    leaf = logits.detach().clone().requires_grad_(True)
+    loss = disparity_distribution_loss_from_logits(leaf, disparity, valid, engine=engine, **options)
+    loss.backward()
+    return loss.detach(), leaf.grad
+
+
+@pytest.mark.parametrize("kind", ["ce", "pl"])
+@pytest.mark.parametrize("entropy_weight", [0.0, 0.1])
+@pytest.mark.parametrize("layout", ["pixel-major", "label-major"])
+def test_fused_loss_equals_the_composite(kind, entropy_weight, layout):
+    pytest.importorskip("numba")
+    generator = torch.Generator().manual_seed(3)
+    B, D, H, W = 2, 40, 6, 9
+    logits = torch.randn(B, H, W, D, generator=generator, dtype=torch.float64) * 4
+    logits = logits.permute(0, 3, 1, 2)  # as the CRF returns them
+    if layout == "label-major":
+        logits = logits.contiguous()
+    match = torch.rand(B, D, H, W, generator=generator) > 0.2
+    logits = logits.masked_fill(~match, -1e9)  # as the CRF's unmatched labels
+    disparity = torch.rand(B, 1, H, W, generator=generator, dtype=torch.float64) * (D + 4) - 2
+    disparity[0, 0, 0, :3] = torch.tensor([0.0, D - 1.0, 7.0])  # the ends, an integer
+    valid = torch.rand(B, 1, H, W, generator=generator) > 0.2
+    options = dict(kind=kind, entropy_weight=entropy_weight, match_mask=match)
+    fused_loss, fused_grad = _from_logits(logits, disparity, valid, "numba", **options)
+    loss, grad = _from_logits(logits, disparity, valid, "torch", **options)
+    assert float(abs(fused_loss - loss)) <= 1e-12 * float(abs(loss))
+    assert float((fused_grad - grad).abs().max()) <= 1e-12 * float(grad.abs().max())
+    # float32: to float tolerance
+    fused32, grad32 = _from_logits(logits.float(), disparity.float(), valid, "numba", **options)
+    assert float(abs(fused32 - loss)) <= 1e-5 * float(abs(loss))
+    assert float((grad32 - grad).abs().max()) <= 1e-5 * float(grad.abs().max())
+
+
+def test_fused_loss_gradcheck_and_empty_mask():
+    pytest.importorskip("numba")
+    logits, disparity, valid = _inputs()
+
+    def loss(z):
+        return disparity_distribution_loss_from_logits(z, disparity, valid, engine="numba")
+
+    assert torch.autograd.gradcheck(loss, (logits.clone().requires_grad_(True),))
+    none = torch.zeros_like(valid)
+    value, grad = _from_logits(logits, disparity, none, "numba")
+    assert float(value) == 0.0 and float(grad.abs().max()) == 0.0
+
+
+def test_fused_loss_engine_choice():
+    logits, disparity, valid = _inputs()
+    with pytest.raises(InputError, match="engine 'numba'"):
+        disparity_distribution_loss_from_logits(
+            logits, disparity, valid, kind="tolerance", engine="numba"
+        )
+    with pytest.raises(InputError, match="engine"):
+        disparity_distribution_loss_from_logits(logits, disparity, valid, engine="fast")
+    # 'auto' with the tolerance loss takes the composite
+    value = disparity_distribution_loss_from_logits(logits, disparity, valid, kind="tolerance")
+    expected = disparity_distribution_loss(
+        F.log_softmax(logits, 1), disparity, valid, kind="tolerance"
+    )
+    assert float(value) == pytest.approx(float(expected), rel=1e-12)

@@ -13,6 +13,7 @@ gradients that are exactly zero (and a ``-inf`` log-probability there cannot mak
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -25,6 +26,7 @@ __all__ = [
     "tolerance_loss",
     "entropy_penalty",
     "disparity_distribution_loss",
+    "disparity_distribution_loss_from_logits",
     "DisparityDistributionLoss",
     "training_mask",
 ]
@@ -207,9 +209,120 @@ def disparity_distribution_loss(
     return loss
 
 
+class _FusedDistributionLoss(torch.autograd.Function):
+    """``(rows (M, D) logits, pixels, lower, upper, fraction, alpha) -> loss``: CE / PL plus
+    ``alpha * H(Q)``, averaged over the ``pixels`` rows, by the Numba kernels of
+    :mod:`crfstereo._losses_numba` (one pass forward, one backward)."""
+
+    @staticmethod
+    def forward(ctx, rows, pixels, lower, upper, fraction, entropy_weight):  # type: ignore[override]
+        from crfstereo import _losses_numba as kernels
+        from crfstereo.runtime import numba_threads
+
+        numba_threads()
+        S = pixels.numel()
+        weight = rows.detach().numpy().dtype.type(entropy_weight)
+        normaliser, entropy = torch.empty(S, dtype=rows.dtype), torch.empty(S, dtype=rows.dtype)
+        partial = np.zeros(-(-S // kernels._BLOCK), np.float64)
+        arguments = (rows.detach(), pixels, lower, upper, fraction)
+        kernels.distribution_loss_forward(
+            *[t.numpy() for t in arguments], weight, normaliser.numpy(), entropy.numpy(), partial
+        )
+        ctx.save_for_backward(*arguments, normaliser, entropy)
+        ctx.entropy_weight = weight
+        return torch.tensor(float(partial.sum()) / S, dtype=rows.dtype)
+
+    @staticmethod
+    def backward(ctx, grad_loss):  # type: ignore[override]
+        from crfstereo import _losses_numba as kernels
+        from crfstereo.runtime import numba_threads
+
+        numba_threads()
+        saved = ctx.saved_tensors
+        rows, pixels = saved[0], saved[1]
+        grad = torch.zeros_like(rows)  # rows of unsupervised pixels: 0
+        scale = ctx.entropy_weight.dtype.type(float(grad_loss) / pixels.numel())
+        kernels.distribution_loss_backward(
+            *[t.numpy() for t in saved[:5]], ctx.entropy_weight, saved[5].numpy(),
+            saved[6].numpy(), scale, grad.numpy(),
+        )  # fmt: skip
+        return grad, None, None, None, None, None
+
+
+def disparity_distribution_loss_from_logits(
+    logits: torch.Tensor,
+    disparity: torch.Tensor,
+    valid_mask: torch.Tensor,
+    *,
+    kind: str = "pl",
+    entropy_weight: float = 0.1,
+    match_mask: torch.Tensor | None = None,
+    engine: str = "auto",
+) -> torch.Tensor:
+    """:func:`disparity_distribution_loss` of ``log_softmax(logits, 1)``, from the **logits**
+    ``(B, D, H, W)``: the same value and gradient (tests/test_losses.py).
+
+    ``engine``: ``"numba"`` computes the CE / PL loss and the entropy in one fused pass over the
+    volume, and the gradient in one more (CPU float32 / float64; the logits are read pixel-major,
+    without a copy when their ``(B, H, W, D)`` permutation is contiguous, as the CRF returns
+    them); ``"torch"`` is the composite of :func:`torch.log_softmax` and
+    :func:`disparity_distribution_loss` (any device, any kind); ``"auto"`` (default) takes
+    ``"numba"`` where it applies (CPU, ``kind`` ``"ce"`` or ``"pl"``, float32 / float64) and
+    Numba imports.
+    """
+    _check(logits, disparity, valid_mask)
+    losses = ("ce", "pl", "tolerance")
+    if kind not in losses:
+        raise InputError(f"unknown loss kind {kind!r}; valid kinds: {', '.join(sorted(losses))}")
+    if engine not in ("auto", "numba", "torch"):
+        raise InputError(f"expected engine 'auto', 'numba' or 'torch', got {engine!r}")
+    applies = (
+        logits.device.type == "cpu"
+        and kind in ("ce", "pl")
+        and logits.dtype in (torch.float32, torch.float64)
+    )
+    if engine == "numba" and not applies:
+        raise InputError(
+            "engine 'numba' of the distribution loss takes CPU float32 / float64 logits and kind "
+            f"'ce' or 'pl', got {logits.device.type} {logits.dtype} and {kind!r}; fix by passing "
+            "engine='torch' (or 'auto')"
+        )
+    if engine == "auto":
+        from crfstereo.runtime import numba_available
+
+        engine = "numba" if applies and numba_available() else "torch"
+    if engine == "torch":
+        return disparity_distribution_loss(
+            F.log_softmax(logits, dim=1),
+            disparity,
+            valid_mask,
+            kind=kind,
+            entropy_weight=entropy_weight,
+            match_mask=match_mask,
+        )
+    B, D, H, W = logits.shape
+    mask = training_mask(disparity, valid_mask, D, match_mask)
+    pixels = mask.reshape(-1).nonzero().squeeze(1)
+    if pixels.numel() == 0:
+        return logits.sum() * 0.0  # as _mean: no supervised pixel, zero gradients
+    target = disparity.reshape(-1)[pixels].to(logits.dtype)
+    if kind == "ce":
+        lower = target.round().long()
+        upper, fraction = lower, torch.zeros_like(target)
+    else:  # as piecewise_linear_loss
+        lower = target.floor().long().clamp(max=D - 1)
+        upper = (lower + 1).clamp(max=D - 1)
+        fraction = (target - lower.to(target.dtype)).clamp(0, 1)
+    rows = logits.permute(0, 2, 3, 1).reshape(B * H * W, D)  # a view for pixel-major logits
+    if not rows.is_contiguous():
+        rows = rows.contiguous()
+    return _FusedDistributionLoss.apply(rows, pixels, lower, upper, fraction, entropy_weight)
+
+
 class DisparityDistributionLoss(nn.Module):
-    """Module form of :func:`disparity_distribution_loss`; ``forward(logits, disparity,
-    valid_mask)`` takes **logits** and applies ``log_softmax`` over the label axis."""
+    """Module form of :func:`disparity_distribution_loss_from_logits`: ``forward(logits,
+    disparity, valid_mask)`` takes **logits** (``log_softmax`` over the label axis gives
+    ``log Q``)."""
 
     def __init__(self, *, kind: str = "pl", entropy_weight: float = 0.1) -> None:
         super().__init__()
@@ -219,10 +332,6 @@ class DisparityDistributionLoss(nn.Module):
     def forward(
         self, logits: torch.Tensor, disparity: torch.Tensor, valid_mask: torch.Tensor
     ) -> torch.Tensor:
-        return disparity_distribution_loss(
-            F.log_softmax(logits, dim=1),
-            disparity,
-            valid_mask,
-            kind=self.kind,
-            entropy_weight=self.entropy_weight,
+        return disparity_distribution_loss_from_logits(
+            logits, disparity, valid_mask, kind=self.kind, entropy_weight=self.entropy_weight
         )

@@ -22,7 +22,7 @@ from torch import nn
 
 from crfstereo.crf.mean_field import MeanFieldConfig, MeanFieldCRF
 from crfstereo.errors import InputError
-from crfstereo.losses import disparity_distribution_loss
+from crfstereo.losses import disparity_distribution_loss_from_logits
 from crfstereo.training.loop import TrainConfig, TrainResult, train
 
 __all__ = [
@@ -120,8 +120,8 @@ def _loss_fn(config: CRFTrainingConfig):
         mask = batch["valid_mask"]
         if batch.get("nonoccluded_mask") is not None:
             mask = mask & batch["nonoccluded_mask"]  # the paper excludes occluded pixels
-        loss = disparity_distribution_loss(
-            torch.log_softmax(logits, dim=1),
+        loss = disparity_distribution_loss_from_logits(
+            logits,
             batch["disparity"],
             mask,
             kind=config.loss,
