@@ -106,7 +106,7 @@ def _worker(args: argparse.Namespace) -> dict:
         torch.softmax(message_tensor, dim=-1, out=q_tensor)
 
     def new(invalid, masked):
-        fused.banded_softmax(message, energy, band, invalid, masked, fill, q)
+        fused.banded_softmax(message, energy, band, invalid, masked, fill, q, message)
 
     numba_threads()
     record = {"kernel": {}}
@@ -155,7 +155,8 @@ def _worker(args: argparse.Namespace) -> dict:
         }
     if args.forward:
 
-        def two_passes(message, energy, diagonals, invalid, masked, fill, q):
+        def two_passes(message, energy, diagonals, invalid, masked, fill, q, logits):
+            # (the logits over the message, also where the caller asks for none: it drops them)
             banded_logits(message, energy, diagonals, invalid, masked, fill)
             torch.softmax(torch.from_numpy(message), dim=-1, out=torch.from_numpy(q))
 

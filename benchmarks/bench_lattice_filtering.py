@@ -13,7 +13,8 @@ the paper's one-pass appearance lattice (V ~ 1.04 M) and the shipped CRF's symme
 float32 uniform random. Each round times the two versions alternately; medians over
 ``--repeats`` rounds (the first round, which compiles or loads the kernels, is not kept). After
 timing, the two versions' messages are compared: the largest difference relative to the largest
-value.
+value. Also recorded: percentiles of ``|neighbour - vertex|`` over the lattices' neighbour tables
+(vertex numbers, i.e. rows apart in the buffers).
 """
 
 from __future__ import annotations
@@ -55,6 +56,15 @@ def _worker(args: argparse.Namespace) -> dict:
             image, theta_alpha=widths["theta_alpha"], theta_beta=widths["theta_beta"]
         )
         built = PermutohedralLattice(features, engine="numba", symmetric=symmetric)._numba
+        # how far apart in memory a vertex's neighbours lie: what a multi-step, cache-blocked
+        # blur would have to keep in cache (docs/crf.md)
+        present = built.neighbours >= 0
+        gaps = np.abs(
+            built.neighbours.astype(np.int64) - np.arange(built.num_vertices)[:, None, None]
+        )[present]
+        spread = {f"p{p}": int(np.percentile(gaps, p)) for p in (50, 90, 99, 99.9)}
+        record.setdefault("neighbour_index_distance", {})[lattice_name] = spread
+        del gaps, present
         for storage in ("float32", "bfloat16"):
             new_lattice = copy.copy(built)
             new_lattice.storage, new_lattice._buffers = storage, []

@@ -215,7 +215,11 @@ def test_banded_softmax_equals_torch_logits_and_softmax(dtype, tolerance, labels
             if masked:
                 expected.masked_fill_(torch.from_numpy(invalid), fill)
             logits, q = message.copy(), np.empty_like(message)
-            banded_softmax(logits, energy, diagonals, invalid, masked, fill, q)
+            banded_softmax(logits, energy, diagonals, invalid, masked, fill, q, logits)
+            # asked for no logits: the same q, the message left as it was
+            kept, q_only = message.copy(), np.empty_like(message)
+            banded_softmax(kept, energy, diagonals, invalid, masked, fill, q_only, kept[:0])
+            assert np.array_equal(q_only, q) and np.array_equal(kept, message)
             # the logits: the GEMM's, up to the order of the 9 products' sum
             scale = np.abs(expected.numpy()).max(axis=1, keepdims=True)
             assert (np.abs(logits - expected.numpy()) <= tolerance * scale).all()

@@ -251,15 +251,16 @@ def separable_message(
 
 
 @njit(cache=True, inline="always")
-def _logits_row(target, padded, unary, diagonals, row_mask, masked, fill):
-    # target (D,) = -unary - the band of mu applied to target (copied into padded first)
+def _logits_row(target, source, padded, unary, diagonals, row_mask, masked, fill):
+    # target (D,) = -unary - the band of mu applied to source (copied into padded first, so
+    # source may be target)
     D = target.shape[0]
     K = diagonals.shape[0]
     half = K // 2
-    if K > 0:  # target is not read otherwise: q0 writes fresh buffers, and reading a fresh
+    if K > 0:  # source is not read otherwise: q0 writes fresh buffers, and reading a fresh
         # page before writing it (two faults: the zero page, then a copy) took q0 at KITTI size
         # from 0.4-0.5 s to 1.4-1.6 s here
-        padded[half : half + D] = target
+        padded[half : half + D] = source
     for label in range(D):
         target[label] = -unary[label]
     # two diagonals per pass over the row: half the loads and stores of target
@@ -399,28 +400,36 @@ def _softmax_row(logits, out):
 
 
 @njit(cache=True, parallel=True)
-def banded_softmax(message, energy, diagonals, invalid, masked, fill, q):
+def banded_softmax(message, energy, diagonals, invalid, masked, fill, q, logits):
     """``logits[p, l] = -energy[p, l] - sum_o diagonals[o, l] * message[p, l + o - K // 2]``
-    written over ``message`` ``(M, D)`` (``fill`` where ``invalid``, read only when ``masked``),
-    and ``q = softmax(logits)`` over labels in the same pass, while each row is in cache;
-    ``diagonals`` ``(K, D)``: ``diagonals[o, l] = mu[l, l + o - K // 2]`` (0 outside the
-    matrix), the band of ``mu`` by diagonal so that the inner loops run over labels. ``q``
-    ``(M, D)``; with no diagonals (``(0, D)``) the logits are ``-energy`` (masked), as for the
-    initial marginals. ``energy``: pixel-major ``(M, D)``, or label-major ``(B, D, N)`` (the
-    caller's ``(B, D, H, W)`` unary as it is: no pixel-major copy of it), see
-    :func:`_energy_rows`."""
-    M, D = message.shape
+    (``fill`` where ``invalid``, read only when ``masked``) and ``q = softmax(logits)`` over
+    labels in the same pass, while each row is in cache. ``logits`` ``(M, D)`` may be
+    ``message`` itself (written over it), or have no rows: then the logits stay in a row of
+    scratch and only ``q`` is written (a mean-field iteration before the last needs no logits:
+    one volume fewer written back to memory). ``diagonals`` ``(K, D)``: ``diagonals[o, l] =
+    mu[l, l + o - K // 2]`` (0 outside the matrix), the band of ``mu`` by diagonal so that the
+    inner loops run over labels. ``q`` ``(M, D)``; with no diagonals (``(0, D)``) the logits are
+    ``-energy`` (masked), as for the initial marginals, and ``message`` is not read.
+    ``energy``: pixel-major ``(M, D)``, or label-major ``(B, D, N)`` (the caller's
+    ``(B, D, H, W)`` unary as it is: no pixel-major copy of it), see :func:`_energy_rows`."""
+    M, D = q.shape
     K = diagonals.shape[0]
     last = invalid.shape[0] - 1
+    write = logits.shape[0] > 0
     for block in prange((M + _BLOCK - 1) // _BLOCK):
-        padded = np.zeros(D + 2 * (K // 2), message.dtype)
-        local = np.empty((_BLOCK, D), message.dtype)
+        padded = np.zeros(D + 2 * (K // 2), q.dtype)
+        scratch = np.empty(D, q.dtype)
+        local = np.empty((_BLOCK, D), q.dtype)
         start, stop = block * _BLOCK, min(M, (block + 1) * _BLOCK)
         rows = _energy_rows(energy, start, stop, local)
         for pixel in range(start, stop):
-            target = message[pixel]
+            target = logits[pixel] if write else scratch
+            source = message[pixel] if K > 0 else target  # (not read without diagonals)
             row_mask = invalid[min(pixel, last)]
-            _logits_row(target, padded, rows[pixel - start], diagonals, row_mask, masked, fill)
+            _logits_row(
+                target, source, padded, rows[pixel - start], diagonals, row_mask, masked,
+                fill,
+            )  # fmt: skip
             _softmax_row(target, q[pixel])
 
 
@@ -508,7 +517,9 @@ def fused_mean_field(
     q_np = q.numpy()
     # q0 = softmax(-U) (masked): the fused kernel with no diagonals
     no_band = np.zeros((0, D), flat_energy.dtype)
-    banded_softmax(logits.numpy(), flat_energy, no_band, mask, masked, fill, q_np)
+    none = np.zeros((0, D), flat_energy.dtype)  # "write no logits"
+    first_logits = logits.numpy() if num_iterations == 0 else none
+    banded_softmax(logits.numpy(), flat_energy, no_band, mask, masked, fill, q_np, first_logits)
     band = band_of(matrix)
     if band is not None:
         band = band.astype(flat_energy.dtype)
@@ -518,12 +529,14 @@ def fused_mean_field(
     ]
     message = logits  # the logits of one iteration become the next one's message buffer
     spare = None if band is not None else torch.empty_like(logits)  # the GEMM's output
-    for _ in range(num_iterations):
+    for iteration in range(num_iterations):
         message_np = message.numpy()
         for index, (plan, label_weight) in enumerate(zip(plans, label_weights, strict=True)):
             _kernel_message(plan, q_np, message_np, label_weight, accumulate=index > 0)
         if band is not None:
-            banded_softmax(message_np, flat_energy, band, mask, masked, fill, q_np)
+            # the logits over the message, in the last iteration only (the result)
+            out = message_np if iteration == num_iterations - 1 else none
+            banded_softmax(message_np, flat_energy, band, mask, masked, fill, q_np, out)
         else:
             # -U - message mu^T as one GEMM into the spare buffer, then the mask
             torch.addmm(
@@ -718,25 +731,29 @@ class FusedMeanFieldFunction(torch.autograd.Function):
         mask = invalid.numpy() if masked else np.zeros((1, D), np.bool_)
         no_band = np.zeros((0, D), ones.dtype)
         logits, q_first = torch.empty(M, D, dtype=dtype), torch.empty(M, D, dtype=dtype)
-        banded_softmax(logits.numpy(), energy.numpy(), no_band, mask, masked, fill, q_first.numpy())
+        T = setup["num_iterations"]
+        none = no_band  # (0, D): "write no logits" (only the last ones are returned)
+        first = logits.numpy() if T == 0 else none
+        banded_softmax(
+            none, energy.numpy(), no_band, mask, masked, fill, q_first.numpy(), first
+        )  # fmt: skip
         marginals = [q_first]
         total, combined = POOL.take(M, D, dtype=dtype), POOL.take(M, D, dtype=dtype)
         messages: list[Tensor] = []
         reused = POOL.take(K, M, D, dtype=dtype) if setup["recompute"] else None
         mu_t = matrix.detach().t()
-        for _ in range(setup["num_iterations"]):
+        for iteration in range(T):
             q = marginals[-1].numpy()
             current = reused if reused is not None else POOL.take(K, M, D, dtype=dtype)
             for plan, buffer in zip(plans, current.numpy(), strict=True):
                 _kernel_message(plan, q, buffer, ones, accumulate=False)
             combine_messages(current.numpy(), stacked, q, combined.numpy(), unused, False)
-            # logits = -(E + M mu^T) (one buffer: only the last is returned), the mask and the
+            # logits = -(E + M mu^T) (written in the last iteration only), the mask and the
             # softmax in one pass
             torch.addmm(energy, combined, mu_t, out=total)
             q_next = torch.empty(M, D, dtype=dtype)  # kept for the backward
-            banded_softmax(
-                logits.numpy(), total.numpy(), no_band, mask, masked, fill, q_next.numpy()
-            )
+            out = logits.numpy() if iteration == T - 1 else none
+            banded_softmax(none, total.numpy(), no_band, mask, masked, fill, q_next.numpy(), out)
             marginals.append(q_next)
             if reused is None:
                 messages.append(current)
