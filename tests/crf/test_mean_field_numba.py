@@ -9,6 +9,7 @@ import torch
 from crfstereo.crf import _mean_field_numba as fused
 from crfstereo.crf.compatibility import ToeplitzCompatibility, paper_compatibility
 from crfstereo.crf.mean_field import MeanFieldConfig, MeanFieldCRF, mean_field
+from crfstereo.errors import InputError
 
 pytest.importorskip("numba")
 
@@ -212,3 +213,35 @@ def test_pooled_buffers_keep_graphs_apart_and_retain_graph_works(crop):
         scale = float(expected[2].abs().max())
         assert float((got - expected[2]).abs().max()) <= 1e-11 * scale
         assert mu.grad is not None
+
+
+@pytest.mark.parametrize("checkpoint", [False, True])
+@pytest.mark.parametrize("masked", [False, True])
+def test_banded_compatibility_trains_by_its_diagonals(crop, checkpoint, masked):
+    # compatibility_band: the Function applies mu by its diagonals (no GEMM) and differentiates
+    # only its band; everything equals the dense reference there
+    unary, image, mask, _ = _inputs(crop, labels=12)
+    D, band = unary.shape[1], 2
+    offsets = torch.arange(D)[:, None] - torch.arange(D)[None, :]
+    matrix = torch.randn(D, D, dtype=torch.float64) * (offsets.abs() <= band)
+    weights = (torch.linspace(1, 4, D, dtype=torch.float64), torch.tensor(2.5, dtype=torch.float64))
+    options = dict(checkpoint=checkpoint, match_mask=mask if masked else None)
+    got = _run("numba", unary, image, matrix, weights, ("q", "logits"), compatibility_band=band,
+               **options)  # fmt: skip
+    expected = _run("torch", unary, image, matrix, weights, ("q", "logits"), **options)
+    inside = offsets.abs() <= band
+    expected[3] = expected[3] * inside  # only the band is differentiated
+    names = ["q", "logits", "d unary", "d mu", "d w1", "d w2"]
+    for name, a, b in zip(names, got, expected, strict=True):
+        if name == "logits" and masked:
+            a, b = a[mask], b[mask]
+        assert float((a - b).abs().max()) <= 1e-11 * max(float(b.abs().max()), 1.0), name
+    assert float(got[3][~inside].abs().max()) == 0.0
+
+
+def test_compatibility_band_is_checked(crop):
+    unary, image, _, matrix = _inputs(crop, batch=1)
+    with pytest.raises(InputError, match="zero outside"):
+        mean_field(unary, image, compatibility=matrix, compatibility_band=1)
+    with pytest.raises(InputError, match="compatibility_band"):
+        mean_field(unary, image, compatibility_band=-1)

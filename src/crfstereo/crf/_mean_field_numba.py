@@ -464,21 +464,69 @@ def _energy_rows_typed(energy, start, stop, local):
     return transposed
 
 
-def band_of(matrix: Tensor, max_width: int = 33) -> np.ndarray | None:
+MAX_BAND = 33  # widest band applied by diagonals (a GEMM is as cheap beyond)
+
+
+def band_of(
+    matrix: Tensor, max_width: int = MAX_BAND, half: int | None = None
+) -> np.ndarray | None:
     """The diagonals ``(K, D)`` of a ``(D, D)`` matrix whose non-zeros lie within ``|i - j| <=
     K // 2`` (``diagonals[o, l] = matrix[l, l + o - K // 2]``, 0 outside), or None when that
-    band is wider than ``max_width`` (a dense GEMM is then cheaper)."""
+    band is wider than ``max_width`` (a dense GEMM is then cheaper). ``half``: take the band
+    ``|i - j| <= half`` as given (entries outside it are left out, not checked)."""
     D = matrix.shape[0]
-    nonzero = torch.nonzero(matrix)
-    half = int((nonzero[:, 0] - nonzero[:, 1]).abs().max()) if nonzero.numel() else 0
-    if 2 * half + 1 > max_width:
-        return None
+    if half is None:
+        nonzero = torch.nonzero(matrix)
+        half = int((nonzero[:, 0] - nonzero[:, 1]).abs().max()) if nonzero.numel() else 0
+        if 2 * half + 1 > max_width:
+            return None
     dense = matrix.detach().cpu().numpy()
     diagonals = np.zeros((2 * half + 1, D), dense.dtype)
     for offset in range(-half, half + 1):
         labels = np.arange(max(0, -offset), min(D, D - offset))
         diagonals[offset + half, labels] = dense[labels, labels + offset]
     return diagonals
+
+
+@njit(cache=True, parallel=True)
+def banded_product(values, diagonals, out):
+    """``out[p, l] = -sum_o diagonals[o, l] * values[p, l + o - K // 2]`` (``(M, D)``): minus
+    the banded matrix (by diagonals, as :func:`banded_softmax`) applied to each row."""
+    M, D = values.shape
+    K = diagonals.shape[0]
+    half = K // 2
+    for block in prange((M + _BLOCK - 1) // _BLOCK):
+        padded = np.zeros(D + 2 * half, values.dtype)
+        for pixel in range(block * _BLOCK, min(M, (block + 1) * _BLOCK)):
+            padded[half : half + D] = values[pixel]
+            target = out[pixel]
+            target[:] = 0.0
+            for offset in range(K):
+                coefficients, shifted = diagonals[offset], padded[offset : offset + D]
+                for label in range(D):
+                    target[label] -= coefficients[label] * shifted[label]
+
+
+@njit(cache=True, parallel=True)
+def banded_outer(left, right, partial):
+    """``partial[block, o, l] = sum_p left[p, l] * right[p, l + o - K // 2]`` over each block's
+    rows (0 where ``l + o - K // 2`` is outside ``[0, D)``): the band of ``left^T right`` by
+    diagonals, in per-block partial sums (``partial`` ``(blocks, K, D)``, summed by the
+    caller: the same order whatever the thread count)."""
+    M, D = left.shape
+    K = partial.shape[1]
+    half = K // 2
+    for block in prange(partial.shape[0]):
+        padded = np.zeros(D + 2 * half, right.dtype)
+        sums = partial[block]
+        sums[:] = 0.0
+        for pixel in range(block * _BLOCK, min(M, (block + 1) * _BLOCK)):
+            padded[half : half + D] = right[pixel]
+            row = left[pixel]
+            for offset in range(K):
+                target, shifted = sums[offset], padded[offset : offset + D]
+                for label in range(D):
+                    target[label] += row[label] * shifted[label]
 
 
 def fused_mean_field(
@@ -738,7 +786,13 @@ class FusedMeanFieldFunction(torch.autograd.Function):
             none, energy.numpy(), no_band, mask, masked, fill, q_first.numpy(), first
         )  # fmt: skip
         marginals = [q_first]
-        total, combined = POOL.take(M, D, dtype=dtype), POOL.take(M, D, dtype=dtype)
+        # a compatibility zero outside |i - j| <= band by construction (the label-difference
+        # prior): applied by its diagonals, fused with the mask and the softmax (no GEMM)
+        diagonals = None
+        if setup.get("band") is not None:
+            diagonals = band_of(matrix.detach().to(dtype), half=setup["band"])
+        total = POOL.take(M, D, dtype=dtype) if diagonals is None else None
+        combined = POOL.take(M, D, dtype=dtype)
         messages: list[Tensor] = []
         reused = POOL.take(K, M, D, dtype=dtype) if setup["recompute"] else None
         mu_t = matrix.detach().t()
@@ -750,10 +804,18 @@ class FusedMeanFieldFunction(torch.autograd.Function):
             combine_messages(current.numpy(), stacked, q, combined.numpy(), unused, False)
             # logits = -(E + M mu^T) (written in the last iteration only), the mask and the
             # softmax in one pass
-            torch.addmm(energy, combined, mu_t, out=total)
             q_next = torch.empty(M, D, dtype=dtype)  # kept for the backward
             out = logits.numpy() if iteration == T - 1 else none
-            banded_softmax(none, total.numpy(), no_band, mask, masked, fill, q_next.numpy(), out)
+            if diagonals is not None:
+                banded_softmax(
+                    combined.numpy(), energy.numpy(), diagonals, mask, masked, fill,
+                    q_next.numpy(), out,
+                )  # fmt: skip
+            else:
+                torch.addmm(energy, combined, mu_t, out=total)
+                banded_softmax(
+                    none, total.numpy(), no_band, mask, masked, fill, q_next.numpy(), out
+                )  # fmt: skip
             marginals.append(q_next)
             if reused is None:
                 messages.append(current)
@@ -778,8 +840,16 @@ class FusedMeanFieldFunction(torch.autograd.Function):
         dtype = marginals[0].dtype
         numba_threads()
         mu = matrix.detach().to(dtype)
+        neg_mu = -mu
         stacked = torch.stack([w.detach().to(dtype).expand(D) for w in weights]).numpy()
         ones = np.ones(D, stacked.dtype)
+        band = setup.get("band")
+        # banded: g_M = -g_l mu by the diagonals of mu^T, and only mu's band differentiated
+        transposed = None if band is None else band_of(mu.t(), half=band)
+        grad_band = None if band is None else np.zeros((2 * band + 1, D), stacked.dtype)
+        partial = None
+        if band is not None:
+            partial = np.empty((-(-M // _BLOCK), 2 * band + 1, D), stacked.dtype)
         grad_matrix = torch.zeros(D, D, dtype=dtype)
         grad_weights = np.zeros((K, D), stacked.dtype)
         grad_message, combined = POOL.take(M, D, dtype=dtype), POOL.take(M, D, dtype=dtype)
@@ -800,7 +870,10 @@ class FusedMeanFieldFunction(torch.autograd.Function):
             softmax_adjoint(marginals[T].numpy(), g_q.numpy(), grad_energy.numpy())
             g_logits += g_q
         for t in range(T - 1, -1, -1):
-            torch.mm(g_logits, mu, out=grad_message).neg_()  # g_M = -g_l mu
+            if transposed is not None:
+                banded_product(g_logits.numpy(), transposed, grad_message.numpy())
+            else:
+                torch.mm(g_logits, neg_mu, out=grad_message)  # g_M = -g_l mu
             if recomputed is None:
                 messages = ctx.messages[t]
             else:
@@ -812,7 +885,11 @@ class FusedMeanFieldFunction(torch.autograd.Function):
                 messages.numpy(), stacked, grad_message.numpy(), combined.numpy(), grad_weights,
                 True,
             )  # fmt: skip
-            grad_matrix.addmm_(g_logits.t(), combined, alpha=-1)  # dmu -= g_l^T M_t
+            if grad_band is not None:  # the band of dmu -= g_l^T M_t
+                banded_outer(g_logits.numpy(), combined.numpy(), partial)
+                grad_band -= partial.sum(axis=0)
+            else:
+                grad_matrix.addmm_(g_logits.t(), combined, alpha=-1)  # dmu -= g_l^T M_t
             # g_q_t = sum_k w_k * (Kt_k^T g_M - c_k g_M), written over g_logits (free now)
             for index, plan in enumerate(plans):
                 _kernel_message(
@@ -822,6 +899,13 @@ class FusedMeanFieldFunction(torch.autograd.Function):
             # the gradient at logits_t (t = 0: q_0 = softmax(-E)), and dE -= it
             softmax_adjoint(marginals[t].numpy(), g_logits.numpy(), grad_energy.numpy())
         POOL.give(grad_message, combined, recomputed, g_logits, *(ctx.messages or []))
+        if grad_band is not None:
+            half = band
+            for offset in range(-half, half + 1):
+                labels = torch.arange(max(0, -offset), min(D, D - offset))
+                grad_matrix[labels, labels + offset] = torch.from_numpy(
+                    grad_band[offset + half, labels.numpy()]
+                )
         ctx.messages = None
         results = [grad_energy, grad_matrix.to(matrix.dtype), None]
         for grad, shape in zip(torch.from_numpy(grad_weights), ctx.weight_shapes, strict=True):

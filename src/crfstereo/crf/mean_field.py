@@ -231,6 +231,7 @@ def mean_field(
     self_connection: bool = False,
     checkpoint: bool | None = None,
     engine: str = "auto",
+    compatibility_band: int | None = None,
 ) -> MeanFieldResult:
     """Mean-field inference of the dense CRF, in energy space (see the module docstring).
 
@@ -267,6 +268,13 @@ def mean_field(
             without gradients, message, compatibility, unary and softmax in a few passes and no
             fresh volumes; with gradients, the whole mean field is one autograd Function whose
             backward is the written-out adjoint (``docs/crf.md``).
+        compatibility_band: ``K``: the ``(D, D)`` compatibility is zero outside ``|i - j| <=
+            K`` by construction, as the label-difference prior's matrix
+            (:class:`~crfstereo.crf.compatibility.ToeplitzCompatibility`, which
+            :class:`MeanFieldCRF` passes): the fused CPU training path then applies it by its
+            ``2 K + 1`` diagonals instead of GEMMs and differentiates only those entries (the
+            others get a zero gradient). Checked: an entry outside the band raises
+            ``InputError``. None (default): every entry is differentiated.
 
     Returns:
         :class:`MeanFieldResult` ``(q, logits)``, both ``(B, D, H, W)``.
@@ -305,6 +313,20 @@ def mean_field(
             return apply_compatibility(message, matrix)
     else:
         transform = compatibility
+    if compatibility_band is not None:
+        if matrix is None or isinstance(compatibility_band, bool) or compatibility_band < 0:
+            raise InputError(
+                "expected compatibility_band >= 0 with a (D, D) compatibility tensor, got "
+                f"{compatibility_band!r} with {type(compatibility).__name__}"
+            )
+        outside = torch.triu(matrix, compatibility_band + 1) + torch.tril(
+            matrix, -compatibility_band - 1
+        )
+        if bool(outside.detach().ne(0).any()):
+            raise InputError(
+                f"expected a compatibility that is zero outside |i - j| <= {compatibility_band} "
+                "(compatibility_band); fix by passing compatibility_band=None"
+            )
 
     weight_appearance = _label_weight(kernel_weights[0], D, unary, "w1 (appearance weight)")
     weight_smoothness = _label_weight(kernel_weights[1], D, unary, "w2 (smoothness weight)")
@@ -365,6 +387,10 @@ def mean_field(
             "num_iterations": num_iterations,
             "fill": fill,
             "recompute": bool(checkpoint),
+            # by diagonals where the band is narrow (else the GEMMs are as cheap)
+            "band": compatibility_band
+            if compatibility_band is not None and 2 * compatibility_band + 1 <= fused.MAX_BAND
+            else None,
         }
         q, logits = fused.FusedMeanFieldFunction.apply(
             energy.reshape(M, D).contiguous(), matrix, setup, *[w for _, w in kernels]
@@ -545,6 +571,11 @@ class MeanFieldCRF(nn.Module):
             # compatibility with the unary and the softmax: in inference (banded for the
             # label-difference prior) and in CPU training (the fused autograd Function)
             compatibility = self.compatibility.as_matrix(self.num_labels).to(dtype)
+        band = None
+        if isinstance(self.compatibility, ToeplitzCompatibility) and isinstance(
+            compatibility, Tensor
+        ):
+            band = self.compatibility.max_offset  # its matrix is zero outside the band
 
         return mean_field(
             -self.unary_scale.to(dtype) * similarity,
@@ -560,4 +591,5 @@ class MeanFieldCRF(nn.Module):
             spatial_filter=config.spatial_filter,
             normalization=config.normalization,
             engine=config.engine,
+            compatibility_band=band,
         )
