@@ -14,9 +14,15 @@ about 1 MB each):
    intermediate volume exists: ``message += w2 * (...)`` (:func:`separable_message`);
 3. compatibility, unary, mask and softmax in one pass per pixel when ``mu`` is banded, as the
    paper's and the label-difference priors are (:func:`banded_softmax`: the logits written
-   over the message, ``q`` from them while the row is in cache, with a polynomial ``exp`` that
-   LLVM vectorises, as fast as torch's; Numba's ``np.exp`` calls a scalar ``expf``, 4x slower);
-   a dense ``mu`` is one GEMM, then ``torch.softmax``.
+   over the message in the last iteration only, ``q`` from them while the row is in cache,
+   with a polynomial ``exp`` that LLVM vectorises, as fast as torch's; Numba's ``np.exp`` calls
+   a scalar ``expf``, 4x slower); a dense ``mu`` is one GEMM, then ``torch.softmax``.
+
+In training, a compatibility banded by construction (``mean_field(compatibility_band=K)``, the
+label-difference prior) is applied by its diagonals in the forward and the backward
+(:func:`banded_softmax`, :func:`banded_product`, :func:`banded_outer`) instead of GEMMs, and
+the kept messages and scratch volumes come from :data:`POOL` (:class:`BufferPool`), so that a
+training step does not write fresh pages for them.
 
 Every kernel computes exactly what the PyTorch path computes, in another summation order
 (and, for the softmax, with an ``exp`` of max relative error 0.85 eps in float32, 2.1 in float64).

@@ -273,8 +273,9 @@ def mean_field(
             (:class:`~crfstereo.crf.compatibility.ToeplitzCompatibility`, which
             :class:`MeanFieldCRF` passes): the fused CPU training path then applies it by its
             ``2 K + 1`` diagonals instead of GEMMs and differentiates only those entries (the
-            others get a zero gradient). Checked: an entry outside the band raises
-            ``InputError``. None (default): every entry is differentiated.
+            others get a zero gradient there, which the prior's matrix discards anyway; the
+            other paths differentiate every entry). Checked: an entry outside the band raises
+            ``InputError``. None (default): every entry is differentiated everywhere.
 
     Returns:
         :class:`MeanFieldResult` ``(q, logits)``, both ``(B, D, H, W)``.
