@@ -567,7 +567,6 @@ def fused_mean_field(
     q = torch.empty(M, D, dtype=dtype)
     logits = torch.empty(M, D, dtype=dtype)
     numba_threads()
-    mask_tensor = torch.from_numpy(mask) if masked else None
     q_np = q.numpy()
     # q0 = softmax(-U) (masked): the fused kernel with no diagonals
     no_band = np.zeros((0, D), flat_energy.dtype)
@@ -583,6 +582,7 @@ def fused_mean_field(
     ]
     message = logits  # the logits of one iteration become the next one's message buffer
     spare = None if band is not None else torch.empty_like(logits)  # the GEMM's output
+    identity = np.ones((1, D), flat_energy.dtype)  # the band of I: logits = -U - spare
     for iteration in range(num_iterations):
         message_np = message.numpy()
         for index, (plan, label_weight) in enumerate(zip(plans, label_weights, strict=True)):
@@ -592,14 +592,13 @@ def fused_mean_field(
             out = message_np if iteration == num_iterations - 1 else none
             banded_softmax(message_np, flat_energy, band, mask, masked, fill, q_np, out)
         else:
-            # -U - message mu^T as one GEMM into the spare buffer, then the mask
-            torch.addmm(
-                pixel_major.reshape(M, D), message, matrix.t(), beta=-1, alpha=-1, out=spare
-            )
+            # message mu^T as one GEMM into the spare buffer, then -U - it, the mask and the
+            # softmax in one pass (the logits written over the spare in the last iteration)
+            torch.mm(message, matrix.t(), out=spare)
+            spare_np = spare.numpy()
+            out = spare_np if iteration == num_iterations - 1 else none
+            banded_softmax(spare_np, flat_energy, identity, mask, masked, fill, q_np, out)
             message, spare = spare, message
-            if masked:
-                message.masked_fill_(mask_tensor, fill)
-            torch.softmax(message, dim=-1, out=q)
     return q.reshape(B, N, D), message.reshape(B, N, D)
 
 
@@ -798,6 +797,7 @@ class FusedMeanFieldFunction(torch.autograd.Function):
         if setup.get("band") is not None:
             diagonals = band_of(matrix.detach().to(dtype), half=setup["band"])
         total = POOL.take(M, D, dtype=dtype) if diagonals is None else None
+        identity = np.ones((1, D), ones.dtype)  # the band of I: logits = -E - total
         combined = POOL.take(M, D, dtype=dtype)
         messages: list[Tensor] = []
         reused = POOL.take(K, M, D, dtype=dtype) if setup["recompute"] else None
@@ -817,10 +817,11 @@ class FusedMeanFieldFunction(torch.autograd.Function):
                     combined.numpy(), energy.numpy(), diagonals, mask, masked, fill,
                     q_next.numpy(), out,
                 )  # fmt: skip
-            else:
-                torch.addmm(energy, combined, mu_t, out=total)
+            else:  # M mu^T by a GEMM, then -(E + it), the mask and the softmax in one pass
+                torch.mm(combined, mu_t, out=total)
                 banded_softmax(
-                    none, total.numpy(), no_band, mask, masked, fill, q_next.numpy(), out
+                    total.numpy(), energy.numpy(), identity, mask, masked, fill,
+                    q_next.numpy(), out,
                 )  # fmt: skip
             marginals.append(q_next)
             if reused is None:
