@@ -55,6 +55,26 @@ def load_module(path: Path, name: str):
     return module
 
 
+def add_comparison_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of a benchmark that times this checkout's kernels against another version's
+    on the lattice of one image resized to H x W."""
+    parser.add_argument("--old-module", type=Path, required=True, help="the version to compare")
+    parser.add_argument("--image", required=True, help="image path (the lattice's features)")
+    parser.add_argument("--height", type=int, default=375, help="resized height (375)")
+    parser.add_argument("--width", type=int, default=1242, help="resized width (1242)")
+    parser.add_argument("--repeats", type=int, default=5, help="timed rounds (5)")
+
+
+def comparison_record(record: dict, args: argparse.Namespace, labels: int, torch) -> dict:
+    """``record`` with the comparison's module, size and environment."""
+    record.update(
+        old_module=str(args.old_module),
+        size={"height": args.height, "width": args.width, "labels": labels},
+        environment=environment(torch, torch.device("cpu")),
+    )
+    return record
+
+
 def run_benchmark(
     parser: argparse.ArgumentParser, worker: Callable[[argparse.Namespace], dict], script: str
 ) -> None:

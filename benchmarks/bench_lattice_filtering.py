@@ -23,9 +23,8 @@ import argparse
 import copy
 import statistics
 import time
-from pathlib import Path
 
-from _common import environment, load_module, run_benchmark
+from _common import add_comparison_arguments, comparison_record, load_module, run_benchmark
 
 
 def _worker(args: argparse.Namespace) -> dict:
@@ -93,21 +92,12 @@ def _worker(args: argparse.Namespace) -> dict:
                 "max_relative_difference": float(np.abs(outs["new"] - outs["old"]).max()) / scale,
             }
             del versions, old_lattice, new_lattice, outs
-    record.update(
-        old_module=str(args.old_module),
-        size={"height": H, "width": W, "labels": D},
-        environment=environment(torch, torch.device("cpu")),
-    )
-    return record
+    return comparison_record(record, args, D, torch)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--old-module", type=Path, required=True, help="the version to compare")
-    parser.add_argument("--image", required=True, help="image path (the lattice's features)")
-    parser.add_argument("--height", type=int, default=375, help="resized height (375)")
-    parser.add_argument("--width", type=int, default=1242, help="resized width (1242)")
-    parser.add_argument("--repeats", type=int, default=5, help="timed rounds (5)")
+    add_comparison_arguments(parser)
     run_benchmark(parser, _worker, __file__)
 
 

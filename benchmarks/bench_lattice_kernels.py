@@ -20,9 +20,8 @@ import argparse
 import inspect
 import statistics
 import time
-from pathlib import Path
 
-from _common import environment, load_module, run_benchmark
+from _common import add_comparison_arguments, comparison_record, load_module, run_benchmark
 
 
 def _run(module, part: str, lattice, buffers, out, inputs) -> None:
@@ -116,21 +115,12 @@ def _worker(args: argparse.Namespace) -> dict:
             "slice": bool(np.array_equal(outs["o"], outs["n"])),
         }
         record["cases"][name] = case
-    record.update(
-        old_module=str(args.old_module),
-        size={"height": H, "width": W, "labels": D},
-        environment=environment(torch, torch.device("cpu")),
-    )
-    return record
+    return comparison_record(record, args, D, torch)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--old-module", type=Path, required=True, help="the version to compare")
-    parser.add_argument("--image", required=True, help="image path (the lattice's features)")
-    parser.add_argument("--height", type=int, default=375)
-    parser.add_argument("--width", type=int, default=1242)
-    parser.add_argument("--repeats", type=int, default=5)
+    add_comparison_arguments(parser)
     run_benchmark(parser, _worker, __file__)
 
 

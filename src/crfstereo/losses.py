@@ -114,6 +114,14 @@ def cross_entropy_loss(
     return _mean(-_picked(log_probabilities, mask, target), log_probabilities)
 
 
+def _split_bins(target: torch.Tensor, num_labels: int):
+    """PL's target for ground truths ``target`` ``(N,)`` in ``[0, D - 1]``: the bins ``lower``,
+    ``upper = lower + 1`` (both clamped to ``D - 1``) and the weight ``fraction`` of ``upper``."""
+    lower = target.floor().long().clamp(max=num_labels - 1)
+    upper = (lower + 1).clamp(max=num_labels - 1)
+    return lower, upper, (target - lower.to(target.dtype)).clamp(0, 1)
+
+
 def piecewise_linear_loss(
     log_probabilities: torch.Tensor,
     disparity: torch.Tensor,
@@ -128,10 +136,7 @@ def piecewise_linear_loss(
     _check(log_probabilities, disparity, valid_mask)
     D = log_probabilities.shape[1]
     mask = training_mask(disparity, valid_mask, D, match_mask)
-    target = disparity[mask]
-    lower = target.floor().long().clamp(max=D - 1)
-    upper = (lower + 1).clamp(max=D - 1)
-    fraction = (target - lower.to(target.dtype)).clamp(0, 1)
+    lower, upper, fraction = _split_bins(disparity[mask], D)
     log_lower = _picked(log_probabilities, mask, lower)
     log_upper = _picked(log_probabilities, mask, upper)
     # At d_gt = D - 1 exactly, fraction is 0 and both bins are the last one.
@@ -309,10 +314,8 @@ def disparity_distribution_loss_from_logits(
     if kind == "ce":
         lower = target.round().long()
         upper, fraction = lower, torch.zeros_like(target)
-    else:  # as piecewise_linear_loss
-        lower = target.floor().long().clamp(max=D - 1)
-        upper = (lower + 1).clamp(max=D - 1)
-        fraction = (target - lower.to(target.dtype)).clamp(0, 1)
+    else:
+        lower, upper, fraction = _split_bins(target, D)
     rows = logits.permute(0, 2, 3, 1).reshape(B * H * W, D)  # a view for pixel-major logits
     if not rows.is_contiguous():
         rows = rows.contiguous()
