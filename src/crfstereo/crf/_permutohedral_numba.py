@@ -352,12 +352,15 @@ def blur_step(source, neighbours, direction, half, other, out):
                         value = _get(ahead, channel) + _get(behind, channel)
                         step = _get(centre, channel) + half * value
                         _put(target, channel, half * (step + _get(average, channel)))
-                else:
+                elif forward >= 0 or backward >= 0:
                     side = source[max(forward, backward)]
-                    present = half if forward >= 0 or backward >= 0 else half * 0
                     for channel in range(c):
-                        step = _get(centre, channel) + present * _get(side, channel)
+                        step = _get(centre, channel) + half * _get(side, channel)
                         _put(target, channel, half * (step + _get(average, channel)))
+                else:
+                    for channel in range(c):
+                        step = _get(centre, channel) + _get(average, channel)
+                        _put(target, channel, half * step)
             elif forward >= 0 and backward >= 0:
                 ahead, behind = source[forward], source[backward]
                 for channel in range(c):
