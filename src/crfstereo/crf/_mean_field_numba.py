@@ -16,7 +16,8 @@ about 1 MB each):
    paper's and the label-difference priors are (:func:`banded_softmax`: the logits written
    over the message in the last iteration only, ``q`` from them while the row is in cache,
    with a polynomial ``exp`` that LLVM vectorises, as fast as torch's; Numba's ``np.exp`` calls
-   a scalar ``expf``, 4x slower); a dense ``mu`` is one GEMM, then ``torch.softmax``.
+   a scalar ``expf``, 4x slower); a dense ``mu`` is one GEMM (``M mu^T``), then the same pass
+   with the identity as its band (``-U - M mu^T``, the mask, the softmax).
 
 In training, a compatibility banded by construction (``mean_field(compatibility_band=K)``, the
 label-difference prior) is applied by its diagonals in the forward and the backward
@@ -470,7 +471,7 @@ def _energy_rows_typed(energy, start, stop, local):
     return transposed
 
 
-MAX_BAND = 33  # widest band applied by diagonals (a GEMM is as cheap beyond)
+MAX_BAND = 33  # widest band applied by diagonals; wider ones take the dense GEMM
 
 
 def band_of(

@@ -388,7 +388,7 @@ def mean_field(
             "num_iterations": num_iterations,
             "fill": fill,
             "recompute": bool(checkpoint),
-            # by diagonals where the band is narrow (else the GEMMs are as cheap)
+            # by diagonals where the band is narrow (else the dense GEMMs)
             "band": compatibility_band
             if compatibility_band is not None and 2 * compatibility_band + 1 <= fused.MAX_BAND
             else None,
