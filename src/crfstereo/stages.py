@@ -16,6 +16,7 @@ import torch
 from torch import nn
 
 from crfstereo.cost.classical import census_cost
+from crfstereo.crf.mean_field import cost_from_logits
 from crfstereo.postprocess.subpixel import subpixel_enhancement
 from crfstereo.readout import SUBPIXEL_METHODS, refine_subpixel, winner_take_all
 
@@ -151,11 +152,8 @@ class CRFRegularizer(nn.Module):
 
     def _regularize(self, cost: torch.Tensor, image: torch.Tensor, mask: torch.Tensor):
         result = self.crf(-cost, image, mask)
-        log_q = torch.log_softmax(result.logits, dim=1)
-        q = log_q.exp().contiguous()
-        if self.output == "negative_q":
-            return -q, q
-        return (-log_q).clamp(max=69.0).contiguous(), q  # 69 ≈ -log(1e-30)
+        # 69 ≈ -log(1e-30); one fused pass on the CPU
+        return cost_from_logits(result.logits, output=self.output, clamp=69.0)
 
     def forward(self, volume: CostVolume, left: torch.Tensor, right: torch.Tensor) -> CostVolume:
         cost, q = self._regularize(volume.cost, left, volume.match_mask)

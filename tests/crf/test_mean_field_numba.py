@@ -245,3 +245,26 @@ def test_compatibility_band_is_checked(crop):
         mean_field(unary, image, compatibility=matrix, compatibility_band=1)
     with pytest.raises(InputError, match="compatibility_band"):
         mean_field(unary, image, compatibility_band=-1)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("output", ["negative_log_q", "negative_q"])
+def test_cost_from_logits_fused_equals_the_composite(monkeypatch, dtype, output):
+    from crfstereo import runtime
+    from crfstereo.crf.mean_field import cost_from_logits
+
+    torch.manual_seed(5)
+    B, D, H, W = 2, 37, 5, 300  # pixel blocks of 256 and a remainder, two images
+    logits = (torch.randn(B, H, W, D, dtype=dtype) * 30).permute(0, 3, 1, 2)  # pixel-major
+    logits[0, :5, 0, 0] = -1e9  # masked labels
+    logits[1, :, 1, 1] = 0.0  # a uniform row
+    cost, q = cost_from_logits(logits, output=output, clamp=69.0)
+    assert cost.is_contiguous() and q.is_contiguous()
+    monkeypatch.setattr(runtime, "numba_available", lambda: False)
+    expected_cost, expected_q = cost_from_logits(logits, output=output, clamp=69.0)
+    tolerance = 1e-12 if dtype == torch.float64 else 2e-6
+    assert float((q - expected_q).abs().max()) <= tolerance
+    assert float((cost - expected_cost).abs().max()) <= tolerance * 69
+    assert float(cost.max()) <= 69.0 if output == "negative_log_q" else float(cost.max()) <= 0
+    with pytest.raises(InputError, match="output"):
+        cost_from_logits(logits, output="q")

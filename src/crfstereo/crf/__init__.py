@@ -19,6 +19,7 @@ from crfstereo.crf.mean_field import (
     MeanFieldCRF,
     MeanFieldResult,
     appearance_features,
+    cost_from_logits,
     mean_field,
     smoothness_features,
 )
@@ -42,6 +43,7 @@ __all__ = [
     "build_gaussian_filter",
     "gaussian_filter",
     "mean_field",
+    "cost_from_logits",
     "paper_compatibility",
     "paper_compatibility_prior",
     "permutohedral_filter",

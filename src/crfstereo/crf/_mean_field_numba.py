@@ -440,6 +440,42 @@ def banded_softmax(message, energy, diagonals, invalid, masked, fill, q, logits)
             _softmax_row(target, q[pixel])
 
 
+@njit(cache=True, parallel=True)
+def marginal_volumes(logits, images, clamp, negate_q, cost, q):
+    """From the pixel-major logits ``(M, D)`` (``M = images * N``), in one pass: ``q =
+    softmax(logits)`` and ``cost = min(-log q, clamp)`` (or ``-q`` when ``negate_q``), both
+    written label-major ``(images, D, N)`` (the pipeline's NCHW volumes)."""
+    M, D = logits.shape
+    N = M // images
+    blocks = (N + _BLOCK - 1) // _BLOCK
+    for task in prange(images * blocks):
+        image, first = task // blocks, (task % blocks) * _BLOCK
+        count = min(N, first + _BLOCK) - first
+        local_cost = np.empty((_BLOCK, D), logits.dtype)
+        local_q = np.empty((_BLOCK, D), logits.dtype)
+        for i in range(count):
+            row = logits[image * N + first + i]
+            peak = _row_max(row)
+            target = local_q[i]
+            for label in range(D):
+                target[label] = _exp(row[label] - peak)
+            total = _row_sum(target)  # >= 1 (the peak's own term)
+            normaliser, inverse = peak + math.log(total), _reciprocal(total)
+            costs = local_cost[i]
+            for label in range(D):
+                target[label] *= inverse
+                if negate_q:
+                    costs[label] = -target[label]
+                else:
+                    value = normaliser - row[label]
+                    costs[label] = value if value < clamp else clamp
+        for label in range(D):  # contiguous runs of pixels per label
+            cost_row, q_row = cost[image, label], q[image, label]
+            for i in range(count):
+                cost_row[first + i] = local_cost[i, label]
+                q_row[first + i] = local_q[i, label]
+
+
 def _energy_rows(energy, start, stop, local):
     """The unary energy of pixels ``start ... stop - 1`` as ``(stop - start, D)`` rows: a view
     of a pixel-major ``(M, D)`` energy, or a label-major ``(B, D, N)`` one's block transposed

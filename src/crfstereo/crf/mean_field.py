@@ -444,6 +444,57 @@ def mean_field(
     return MeanFieldResult(q, logits)
 
 
+def cost_from_logits(
+    logits: Tensor, *, output: str = "negative_log_q", clamp: float = 69.0
+) -> tuple[Tensor, Tensor]:
+    """``(cost, q)`` from a CRF's logits ``(B, D, H, W)``: ``q = softmax`` over the labels and
+    ``cost = min(-log q, clamp)`` (``output="negative_log_q"``) or ``-q``
+    (``"negative_q"``), both ``(B, D, H, W)`` contiguous.
+
+    On the CPU without autograd, for float32 / float64 logits that are pixel-major in memory
+    (as :func:`mean_field` returns them), one Numba pass
+    (``_mean_field_numba.marginal_volumes``) replaces ``log_softmax``, ``exp``, the negation,
+    the clamp and two layout copies; otherwise that composite runs (the reference; equal to
+    float rounding, tests/crf/test_mean_field_numba.py).
+    """
+    if output not in ("negative_log_q", "negative_q"):
+        raise InputError(f"expected output 'negative_log_q' or 'negative_q', got {output!r}")
+    from crfstereo.runtime import numba_available
+
+    B, D, H, W = logits.shape
+    rows = logits.permute(0, 2, 3, 1)
+    if (
+        logits.device.type == "cpu"
+        and logits.dtype in (torch.float32, torch.float64)
+        and not (torch.is_grad_enabled() and logits.requires_grad)
+        and rows.is_contiguous()
+        and numba_available()
+    ):
+        from crfstereo.crf._mean_field_numba import marginal_volumes
+        from crfstereo.runtime import numba_threads
+
+        numba_threads()
+        cost = torch.empty(B, D, H, W, dtype=logits.dtype)
+        q = torch.empty_like(cost)
+        flat = rows.detach().reshape(B * H * W, D).numpy()
+        bound = flat.dtype.type(clamp)
+        negate = output == "negative_q"
+        marginal_volumes(
+            flat,
+            B,
+            bound,
+            negate,
+            cost.reshape(B, D, H * W).numpy(),
+            q.reshape(B, D, H * W).numpy(),
+        )
+        return cost, q
+    log_q = torch.log_softmax(logits, dim=1)
+    q = log_q.exp().contiguous()
+    if output == "negative_q":
+        return -q, q
+    return (-log_q).clamp(max=clamp).contiguous(), q
+
+
 @dataclass(frozen=True)
 class MeanFieldConfig:
     """Settings of :class:`MeanFieldCRF` (saved inside checkpoints).
