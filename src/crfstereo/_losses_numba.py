@@ -19,30 +19,20 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from crfstereo.crf._mean_field_numba import _exp, _row_max, _row_sum
+from crfstereo.crf._mean_field_numba import _exp, _softmax_row
 
 __all__ = ["distribution_loss_forward", "distribution_loss_backward"]
 
 _BLOCK = 256  # pixels per parallel task
 
 
-@njit(cache=True, inline="always")
-def _log_normaliser(row, peak, scratch):
-    # lse(row) for peak = max(row), with scratch (D,) = exp(row - peak)
-    for label in range(row.shape[0]):
-        scratch[label] = _exp(row[label] - peak)
-    return peak + math.log(_row_sum(scratch))
-
-
 @njit(cache=True, fastmath={"contract"})
-def _entropy(row, scratch, normaliser, peak):
-    # H = -sum q log q with q = scratch * exp(peak - normaliser) (0 log 0 = 0)
-    scale = _exp(peak - normaliser)
+def _entropy(row, q, normaliser):
+    # H = -sum q log q, log q = row - normaliser (0 log 0 = 0)
     total = 0.0
     for label in range(row.shape[0]):
-        q = scratch[label] * scale
-        if q > 0:
-            total -= q * (row[label] - normaliser)
+        if q[label] > 0:
+            total -= q[label] * (row[label] - normaliser)
     return total
 
 
@@ -63,9 +53,9 @@ def distribution_loss_forward(
         total = 0.0
         for index in range(block * _BLOCK, min(S, (block + 1) * _BLOCK)):
             row = logits[pixels[index]]
-            peak = _row_max(row)
-            lse = _log_normaliser(row, peak, scratch)
-            h = _entropy(row, scratch, lse, peak)
+            peak, exp_sum = _softmax_row(row, scratch)  # scratch = q
+            lse = peak + math.log(exp_sum)
+            h = _entropy(row, scratch, lse)
             f = fraction[index]
             picked = (1 - f) * (row[lower[index]] - lse) + f * (row[upper[index]] - lse)
             normaliser[index] = lse

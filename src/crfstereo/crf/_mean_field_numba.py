@@ -399,11 +399,15 @@ def _exp_shifted(row, shift, out):
 
 @njit(cache=True, inline="always")
 def _softmax_row(logits, out):
-    """``out = softmax(logits)`` for one ``(D,)`` row."""
-    _exp_shifted(logits, _row_max(logits), out)
-    inverse = _reciprocal(_row_sum(out))  # the sum is >= 1 (the peak's own term): finite
+    """``out = softmax(logits)`` for one ``(D,)`` row; returns ``(peak, total)``, the row's
+    largest entry and ``sum exp(logits - peak)``, so that ``log sum exp = peak + log(total)``."""
+    peak = _row_max(logits)
+    _exp_shifted(logits, peak, out)
+    total = _row_sum(out)  # >= 1 (the peak's own term): finite
+    inverse = _reciprocal(total)
     for label in range(logits.shape[0]):
         out[label] *= inverse
+    return peak, total
 
 
 @njit(cache=True, parallel=True)
@@ -454,16 +458,10 @@ def marginal_volumes(logits, images, clamp, negate_q, cost, q):
         local_cost = np.empty((_BLOCK, D), logits.dtype)
         local_q = np.empty((_BLOCK, D), logits.dtype)
         for i in range(count):
-            row = logits[image * N + first + i]
-            peak = _row_max(row)
-            target = local_q[i]
+            row, target, costs = logits[image * N + first + i], local_q[i], local_cost[i]
+            peak, total = _softmax_row(row, target)
+            normaliser = peak + math.log(total)
             for label in range(D):
-                target[label] = _exp(row[label] - peak)
-            total = _row_sum(target)  # >= 1 (the peak's own term)
-            normaliser, inverse = peak + math.log(total), _reciprocal(total)
-            costs = local_cost[i]
-            for label in range(D):
-                target[label] *= inverse
                 if negate_q:
                     costs[label] = -target[label]
                 else:
