@@ -570,6 +570,19 @@ def banded_outer(left, right, partial):
                     target[label] += row[label] * shifted[label]
 
 
+def _compatibility_softmax(message, energy, diagonals, mu_t, spare, mask, masked, fill, q, logits):
+    """``q = softmax(-energy - message mu^T)`` with the mask, the logits into ``logits`` (NumPy
+    ``(M, D)``, or ``(0, D)``: none), for ``message`` ``(M, D)`` (a tensor): by ``mu``'s
+    ``diagonals`` in one pass when given, else ``message mu^T`` by one GEMM into ``spare`` and
+    the same pass with the identity as its band."""
+    if diagonals is not None:
+        banded_softmax(message.numpy(), energy, diagonals, mask, masked, fill, q, logits)
+    else:
+        torch.mm(message, mu_t, out=spare)
+        identity = np.ones((1, q.shape[1]), q.dtype)
+        banded_softmax(spare.numpy(), energy, identity, mask, masked, fill, q, logits)
+
+
 def fused_mean_field(
     unary: Tensor,
     invalid: Tensor | None,
@@ -603,11 +616,11 @@ def fused_mean_field(
     logits = torch.empty(M, D, dtype=dtype)
     numba_threads()
     q_np = q.numpy()
-    # q0 = softmax(-U) (masked): the fused kernel with no diagonals
-    no_band = np.zeros((0, D), flat_energy.dtype)
-    none = np.zeros((0, D), flat_energy.dtype)  # "write no logits"
-    first_logits = logits.numpy() if num_iterations == 0 else none
-    banded_softmax(logits.numpy(), flat_energy, no_band, mask, masked, fill, q_np, first_logits)
+    # q0 = softmax(-U) (masked): the fused kernel with no diagonals; an array of no rows also
+    # means "write no logits"
+    empty = np.zeros((0, D), flat_energy.dtype)
+    first_logits = logits.numpy() if num_iterations == 0 else empty
+    banded_softmax(logits.numpy(), flat_energy, empty, mask, masked, fill, q_np, first_logits)
     band = band_of(matrix)
     if band is not None:
         band = band.astype(flat_energy.dtype)
@@ -617,22 +630,18 @@ def fused_mean_field(
     ]
     message = logits  # the logits of one iteration become the next one's message buffer
     spare = None if band is not None else torch.empty_like(logits)  # the GEMM's output
-    identity = np.ones((1, D), flat_energy.dtype)  # the band of I: logits = -U - spare
     for iteration in range(num_iterations):
         message_np = message.numpy()
         for index, (plan, label_weight) in enumerate(zip(plans, label_weights, strict=True)):
             _kernel_message(plan, q_np, message_np, label_weight, accumulate=index > 0)
-        if band is not None:
-            # the logits over the message, in the last iteration only (the result)
-            out = message_np if iteration == num_iterations - 1 else none
-            banded_softmax(message_np, flat_energy, band, mask, masked, fill, q_np, out)
-        else:
-            # message mu^T as one GEMM into the spare buffer, then -U - it, the mask and the
-            # softmax in one pass (the logits written over the spare in the last iteration)
-            torch.mm(message, matrix.t(), out=spare)
-            spare_np = spare.numpy()
-            out = spare_np if iteration == num_iterations - 1 else none
-            banded_softmax(spare_np, flat_energy, identity, mask, masked, fill, q_np, out)
+        # the logits in the last iteration only (the result): over the message when banded,
+        # over the GEMM's output otherwise (which then becomes the message buffer)
+        result = message if band is not None else spare
+        out = result.numpy() if iteration == num_iterations - 1 else empty
+        _compatibility_softmax(
+            message, flat_energy, band, matrix.t(), spare, mask, masked, fill, q_np, out
+        )
+        if band is None:
             message, spare = spare, message
     return q.reshape(B, N, D), message.reshape(B, N, D)
 
@@ -817,14 +826,11 @@ class FusedMeanFieldFunction(torch.autograd.Function):
         unused = np.zeros((K, D), ones.dtype)
         masked = invalid is not None
         mask = invalid.numpy() if masked else np.zeros((1, D), np.bool_)
-        no_band = np.zeros((0, D), ones.dtype)
+        empty = np.zeros((0, D), ones.dtype)  # no diagonals; "write no logits"
         logits, q_first = torch.empty(M, D, dtype=dtype), torch.empty(M, D, dtype=dtype)
         T = setup["num_iterations"]
-        none = no_band  # (0, D): "write no logits" (only the last ones are returned)
-        first = logits.numpy() if T == 0 else none
-        banded_softmax(
-            none, energy.numpy(), no_band, mask, masked, fill, q_first.numpy(), first
-        )  # fmt: skip
+        first = logits.numpy() if T == 0 else empty  # only the last logits are returned
+        banded_softmax(empty, energy.numpy(), empty, mask, masked, fill, q_first.numpy(), first)
         marginals = [q_first]
         # a compatibility zero outside |i - j| <= band by construction (the label-difference
         # prior): applied by its diagonals, fused with the mask and the softmax (no GEMM)
@@ -832,7 +838,6 @@ class FusedMeanFieldFunction(torch.autograd.Function):
         if setup.get("band") is not None:
             diagonals = band_of(matrix.detach().to(dtype), half=setup["band"])
         total = POOL.take(M, D, dtype=dtype) if diagonals is None else None
-        identity = np.ones((1, D), ones.dtype)  # the band of I: logits = -E - total
         combined = POOL.take(M, D, dtype=dtype)
         messages: list[Tensor] = []
         reused = POOL.take(K, M, D, dtype=dtype) if setup["recompute"] else None
@@ -843,21 +848,13 @@ class FusedMeanFieldFunction(torch.autograd.Function):
             for plan, buffer in zip(plans, current.numpy(), strict=True):
                 _kernel_message(plan, q, buffer, ones, accumulate=False)
             combine_messages(current.numpy(), stacked, q, combined.numpy(), unused, False)
-            # logits = -(E + M mu^T) (written in the last iteration only), the mask and the
-            # softmax in one pass
+            # logits = -(E + M mu^T) (written in the last iteration only), mask and softmax
             q_next = torch.empty(M, D, dtype=dtype)  # kept for the backward
-            out = logits.numpy() if iteration == T - 1 else none
-            if diagonals is not None:
-                banded_softmax(
-                    combined.numpy(), energy.numpy(), diagonals, mask, masked, fill,
-                    q_next.numpy(), out,
-                )  # fmt: skip
-            else:  # M mu^T by a GEMM, then -(E + it), the mask and the softmax in one pass
-                torch.mm(combined, mu_t, out=total)
-                banded_softmax(
-                    total.numpy(), energy.numpy(), identity, mask, masked, fill,
-                    q_next.numpy(), out,
-                )  # fmt: skip
+            out = logits.numpy() if iteration == T - 1 else empty
+            _compatibility_softmax(
+                combined, energy.numpy(), diagonals, mu_t, total, mask, masked, fill,
+                q_next.numpy(), out,
+            )  # fmt: skip
             marginals.append(q_next)
             if reused is None:
                 messages.append(current)
