@@ -3,14 +3,15 @@
     python benchmarks/bench_train_step.py [--height 256 --width 512 --labels 228]
         [--stage crf|joint] [--compatibility full|toeplitz] [--repeats 3] [--threads N]
         [--device cpu|cuda] [--engine auto|numba|torch] [--loss-engine auto|numba|torch]
-        [--reuse-memory] [--output result.json]
+        [--ab band|pool|loss] [--reuse-memory] [--output result.json]
 
 A step is forward (descriptors, cost volume, 5 mean-field iterations), the PL loss with the
 entropy penalty, backward and an Adagrad update, exactly as ``crfstereo train`` runs it
 (``crf``: MC-CNN frozen, the paper's stage 1; ``joint``: both). The input is a synthetic pair
 with real occlusions and ground truth, so the appearance lattice is that of a textured scene.
 The measurement runs in a fresh subprocess: its peak resident memory (``VmHWM``) belongs to
-this work alone. Times are medians over ``--repeats`` steps after one warm-up step; threads,
+this work alone. Times are medians over ``--repeats`` steps after one warm-up step (its time,
+``warmup_step_s``, includes loading or compiling the Numba kernels); threads,
 versions and the load average are recorded. After timing: the loss is finite, every trainable
 parameter got a finite gradient, and the step changed the CRF parameters.
 """
@@ -28,6 +29,38 @@ from _common import (
     run_benchmark,
     status_kib,
 )
+
+_CHANGES = ("band", "pool", "loss")
+
+
+def _alternate(args: argparse.Namespace, step) -> dict:
+    """``--repeats`` rounds of (change off, change on): per setting an untimed step (it settles
+    the pool or the caches), then a timed one; medians and their ratio. Off: ``band`` the dense
+    GEMMs (no band counts as narrow), ``pool`` a pool that keeps nothing, ``loss`` the composite
+    loss."""
+    from crfstereo.crf import _mean_field_numba as fused
+
+    defaults = (fused.MAX_BAND, fused.POOL.limit_bytes, args.loss_engine)
+
+    def switch(on: bool) -> None:
+        widest, limit, engine = defaults
+        if args.ab == "band":
+            fused.MAX_BAND = widest if on else 0
+        elif args.ab == "pool":
+            fused.POOL.clear()
+            fused.POOL.limit_bytes = limit if on else 0
+        else:
+            args.loss_engine = engine if on else "torch"
+
+    times = {"off_step_s": [], "on_step_s": []}
+    for _ in range(args.repeats):
+        for key, on in (("off_step_s", False), ("on_step_s", True)):
+            switch(on)
+            step()
+            times[key].append(step()[1]["step_s"])
+    switch(True)
+    off, on = (statistics.median(times[key]) for key in ("off_step_s", "on_step_s"))
+    return {"change": args.ab, **times, "on_over_off": on / off}
 
 
 def _worker(args: argparse.Namespace) -> dict:
@@ -85,7 +118,10 @@ def _worker(args: argparse.Namespace) -> dict:
     rss_before_kib = status_kib("VmRSS")
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats()
-    step()  # warm-up
+    warmup = time.perf_counter()
+    step()  # warm-up: loads (or, with an empty Numba cache, compiles) the kernels
+    warmup_s = time.perf_counter() - warmup
+    ab = _alternate(args, step) if args.ab else None
     samples = [step()[1] for _ in range(args.repeats)]
     peak_kib = status_kib("VmHWM")
     # Correctness after timing.
@@ -113,6 +149,8 @@ def _worker(args: argparse.Namespace) -> dict:
         "reuse_memory": reuse_memory,
         "median_s": {key: statistics.median(s[key] for s in samples) for key in samples[0]},
         "min_s": {key: min(s[key] for s in samples) for key in samples[0]},
+        "warmup_step_s": warmup_s,
+        "ab": ab,
         "final_loss": loss,
         **memory_record(rss_before_kib, peak_kib),
         **environment(torch, device),
@@ -135,6 +173,14 @@ def main() -> None:
     )
     parser.add_argument(
         "--engine", choices=["auto", "numba", "torch"], default="auto", help="lattice engine"
+    )
+    parser.add_argument(
+        "--ab",
+        choices=_CHANGES,
+        help="also time steps alternating with one change off and on, in this process: band (the "
+        "label-difference mu by its diagonals, with --compatibility toeplitz, vs the dense "
+        "GEMMs), pool (the fused Function's buffer pool), loss (the fused loss vs the composite); "
+        "each timed step follows an untimed one with the same setting ('ab' in the JSON)",
     )
     parser.add_argument(
         "--loss-engine",
