@@ -10,8 +10,9 @@ The lattice is the paper's one-pass appearance lattice of the image resized to H
 V ~ 1.04 M vertices), built by this checkout. Buffers as in one mean-field filtering: float32
 ``(V, 114)`` (the default channel block at this size) and bfloat16 ``(V, 228)`` (one block);
 values ``(N, 228)`` float32 uniform random. Each round times both versions alternately: the six
-blur steps (seconds per step), one splat and one fused slice (``slice_message``). Medians over
-``--repeats`` rounds; after timing, the outputs of both versions are compared bit for bit.
+blur steps (seconds per step; in place along the chains since they exist, ping-pong before),
+one splat and one fused slice (``slice_message``). Medians over ``--repeats`` rounds; after
+timing, the outputs of both versions are compared bit for bit.
 """
 
 from __future__ import annotations
@@ -25,7 +26,8 @@ from _common import add_comparison_arguments, comparison_record, load_module, ru
 
 
 def _run(module, part: str, lattice, buffers, out, inputs) -> None:
-    """One splat, the d + 1 blur steps (ping-pong) or one fused slice of ``module``."""
+    """One splat, the d + 1 blur steps (in place, or ping-pong in versions before the chains)
+    or one fused slice of ``module``."""
     values, own, label_weight, half = inputs
     splatted, blurred = buffers
     points = lattice.points
@@ -38,7 +40,12 @@ def _run(module, part: str, lattice, buffers, out, inputs) -> None:
             lattice.splat_weights,
             points,
             splatted,
+            *((splatted[:0],) if _parameters(module.splat) == 8 else ()),  # no copy
         )
+    elif part == "blur" and hasattr(module, "blur_chains"):
+        # since the blur runs in place along the lattice's chains
+        for direction in range(points):
+            module.blur_chains(splatted, *lattice.chains[direction], half)
     elif part == "blur":
         # since the symmetrised blur's mean moved into its last step, blur_step takes the
         # other order's buffer (none here) and the slice takes one buffer and no factor
@@ -111,7 +118,8 @@ def _worker(args: argparse.Namespace) -> dict:
             }
         case["blur"]["unit"] = "seconds per blur step"
         case["identical"] = {
-            "buffers": all(np.array_equal(buffers["o"][i], buffers["n"][i]) for i in range(2)),
+            # the blur's result: the splat's buffer after the d + 1 = 6 steps in both versions
+            "buffers": bool(np.array_equal(buffers["o"][0], buffers["n"][0])),
             "slice": bool(np.array_equal(outs["o"], outs["n"])),
         }
         record["cases"][name] = case

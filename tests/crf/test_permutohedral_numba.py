@@ -105,6 +105,66 @@ def test_numba_engine_gradcheck(crop, symmetric):
     assert torch.autograd.gradcheck(lattice.filter_pixels, (values,))
 
 
+def _chain_lattice(crop):
+    # ~9 k vertices: more than one parallel block (1024) of chains in every direction
+    features = appearance_features(crop(20, 30, 60, 90), theta_alpha=4.0, theta_beta=10.0)
+    return PermutohedralLattice(features, engine="numba", symmetric=False)._numba
+
+
+def test_chain_lists_are_the_lattice_lines(crop):
+    from crfstereo.crf._permutohedral_numba import chain_lists
+
+    lattice = _chain_lattice(crop)
+    neighbours = lattice.neighbours
+    for direction in range(lattice.points):
+        starts, members = lattice.chains[direction]
+        assert starts.shape[0] - 1 > 1024
+        forward, backward = neighbours[:, direction, 0], neighbours[:, direction, 1]
+        linked = (forward >= 0) | (backward >= 0)
+        # every vertex with a neighbour along the direction, in exactly one chain
+        assert np.array_equal(np.sort(members), np.flatnonzero(linked))
+        assert starts[0] == 0 and starts[-1] == members.shape[0]
+        assert np.all(np.diff(starts) >= 2)
+        heads = members[starts[:-1]]
+        assert np.all(backward[heads] < 0) and np.all(np.diff(heads) > 0)
+        tails = members[starts[1:] - 1]
+        assert np.all(forward[tails] < 0)
+        within = np.ones(members.shape[0], bool)
+        within[starts[1:] - 1] = False  # consecutive members, tails excepted, are linked
+        assert np.array_equal(forward[members[within]], members[np.flatnonzero(within) + 1])
+        again = chain_lists(neighbours, direction)
+        assert all(np.array_equal(a, b) for a, b in zip(again, lattice.chains[direction]))
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32, "bfloat16"])
+def test_blur_chains_in_place_equals_blur_step_bit_for_bit(crop, dtype):
+    from crfstereo.crf._permutohedral_numba import blur_chains, blur_step
+
+    lattice = _chain_lattice(crop)
+    rng = np.random.default_rng(3)
+    values = rng.standard_normal((lattice.num_vertices, 13))
+    if dtype == "bfloat16":
+        stored = torch.from_numpy(values).float().to(torch.bfloat16)
+        values, half = stored.view(torch.int16).numpy().view(np.uint16), np.float32(0.5)
+    else:
+        values, half = values.astype(dtype), np.dtype(dtype).type(0.5)
+    for threads in (1, 2):
+        runtime.set_num_threads(threads)
+        for direction in range(lattice.points):
+            expected = np.empty_like(values)
+            blur_step(values, lattice.neighbours, direction, half, False, expected)
+            in_place = values.copy()
+            blur_chains(in_place, *lattice.chains[direction], half)
+            assert np.array_equal(in_place, expected)
+        # the mean with what the target holds: the symmetrised blur's last step
+        target = values[::-1].copy()
+        step = np.empty_like(values)
+        blur_step(values, lattice.neighbours, 0, half, False, step)
+        blur_step(values, lattice.neighbours, 0, half, True, target)
+        if dtype != "bfloat16":
+            np.testing.assert_array_equal(target, half * (step + values[::-1]))
+
+
 def test_bfloat16_buffers_round_like_torch(crop):
     from numba import njit
 

@@ -13,8 +13,11 @@ floating-point sums:
 - :func:`neighbour_table`: for every vertex and each of the ``d + 1`` lattice directions, the
   vertex one step forward and one step back (``-1`` where the lattice has none);
 - :func:`splat_lists`: the vertex -> (pixel, weight) lists of the splat (CSR, pixel order);
-- :func:`splat`, :func:`blur_step`, :func:`slice_`: the filter over channels-last ``(V, c)``
-  blocks, parallel over vertices (splat, blur) or pixels (slice): no atomics, no allocation.
+- :func:`chain_lists`: for each direction, the lattice's lines along it (chains of vertices);
+- :func:`splat`, :func:`blur_chains`, :func:`slice_`: the filter over channels-last ``(V, c)``
+  blocks, parallel over vertices (splat), chains (blur, in place) or pixels (slice): no
+  atomics, no allocation. :func:`blur_step` is the two-buffer blur step, the reference of
+  :func:`blur_chains` and the symmetrised blur's last (averaging) step.
 
 Value buffers are float32, or bfloat16 stored as ``uint16`` (the top half of a float32, rounded
 to nearest even on store), with every sum accumulated in float32.
@@ -301,14 +304,16 @@ def splat_lists(vertex_of, num_vertices, points_per_pixel):
 # aliasing or negative-index checks: splat 0.37 -> 0.21 and slice 0.37 -> 0.15 CPU-s for
 # 114 channels at KITTI size against 2-D indexing, measured in one process, bit-identical.
 @njit(cache=True, parallel=True)
-def splat(values, start, rows, entries, entry_weights, points_per_pixel, out):
+def splat(values, start, rows, entries, entry_weights, points_per_pixel, out, copy):
     """``out[v, c] = sum_(pixel, k) w * values[pixel, start + c]`` over vertex ``v``'s list.
 
     ``values`` ``(M, C)`` pixel-major (float32 or float64, the accumulation type);
     ``entry_weights`` ``(M * (d + 1),)`` of the same dtype; ``out`` ``(V, c)`` of the same dtype
-    or bfloat16 stored as uint16.
+    or bfloat16 stored as uint16. ``copy`` ``(V, c)`` (not ``(0, c)``) gets the same rows: the
+    symmetrised blur's second order starts from the splat again.
     """
     V, c = out.shape
+    twice = copy.shape[0] > 0
     for block in prange((V + _BLOCK - 1) // _BLOCK):
         accumulator = np.empty(c, entry_weights.dtype)
         for vertex in range(block * _BLOCK, min(V, (block + 1) * _BLOCK)):
@@ -322,17 +327,91 @@ def splat(values, start, rows, entries, entry_weights, points_per_pixel, out):
             target = out[vertex]
             for channel in range(c):
                 _put(target, channel, accumulator[channel])
+            if twice:
+                copy[vertex] = target
 
 
 @njit(cache=True, parallel=True)
-def blur_step(source, neighbours, direction, half, other, out):
+def chain_lists(neighbours, direction):
+    """The lattice's lines along ``direction``: every maximal run ``v_0, v_1 = v_0 + u, ...`` of
+    two or more vertices, heads in vertex order. Returns ``(starts (n + 1,) int64, members
+    (starts[n],) int32)``; vertices without a neighbour along ``direction`` are in no chain."""
+    V = neighbours.shape[0]
+    blocks = (V + _BLOCK - 1) // _BLOCK
+    heads = np.zeros(blocks + 1, np.int64)
+    counts = np.zeros(blocks + 1, np.int64)
+    for block in prange(blocks):
+        for vertex in range(block * _BLOCK, min(V, (block + 1) * _BLOCK)):
+            if neighbours[vertex, direction, 1] < 0 and neighbours[vertex, direction, 0] >= 0:
+                heads[block + 1] += 1
+                member = vertex
+                while member >= 0:
+                    counts[block + 1] += 1
+                    member = neighbours[member, direction, 0]
+    for block in range(blocks):
+        heads[block + 1] += heads[block]
+        counts[block + 1] += counts[block]
+    starts = np.empty(heads[blocks] + 1, np.int64)
+    members = np.empty(counts[blocks], np.int32)
+    starts[heads[blocks]] = counts[blocks]
+    for block in prange(blocks):
+        chain, index = heads[block], counts[block]
+        for vertex in range(block * _BLOCK, min(V, (block + 1) * _BLOCK)):
+            if neighbours[vertex, direction, 1] < 0 and neighbours[vertex, direction, 0] >= 0:
+                starts[chain] = index
+                chain += 1
+                member = vertex
+                while member >= 0:
+                    members[index] = member
+                    index += 1
+                    member = neighbours[member, direction, 0]
+    return starts, members
+
+
+@njit(cache=True, parallel=True)
+def blur_chains(values, starts, members, half):
+    """:func:`blur_step` along one direction, in place, by its chains (:func:`chain_lists`):
+    each chain is walked forward keeping the old value of the vertex behind, so every member's
+    row is read and written once and the vertices in no chain (their step is the identity) are
+    not touched. Bit for bit what :func:`blur_step` writes into a second buffer."""
+    chains = starts.shape[0] - 1
+    total = members.shape[0]
+    c = values.shape[1]
+    for block in prange((chains + _BLOCK - 1) // _BLOCK):
+        behind = np.full(c, half - half)  # the old row of the vertex behind
+        for chain in range(block * _BLOCK, min(chains, (block + 1) * _BLOCK)):
+            first, last = starts[chain], starts[chain + 1] - 1
+            for index in range(first, last + 1):
+                # the members' rows are random gathers: ask for a later one now
+                _prefetch_row(values, members[min(index + _AHEAD, total - 1)], 0, c)
+                centre = values[members[index]]
+                if index == first:
+                    ahead = values[members[index + 1]]
+                    for channel in range(c):
+                        old = _get(centre, channel)
+                        behind[channel] = old
+                        _put(centre, channel, old + half * _get(ahead, channel))
+                elif index < last:
+                    ahead = values[members[index + 1]]
+                    for channel in range(c):
+                        old = _get(centre, channel)
+                        value = _get(ahead, channel) + behind[channel]
+                        behind[channel] = old
+                        _put(centre, channel, old + half * value)
+                else:
+                    for channel in range(c):
+                        _put(centre, channel, _get(centre, channel) + half * behind[channel])
+
+
+@njit(cache=True, parallel=True)
+def blur_step(source, neighbours, direction, half, average, out):
     """One ``[1/2, 1, 1/2]`` step along ``direction``: ``out[v] = source[v] + (source[v + u] +
     source[v - u]) / 2``, missing neighbours contributing 0. ``source``, ``out``: ``(V, c)``;
-    ``half`` is 0.5 in the accumulation dtype. With ``other`` ``(V, c)`` (not ``(0, c)``), the
-    mean of that and ``other[v]`` is written instead: the symmetrised blur's last step averages
-    its two orders there, so that the slice gathers from one buffer, not two."""
+    ``half`` is 0.5 in the accumulation dtype. With ``average``, the mean of that and what
+    ``out[v]`` holds is written instead: the symmetrised blur's last step averages its two
+    orders over the first one's result, so that the slice gathers from one buffer, not two.
+    (The reference that :func:`blur_chains` is tested against, and that last step.)"""
     V, c = out.shape
-    mean = other.shape[0] > 0
     for block in prange((V + _BLOCK - 1) // _BLOCK):
         for vertex in range(block * _BLOCK, min(V, (block + 1) * _BLOCK)):
             # the neighbours' rows are random gathers: ask for those of a later vertex now
@@ -344,22 +423,21 @@ def blur_step(source, neighbours, direction, half, other, out):
             backward = neighbours[vertex, direction, 1]
             centre = source[vertex]
             target = out[vertex]
-            if mean:
-                average = other[vertex]
+            if average:
                 if forward >= 0 and backward >= 0:
                     ahead, behind = source[forward], source[backward]
                     for channel in range(c):
                         value = _get(ahead, channel) + _get(behind, channel)
                         step = _get(centre, channel) + half * value
-                        _put(target, channel, half * (step + _get(average, channel)))
+                        _put(target, channel, half * (step + _get(target, channel)))
                 elif forward >= 0 or backward >= 0:
                     side = source[max(forward, backward)]
                     for channel in range(c):
                         step = _get(centre, channel) + half * _get(side, channel)
-                        _put(target, channel, half * (step + _get(average, channel)))
+                        _put(target, channel, half * (step + _get(target, channel)))
                 else:
                     for channel in range(c):
-                        step = _get(centre, channel) + _get(average, channel)
+                        step = _get(centre, channel) + _get(target, channel)
                         _put(target, channel, half * step)
             elif forward >= 0 and backward >= 0:
                 ahead, behind = source[forward], source[backward]
@@ -523,6 +601,7 @@ class NumbaLattice:
         self.neighbours = np.empty((V, d + 1, 2), np.int32)
         neighbour_table(vertex_codes[:V], table_codes, table_vertices, deltas, self.neighbours)
         del table_codes, table_vertices, vertex_codes
+        self.chains = [chain_lists(self.neighbours, j) for j in range(d + 1)]
         self.splat_rows, self.splat_entries = splat_lists(self.vertex_of, V, d + 1)
         flat = weights.reshape(-1).astype(self.weight_dtype)
         self.splat_weights = flat
@@ -555,8 +634,8 @@ class NumbaLattice:
 
     @property
     def _buffer_count(self) -> int:
-        # the symmetric blur keeps the splat for its second order: one buffer more
-        return 3 if self.symmetric else 2
+        # the blur runs in place; the symmetric one keeps the splat for its second order
+        return 2 if self.symmetric else 1
 
     def _workspace(self, channels: int) -> list[np.ndarray]:
         # (V, c) buffers reused by every filtering of this lattice (fresh pages cost more than
@@ -602,8 +681,8 @@ class NumbaLattice:
             c = min(width, C - start)
             # (V, width) storage seen as a contiguous (V, c) block
             views = [b.reshape(-1)[: V * c].reshape(V, c) for b in workspace]
-            splatted, first = views[0], views[1]
-            second = views[2] if self.symmetric else splatted
+            first = views[0]
+            second = views[1] if self.symmetric else first[:0]
             splat(
                 values,
                 start,
@@ -611,27 +690,19 @@ class NumbaLattice:
                 self.splat_entries,
                 self.splat_weights,
                 self.points,
-                splatted,
+                first,
+                second,
             )
-            orders = [directions[::-1] if transpose else directions]
+            order = directions[::-1] if transpose and not self.symmetric else directions
+            for direction in order:
+                blur_chains(first, *self.chains[direction], half)
+            result = first
             if self.symmetric:
-                orders = [directions, directions[::-1]]
-            result = None  # the first order's result, while the second one runs
-            for order in orders:
-                # ping-pong between two buffers; the splat stays intact for the second order,
-                # whose first step writes the buffer that does not hold the first result, and
-                # whose last step averages the two orders (blur_step's ``other``)
-                source = splatted
-                targets = [first, second]
-                if result is not None:
-                    targets = [b for b in (first, second) if b is not result] + [splatted]
-                for step, direction in enumerate(order):
-                    target = targets[step % 2]
-                    last = step == len(order) - 1
-                    other = result if last and result is not None else splatted[:0]
-                    blur_step(source, self.neighbours, direction, half, other, target)
-                    source = target
-                result = source
+                # the second order, on the splat's copy; its last step writes the mean of both
+                # orders over the first one's result
+                for direction in directions[:0:-1]:
+                    blur_chains(second, *self.chains[direction], half)
+                blur_step(second, self.neighbours, directions[0], half, True, first)
             common = (result, self.vertex_of, self.slice_weights, self.points)
             if epilogue is None:
                 slice_(*common, out, start)
