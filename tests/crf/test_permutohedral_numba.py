@@ -132,8 +132,8 @@ def test_chain_lists_are_the_lattice_lines(crop):
         within = np.ones(members.shape[0], bool)
         within[starts[1:] - 1] = False  # consecutive members, tails excepted, are linked
         assert np.array_equal(forward[members[within]], members[np.flatnonzero(within) + 1])
-        again = chain_lists(neighbours, direction)
-        assert all(np.array_equal(a, b) for a, b in zip(again, lattice.chains[direction]))
+        again_starts, again_members = chain_lists(neighbours, direction)
+        assert np.array_equal(again_starts, starts) and np.array_equal(again_members, members)
 
 
 @pytest.mark.parametrize("dtype", [np.float64, np.float32, "bfloat16"])
