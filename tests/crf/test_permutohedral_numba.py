@@ -165,6 +165,67 @@ def test_blur_chains_in_place_equals_blur_step_bit_for_bit(crop, dtype):
             np.testing.assert_array_equal(target, half * (step + values[::-1]))
 
 
+def test_tile_order_is_a_permutation_tile_by_tile():
+    from crfstereo.crf._permutohedral_numba import tile_order
+
+    order = tile_order(2, 5, 7, 3)
+    assert np.array_equal(np.sort(order), np.arange(70))
+    # image 0 first; its first tile (rows 0-2, columns 0-2) row-major, then the next tile
+    assert list(order[:12]) == [0, 1, 2, 7, 8, 9, 14, 15, 16, 3, 4, 5]
+    assert np.all(order[:35] < 35) and np.all(order[35:] >= 35)
+    assert np.array_equal(order[35:] - 35, order[:35])
+
+
+@pytest.mark.parametrize("symmetric", [True, False])
+def test_tiled_vertex_numbering_gives_the_same_filter_bit_for_bit(crop, symmetric):
+    from crfstereo.crf._permutohedral_numba import NumbaLattice
+    from crfstereo.crf.permutohedral import _elevation_scale
+
+    # batch 2, sizes that are no multiple of the tile
+    images = torch.cat([crop(10, 20, 37, 45), crop(60, 80, 37, 45)])
+    features = appearance_features(images, theta_alpha=5.0, theta_beta=12.0)
+    positions = features.permute(0, 2, 3, 1).reshape(-1, 5).to(torch.float64).numpy()
+    values = np.random.default_rng(1).random((positions.shape[0], 9), dtype=np.float32)
+    outputs = []
+    for tile in (0, 8, 64):
+        lattice = NumbaLattice(
+            np.ascontiguousarray(positions),
+            _elevation_scale(5).numpy(),
+            37 * 45,
+            symmetric=symmetric,
+            weight_dtype=np.float32,
+            storage="native",
+            block_channels=None,
+            width=45,
+            tile=tile,
+        )
+        out = np.empty_like(values)
+        lattice.apply(values, out, transpose=True)
+        outputs.append((lattice.num_vertices, out, lattice.vertex_of))
+    assert outputs[0][0] == outputs[1][0] == outputs[2][0]
+    assert not np.array_equal(outputs[0][2], outputs[1][2])  # the numbering did change
+    for _, out, _ in outputs[1:]:
+        assert np.array_equal(out, outputs[0][1])
+
+
+def test_vertex_table_grows_without_changing_the_numbering():
+    from crfstereo.crf._permutohedral_numba import number_vertices
+
+    codes = np.random.default_rng(2).integers(0, 500, 3000).astype(np.int64) * 7919
+    order = np.arange(1000, dtype=np.int64)
+    results = []
+    for capacity in (16, 1 << 13):
+        table = np.full((capacity, 2), -1, np.int64)
+        vertex_codes = np.empty(codes.shape[0], np.int64)
+        vertex_of, count, table = number_vertices(codes, order, table, vertex_codes)
+        assert 2 * count <= table.shape[0]
+        results.append((vertex_of, count, vertex_codes[:count]))
+    unique, first = np.unique(codes, return_index=True)
+    assert results[0][1] == results[1][1] == unique.shape[0]
+    assert np.array_equal(results[0][0], results[1][0])
+    assert np.array_equal(results[0][2], codes[np.sort(first)])  # order of first appearance
+
+
 def test_bfloat16_buffers_round_like_torch(crop):
     from numba import njit
 

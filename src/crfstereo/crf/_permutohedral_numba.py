@@ -37,6 +37,7 @@ _EMPTY = -1
 _BLOCK = 1024  # pixels or vertices per parallel task (scratch buffers are per block)
 _WORKSPACE_BYTES = 1 << 30  # default bound on a lattice's value buffers (docs/crf.md)
 _AHEAD = 2  # rows (vertices, pixels) ahead whose gathered rows are prefetched
+_TILE = 64  # pixels per side of the tiles in which vertices are numbered and pixels sliced
 
 
 # ---------------------------------------------------------------------------- bfloat16
@@ -221,59 +222,89 @@ def _hash(code, mask):
 
 
 @njit(cache=True)
-def _find(table_codes, table_vertices, code, mask):
+def _find(table, code, mask):
+    # table (capacity, 2) int64: (code, vertex) per slot, one cache line per probe
     slot = _hash(code, mask)
     while True:
-        vertex = table_vertices[slot]
-        if vertex == _EMPTY or table_codes[slot] == code:
+        vertex = table[slot, 1]
+        if vertex == _EMPTY or table[slot, 0] == code:
             return vertex
         slot = (slot + 1) & mask
 
 
 @njit(cache=True)
-def number_vertices(codes, table_codes, table_vertices, vertex_codes):
-    """Number the distinct ``codes`` ``(E,)`` in order of first appearance.
+def _insert(table, code, vertex, mask):
+    slot = _hash(code, mask)
+    while table[slot, 1] != _EMPTY:
+        slot = (slot + 1) & mask
+    table[slot, 0] = code
+    table[slot, 1] = vertex
 
-    ``table_codes`` / ``table_vertices`` (capacity a power of two > ``E``, vertices ``-1``) are
-    the open-addressing hash table; ``vertex_codes`` ``(E,)`` receives each vertex's code.
-    Returns ``(vertex (E,) int32, V)``.
+
+def tile_order(images: int, height: int, width: int, tile: int) -> np.ndarray:
+    """``(B H W,)`` int64: the pixels image by image, tile by tile (``tile x tile`` tiles in
+    row-major order), row-major inside a tile. The lattice numbers its vertices and slices in
+    this order, so that the pixels one vertex's splat gathers and the vertices one pixel's
+    slice gathers were visited close together (docs/crf.md)."""
+    y, x = np.divmod(np.arange(height * width), width)
+    tiles_across = -(-width // tile)
+    key = ((y // tile) * tiles_across + x // tile) * (tile * tile) + (y % tile) * tile + x % tile
+    within = np.argsort(key, kind="stable")
+    return (np.arange(images)[:, None] * (height * width) + within[None, :]).reshape(-1)
+
+
+@njit(cache=True)
+def number_vertices(codes, order, table, vertex_codes):
+    """Number the distinct ``codes`` ``(E,)`` (``E = M (d + 1)``, pixel-major) in order of
+    first appearance, the pixels visited in ``order`` ``(M,)`` (:func:`tile_order`).
+
+    ``table`` ``(capacity, 2)`` int64 (a power of two; vertices ``-1``) is the open-addressing
+    hash table of (code, vertex) slots; it is doubled (a new table, the vertices re-inserted)
+    whenever it would become more than half full. ``vertex_codes`` ``(E,)`` receives each
+    vertex's code. Returns ``(vertex (E,) int32, V, table)``.
     """
-    mask = table_codes.shape[0] - 1
+    mask = table.shape[0] - 1
     vertex_of = np.empty(codes.shape[0], np.int32)
+    points = codes.shape[0] // order.shape[0]
     count = 0
-    for entry in range(codes.shape[0]):
+    for index in range(codes.shape[0]):
+        entry = order[index // points] * points + index % points
         code = codes[entry]
         slot = _hash(code, mask)
         while True:
-            vertex = table_vertices[slot]
+            vertex = table[slot, 1]
             if vertex == _EMPTY:
-                table_codes[slot] = code
-                table_vertices[slot] = count
-                vertex_codes[count] = code
                 vertex = count
                 count += 1
+                vertex_codes[vertex] = code
+                if 2 * count > table.shape[0]:
+                    table = np.full((2 * table.shape[0], 2), _EMPTY, np.int64)
+                    mask = table.shape[0] - 1
+                    for known in range(count):
+                        _insert(table, vertex_codes[known], known, mask)
+                else:
+                    table[slot, 0] = code
+                    table[slot, 1] = vertex
                 break
-            if table_codes[slot] == code:
+            if table[slot, 0] == code:
                 break
             slot = (slot + 1) & mask
         vertex_of[entry] = vertex
-    return vertex_of, count
+    return vertex_of, count, table
 
 
 @njit(cache=True, parallel=True)
-def neighbour_table(vertex_codes, table_codes, table_vertices, deltas, neighbours):
+def neighbour_table(vertex_codes, table, deltas, neighbours):
     """``neighbours (V, d + 1, 2)`` int32: the vertex at code ``+ deltas[j]`` and ``- deltas[j]``
     (``-1`` where absent) of every vertex ``(V,)``."""
-    mask = table_codes.shape[0] - 1
+    mask = table.shape[0] - 1
     V = vertex_codes.shape[0]
     for block in prange((V + _BLOCK - 1) // _BLOCK):
         for vertex in range(block * _BLOCK, min(V, (block + 1) * _BLOCK)):
             code = vertex_codes[vertex]
             for j in range(deltas.shape[0]):
-                forward = _find(table_codes, table_vertices, code + deltas[j], mask)
-                backward = _find(table_codes, table_vertices, code - deltas[j], mask)
-                neighbours[vertex, j, 0] = forward
-                neighbours[vertex, j, 1] = backward
+                neighbours[vertex, j, 0] = _find(table, code + deltas[j], mask)
+                neighbours[vertex, j, 1] = _find(table, code - deltas[j], mask)
 
 
 @njit(cache=True)
@@ -472,15 +503,16 @@ def _slice_pixel(blurred, vertex_of, entry_weights, points_per_pixel, pixel, acc
 
 
 @njit(cache=True, parallel=True)
-def slice_(blurred, vertex_of, entry_weights, points_per_pixel, out, start):
+def slice_(blurred, vertex_of, entry_weights, points_per_pixel, order, out, start):
     """``out[pixel, start + c] = sum_k w * blurred[v_k, c]`` (``entry_weights`` already hold the
-    slice factor)."""
+    slice factor), the pixels visited in ``order`` ``(M,)``."""
     M = out.shape[0]
     c = blurred.shape[1]
     for block in prange((M + _BLOCK - 1) // _BLOCK):
         acc = np.empty(c, entry_weights.dtype)
-        for pixel in range(block * _BLOCK, min(M, (block + 1) * _BLOCK)):
-            _prefetch_slice(blurred, vertex_of, points_per_pixel, min(pixel + _AHEAD, M - 1))
+        for index in range(block * _BLOCK, min(M, (block + 1) * _BLOCK)):
+            pixel = order[index]
+            _prefetch_slice(blurred, vertex_of, points_per_pixel, order[min(index + _AHEAD, M - 1)])
             _slice_pixel(blurred, vertex_of, entry_weights, points_per_pixel, pixel, acc)
             out[pixel, start : start + c] = acc
 
@@ -491,6 +523,7 @@ def slice_message(
     vertex_of,
     entry_weights,
     points_per_pixel,
+    order,
     out,
     start,
     q,
@@ -501,13 +534,15 @@ def slice_message(
     """The mean-field message of one kernel, fused into the slice (the fused mean field's
     forward, and its backward with the adjoint lattice):
     ``out[p, l] (+)= label_weight[l] * (slice[p, l] - self_coefficient[p] * q[p, l])`` for the
-    labels ``l = start ... start + c - 1``; ``out``, ``q`` ``(M, D)``."""
+    labels ``l = start ... start + c - 1``; ``out``, ``q`` ``(M, D)``; the pixels visited in
+    ``order`` ``(M,)``."""
     M = out.shape[0]
     c = blurred.shape[1]
     for block in prange((M + _BLOCK - 1) // _BLOCK):
         acc = np.empty(c, entry_weights.dtype)
-        for pixel in range(block * _BLOCK, min(M, (block + 1) * _BLOCK)):
-            _prefetch_slice(blurred, vertex_of, points_per_pixel, min(pixel + _AHEAD, M - 1))
+        for index in range(block * _BLOCK, min(M, (block + 1) * _BLOCK)):
+            pixel = order[index]
+            _prefetch_slice(blurred, vertex_of, points_per_pixel, order[min(index + _AHEAD, M - 1)])
             _slice_pixel(blurred, vertex_of, entry_weights, points_per_pixel, pixel, acc)
             target = out[pixel, start : start + c]
             marginal = q[pixel, start : start + c]
@@ -544,7 +579,10 @@ class NumbaLattice:
     the embedding's ``elevation_scale`` ``(d,)``;
     :meth:`apply` filters ``(M, C)`` values in channel blocks of ``block_channels``.
     ``weight_dtype`` (float32 or float64) is the accumulation dtype, ``storage`` the dtype of
-    the lattice buffers: the same, or ``"bfloat16"`` (float32 accumulation).
+    the lattice buffers: the same, or ``"bfloat16"`` (float32 accumulation). With the images'
+    ``width``, vertices are numbered and pixels sliced tile by tile (``tile`` pixels square,
+    :func:`tile_order`); without it, or with ``tile=0``, in row-major order. Either way the
+    filter's output is the same bit for bit (only the vertices' places in the buffers move).
     """
 
     def __init__(
@@ -557,8 +595,15 @@ class NumbaLattice:
         weight_dtype: np.dtype,
         storage: str,
         block_channels: int | None,
+        width: int | None = None,
+        tile: int = _TILE,
     ) -> None:
         M, d = positions.shape
+        if width is None or tile <= 0:
+            self.order = np.arange(M, dtype=np.int64)
+        else:
+            images, height = M // pixels_per_image, pixels_per_image // width
+            self.order = tile_order(images, height, width, tile)
         self.dimension = d
         self.points = d + 1
         self.symmetric = symmetric
@@ -584,11 +629,11 @@ class NumbaLattice:
         codes = np.empty(M * (d + 1), np.int64)
         encode(keys, low, strides, pixels_per_image, total, codes)
         del keys
-        capacity = 1 << max(4, int(codes.shape[0] * 2 - 1).bit_length())
-        table_codes = np.empty(capacity, np.int64)
-        table_vertices = np.full(capacity, _EMPTY, np.int32)
+        # at most half full (number_vertices doubles it): sized for V <= E / 4 at first
+        capacity = 1 << max(4, int(codes.shape[0] // 2 - 1).bit_length())
+        table = np.full((capacity, 2), _EMPTY, np.int64)
         vertex_codes = np.empty(codes.shape[0], np.int64)
-        self.vertex_of, V = number_vertices(codes, table_codes, table_vertices, vertex_codes)
+        self.vertex_of, V, table = number_vertices(codes, self.order, table, vertex_codes)
         del codes
         self.num_vertices = V
         # u_j = (-1, ..., +d at j, ..., -1) restricted to the first d coordinates
@@ -599,8 +644,8 @@ class NumbaLattice:
                 offset[j] = d
             deltas[j] = int((offset * strides).sum())
         self.neighbours = np.empty((V, d + 1, 2), np.int32)
-        neighbour_table(vertex_codes[:V], table_codes, table_vertices, deltas, self.neighbours)
-        del table_codes, table_vertices, vertex_codes
+        neighbour_table(vertex_codes[:V], table, deltas, self.neighbours)
+        del table, vertex_codes
         self.chains = [chain_lists(self.neighbours, j) for j in range(d + 1)]
         self.splat_rows, self.splat_entries = splat_lists(self.vertex_of, V, d + 1)
         flat = weights.reshape(-1).astype(self.weight_dtype)
@@ -703,7 +748,7 @@ class NumbaLattice:
                 for direction in directions[:0:-1]:
                     blur_chains(second, *self.chains[direction], half)
                 blur_step(second, self.neighbours, directions[0], half, True, first)
-            common = (result, self.vertex_of, self.slice_weights, self.points)
+            common = (result, self.vertex_of, self.slice_weights, self.points, self.order)
             if epilogue is None:
                 slice_(*common, out, start)
             else:

@@ -433,6 +433,7 @@ class PermutohedralLattice:
                 weight_dtype=np.float64 if self.dtype == torch.float64 else np.float32,
                 storage="bfloat16" if self.value_dtype == torch.bfloat16 else "native",
                 block_channels=block_channels,
+                width=W,
             )
         except OverflowError as error:
             raise InputError(

@@ -1,0 +1,117 @@
+"""Benchmark: the lattice's vertices numbered (and its pixels sliced) tile by tile against
+row-major, on the same image, in the same process.
+
+    python benchmarks/bench_vertex_order.py \\
+        --image ../shared/data/kitti2015/training/image_2/000000_10.png [--tiles 0 32 64] \\
+        [--repeats 5] [--output result.json]
+
+For the paper's one-pass appearance lattice and the shipped CRF's symmetrised one, on the image
+resized to H x W (375 x 1242), one ``NumbaLattice`` per tile size (0: row-major) is built from
+the same features; each round builds them and runs one mean-field filtering (splat, blur,
+fused slice: ``NumbaLattice.message``) of ``(N, 228)`` float32 uniform random values with each,
+alternately. Medians over ``--repeats`` rounds (the first round, which compiles or loads the
+kernels, is not kept). After timing, every tile size's message must equal row-major's bit for
+bit (the numbering moves rows in the buffers, not the arithmetic); the benchmark fails if not.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+from _common import environment, run_benchmark
+
+
+def _worker(args: argparse.Namespace) -> dict:
+    import numpy as np
+    import torch
+
+    from crfstereo.crf._permutohedral_numba import NumbaLattice
+    from crfstereo.crf.benchmark import PAPER, crf_settings, load_benchmark_image
+    from crfstereo.crf.mean_field import appearance_features
+    from crfstereo.crf.permutohedral import _elevation_scale
+    from crfstereo.runtime import numba_threads
+
+    D, H, W = 228, args.height, args.width
+    rgb = load_benchmark_image(args.image, H, W)
+    image = torch.from_numpy(np.array(rgb)).permute(2, 0, 1)[None].float() / 255.0
+    rng = np.random.default_rng(0)
+    q = rng.random((H * W, D), dtype=np.float32)
+    own = rng.random(H * W, dtype=np.float32)
+    label_weight = rng.random(D, dtype=np.float32)
+    numba_threads()
+    record = {"pixels": H * W, "tiles": args.tiles, "cases": {}}
+    for name, widths, symmetric in [
+        ("paper_onepass", PAPER, False),
+        ("shipped_symmetric", crf_settings("shipped"), True),
+    ]:
+        features = appearance_features(
+            image, theta_alpha=widths["theta_alpha"], theta_beta=widths["theta_beta"]
+        )
+        positions = features.permute(0, 2, 3, 1).reshape(H * W, -1).to(torch.float64).numpy()
+        positions = np.ascontiguousarray(positions)
+        scale = _elevation_scale(positions.shape[1]).numpy()
+        outs = {tile: np.zeros((H * W, D), np.float32) for tile in args.tiles}
+        build = {tile: [] for tile in args.tiles}
+        message = {tile: [] for tile in args.tiles}
+        vertices = None
+        for _ in range(args.repeats + 1):
+            for tile in args.tiles:
+                start = time.perf_counter()
+                lattice = NumbaLattice(
+                    positions,
+                    scale,
+                    H * W,
+                    symmetric=symmetric,
+                    weight_dtype=np.float32,
+                    storage="native",
+                    block_channels=None,
+                    width=W,
+                    tile=tile,
+                )
+                build[tile].append(time.perf_counter() - start)
+                start = time.perf_counter()
+                lattice.message(q, outs[tile], own, label_weight, accumulate=False)
+                message[tile].append(time.perf_counter() - start)
+                vertices = lattice.num_vertices
+                del lattice
+        reference = outs[args.tiles[0]]
+        identical = {str(tile): bool(np.array_equal(outs[tile], reference)) for tile in args.tiles}
+        if not all(identical.values()):
+            raise SystemExit(f"{name}: messages differ between tile sizes: {identical}")
+        record["cases"][name] = {
+            "vertices": vertices,
+            "symmetric": symmetric,
+            "identical_to_first": identical,
+            **{
+                f"tile_{tile}": {
+                    "build_seconds": build[tile][1:],
+                    "message_seconds": message[tile][1:],
+                    "build_median_s": statistics.median(build[tile][1:]),
+                    "message_median_s": statistics.median(message[tile][1:]),
+                }
+                for tile in args.tiles
+            },
+        }
+    record.update(
+        size={"height": H, "width": W, "labels": D},
+        environment=environment(torch, torch.device("cpu")),
+    )
+    return record
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--image", required=True, help="image path (the lattice's features)")
+    parser.add_argument("--height", type=int, default=375, help="resized height (375)")
+    parser.add_argument("--width", type=int, default=1242, help="resized width (1242)")
+    parser.add_argument("--repeats", type=int, default=5, help="timed rounds (5)")
+    parser.add_argument(
+        "--tiles", type=int, nargs="+", default=[0, 32, 64], help="tile sizes, 0 = row-major"
+    )
+    run_benchmark(parser, _worker, __file__)
+
+
+if __name__ == "__main__":
+    main()
