@@ -9,9 +9,12 @@ For the paper's one-pass appearance lattice and the shipped CRF's symmetrised on
 resized to H x W (375 x 1242), one ``NumbaLattice`` per tile size (0: row-major) is built from
 the same features; each round builds them and runs one mean-field filtering (splat, blur,
 fused slice: ``NumbaLattice.message``) of ``(N, 228)`` float32 uniform random values with each,
-alternately. Medians over ``--repeats`` rounds (the first round, which compiles or loads the
-kernels, is not kept). After timing, every tile size's message must equal row-major's bit for
-bit (the numbering moves rows in the buffers, not the arithmetic); the benchmark fails if not.
+alternately, twice per lattice: the first filtering touches the lattice's fresh value buffers
+(page faults, whose cost varies by 2x from one allocation to the next on this machine), the
+second runs on warm ones and is the comparison. Medians over ``--repeats`` rounds (the first
+round, which compiles or loads the kernels, is not kept). After timing, every tile size's
+message must equal row-major's bit for bit (the numbering moves rows in the buffers, not the
+arithmetic); the benchmark fails if not.
 """
 
 from __future__ import annotations
@@ -55,6 +58,7 @@ def _worker(args: argparse.Namespace) -> dict:
         outs = {tile: np.zeros((H * W, D), np.float32) for tile in args.tiles}
         build = {tile: [] for tile in args.tiles}
         message = {tile: [] for tile in args.tiles}
+        first = {tile: [] for tile in args.tiles}
         vertices = None
         for _ in range(args.repeats + 1):
             for tile in args.tiles:
@@ -71,9 +75,10 @@ def _worker(args: argparse.Namespace) -> dict:
                     tile=tile,
                 )
                 build[tile].append(time.perf_counter() - start)
-                start = time.perf_counter()
-                lattice.message(q, outs[tile], own, label_weight, accumulate=False)
-                message[tile].append(time.perf_counter() - start)
+                for seconds in (first[tile], message[tile]):  # fresh buffers, then warm ones
+                    start = time.perf_counter()
+                    lattice.message(q, outs[tile], own, label_weight, accumulate=False)
+                    seconds.append(time.perf_counter() - start)
                 vertices = lattice.num_vertices
                 del lattice
         reference = outs[args.tiles[0]]
@@ -87,8 +92,10 @@ def _worker(args: argparse.Namespace) -> dict:
             **{
                 f"tile_{tile}": {
                     "build_seconds": build[tile][1:],
+                    "first_message_seconds": first[tile][1:],
                     "message_seconds": message[tile][1:],
                     "build_median_s": statistics.median(build[tile][1:]),
+                    "first_message_median_s": statistics.median(first[tile][1:]),
                     "message_median_s": statistics.median(message[tile][1:]),
                 }
                 for tile in args.tiles

@@ -208,22 +208,19 @@ def test_tiled_vertex_numbering_gives_the_same_filter_bit_for_bit(crop, symmetri
         assert np.array_equal(out, outputs[0][1])
 
 
-def test_vertex_table_grows_without_changing_the_numbering():
+def test_vertex_numbering_follows_the_pixel_order():
     from crfstereo.crf._permutohedral_numba import number_vertices
 
     codes = np.random.default_rng(2).integers(0, 500, 3000).astype(np.int64) * 7919
-    order = np.arange(1000, dtype=np.int64)
-    results = []
-    for capacity in (16, 1 << 13):
-        table = np.full((capacity, 2), -1, np.int64)
-        vertex_codes = np.empty(codes.shape[0], np.int64)
-        vertex_of, count, table = number_vertices(codes, order, table, vertex_codes)
-        assert 2 * count <= table.shape[0]
-        results.append((vertex_of, count, vertex_codes[:count]))
-    unique, first = np.unique(codes, return_index=True)
-    assert results[0][1] == results[1][1] == unique.shape[0]
-    assert np.array_equal(results[0][0], results[1][0])
-    assert np.array_equal(results[0][2], codes[np.sort(first)])  # order of first appearance
+    order = np.random.default_rng(3).permutation(1000).astype(np.int64)
+    table_codes, table_vertices = np.empty(8192, np.int64), np.full(8192, -1, np.int32)
+    vertex_codes = np.empty(codes.shape[0], np.int64)
+    vertex_of, count = number_vertices(codes, order, table_codes, table_vertices, vertex_codes)
+    visited = codes.reshape(1000, 3)[order].reshape(-1)  # pixel by pixel in `order`
+    unique, first = np.unique(visited, return_index=True)
+    assert count == unique.shape[0]
+    assert np.array_equal(vertex_codes[:count], visited[np.sort(first)])
+    assert np.array_equal(vertex_codes[vertex_of], codes)
 
 
 def test_bfloat16_buffers_round_like_torch(crop):

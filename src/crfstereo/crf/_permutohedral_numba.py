@@ -222,23 +222,13 @@ def _hash(code, mask):
 
 
 @njit(cache=True)
-def _find(table, code, mask):
-    # table (capacity, 2) int64: (code, vertex) per slot, one cache line per probe
+def _find(table_codes, table_vertices, code, mask):
     slot = _hash(code, mask)
     while True:
-        vertex = table[slot, 1]
-        if vertex == _EMPTY or table[slot, 0] == code:
+        vertex = table_vertices[slot]
+        if vertex == _EMPTY or table_codes[slot] == code:
             return vertex
         slot = (slot + 1) & mask
-
-
-@njit(cache=True)
-def _insert(table, code, vertex, mask):
-    slot = _hash(code, mask)
-    while table[slot, 1] != _EMPTY:
-        slot = (slot + 1) & mask
-    table[slot, 0] = code
-    table[slot, 1] = vertex
 
 
 def tile_order(images: int, height: int, width: int, tile: int) -> np.ndarray:
@@ -254,16 +244,15 @@ def tile_order(images: int, height: int, width: int, tile: int) -> np.ndarray:
 
 
 @njit(cache=True)
-def number_vertices(codes, order, table, vertex_codes):
+def number_vertices(codes, order, table_codes, table_vertices, vertex_codes):
     """Number the distinct ``codes`` ``(E,)`` (``E = M (d + 1)``, pixel-major) in order of
     first appearance, the pixels visited in ``order`` ``(M,)`` (:func:`tile_order`).
 
-    ``table`` ``(capacity, 2)`` int64 (a power of two; vertices ``-1``) is the open-addressing
-    hash table of (code, vertex) slots; it is doubled (a new table, the vertices re-inserted)
-    whenever it would become more than half full. ``vertex_codes`` ``(E,)`` receives each
-    vertex's code. Returns ``(vertex (E,) int32, V, table)``.
+    ``table_codes`` / ``table_vertices`` (capacity a power of two > ``E``, vertices ``-1``) are
+    the open-addressing hash table; ``vertex_codes`` ``(E,)`` receives each vertex's code.
+    Returns ``(vertex (E,) int32, V)``.
     """
-    mask = table.shape[0] - 1
+    mask = table_codes.shape[0] - 1
     vertex_of = np.empty(codes.shape[0], np.int32)
     points = codes.shape[0] // order.shape[0]
     count = 0
@@ -272,39 +261,35 @@ def number_vertices(codes, order, table, vertex_codes):
         code = codes[entry]
         slot = _hash(code, mask)
         while True:
-            vertex = table[slot, 1]
+            vertex = table_vertices[slot]
             if vertex == _EMPTY:
+                table_codes[slot] = code
+                table_vertices[slot] = count
+                vertex_codes[count] = code
                 vertex = count
                 count += 1
-                vertex_codes[vertex] = code
-                if 2 * count > table.shape[0]:
-                    table = np.full((2 * table.shape[0], 2), _EMPTY, np.int64)
-                    mask = table.shape[0] - 1
-                    for known in range(count):
-                        _insert(table, vertex_codes[known], known, mask)
-                else:
-                    table[slot, 0] = code
-                    table[slot, 1] = vertex
                 break
-            if table[slot, 0] == code:
+            if table_codes[slot] == code:
                 break
             slot = (slot + 1) & mask
         vertex_of[entry] = vertex
-    return vertex_of, count, table
+    return vertex_of, count
 
 
 @njit(cache=True, parallel=True)
-def neighbour_table(vertex_codes, table, deltas, neighbours):
+def neighbour_table(vertex_codes, table_codes, table_vertices, deltas, neighbours):
     """``neighbours (V, d + 1, 2)`` int32: the vertex at code ``+ deltas[j]`` and ``- deltas[j]``
     (``-1`` where absent) of every vertex ``(V,)``."""
-    mask = table.shape[0] - 1
+    mask = table_codes.shape[0] - 1
     V = vertex_codes.shape[0]
     for block in prange((V + _BLOCK - 1) // _BLOCK):
         for vertex in range(block * _BLOCK, min(V, (block + 1) * _BLOCK)):
             code = vertex_codes[vertex]
             for j in range(deltas.shape[0]):
-                neighbours[vertex, j, 0] = _find(table, code + deltas[j], mask)
-                neighbours[vertex, j, 1] = _find(table, code - deltas[j], mask)
+                forward = _find(table_codes, table_vertices, code + deltas[j], mask)
+                backward = _find(table_codes, table_vertices, code - deltas[j], mask)
+                neighbours[vertex, j, 0] = forward
+                neighbours[vertex, j, 1] = backward
 
 
 @njit(cache=True)
@@ -629,11 +614,13 @@ class NumbaLattice:
         codes = np.empty(M * (d + 1), np.int64)
         encode(keys, low, strides, pixels_per_image, total, codes)
         del keys
-        # at most half full (number_vertices doubles it): sized for V <= E / 4 at first
-        capacity = 1 << max(4, int(codes.shape[0] // 2 - 1).bit_length())
-        table = np.full((capacity, 2), _EMPTY, np.int64)
+        capacity = 1 << max(4, int(codes.shape[0] * 2 - 1).bit_length())
+        table_codes = np.empty(capacity, np.int64)
+        table_vertices = np.full(capacity, _EMPTY, np.int32)
         vertex_codes = np.empty(codes.shape[0], np.int64)
-        self.vertex_of, V, table = number_vertices(codes, self.order, table, vertex_codes)
+        self.vertex_of, V = number_vertices(
+            codes, self.order, table_codes, table_vertices, vertex_codes
+        )
         del codes
         self.num_vertices = V
         # u_j = (-1, ..., +d at j, ..., -1) restricted to the first d coordinates
@@ -644,8 +631,8 @@ class NumbaLattice:
                 offset[j] = d
             deltas[j] = int((offset * strides).sum())
         self.neighbours = np.empty((V, d + 1, 2), np.int32)
-        neighbour_table(vertex_codes[:V], table, deltas, self.neighbours)
-        del table, vertex_codes
+        neighbour_table(vertex_codes[:V], table_codes, table_vertices, deltas, self.neighbours)
+        del table_codes, table_vertices, vertex_codes
         self.chains = [chain_lists(self.neighbours, j) for j in range(d + 1)]
         self.splat_rows, self.splat_entries = splat_lists(self.vertex_of, V, d + 1)
         flat = weights.reshape(-1).astype(self.weight_dtype)
