@@ -59,10 +59,33 @@ def add_comparison_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of a benchmark that times this checkout's kernels against another version's
     on the lattice of one image resized to H x W."""
     parser.add_argument("--old-module", type=Path, required=True, help="the version to compare")
+    add_lattice_image_arguments(parser)
+
+
+def add_lattice_image_arguments(parser: argparse.ArgumentParser) -> None:
+    """The image, its size and the rounds of a benchmark on the lattice of one image."""
     parser.add_argument("--image", required=True, help="image path (the lattice's features)")
     parser.add_argument("--height", type=int, default=375, help="resized height (375)")
     parser.add_argument("--width", type=int, default=1242, help="resized width (1242)")
     parser.add_argument("--repeats", type=int, default=5, help="timed rounds (5)")
+
+
+def message_inputs(args: argparse.Namespace, labels: int):
+    """The image ``(1, 3, H, W)`` in [0, 1] and seeded uniform ``q`` ``(N, labels)``, the
+    self coefficients ``(N,)`` and label weights ``(labels,)`` of one mean-field message."""
+    import numpy as np
+    import torch
+
+    from crfstereo.crf.benchmark import load_benchmark_image
+
+    H, W = args.height, args.width
+    rgb = load_benchmark_image(args.image, H, W)
+    image = torch.from_numpy(np.array(rgb)).permute(2, 0, 1)[None].float() / 255.0
+    rng = np.random.default_rng(0)
+    q = rng.random((H * W, labels), dtype=np.float32)
+    own = rng.random(H * W, dtype=np.float32)
+    label_weight = rng.random(labels, dtype=np.float32)
+    return image, q, own, label_weight
 
 
 def comparison_record(record: dict, args: argparse.Namespace, labels: int, torch) -> dict:

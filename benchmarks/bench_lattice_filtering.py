@@ -24,26 +24,27 @@ import copy
 import statistics
 import time
 
-from _common import add_comparison_arguments, comparison_record, load_module, run_benchmark
+from _common import (
+    add_comparison_arguments,
+    comparison_record,
+    load_module,
+    message_inputs,
+    run_benchmark,
+)
 
 
 def _worker(args: argparse.Namespace) -> dict:
     import numpy as np
     import torch
 
-    from crfstereo.crf.benchmark import PAPER, crf_settings, load_benchmark_image
+    from crfstereo.crf.benchmark import PAPER, crf_settings
     from crfstereo.crf.mean_field import appearance_features
     from crfstereo.crf.permutohedral import PermutohedralLattice
     from crfstereo.runtime import numba_threads
 
     old = load_module(args.old_module, "old_permutohedral_kernels")
     D, H, W = 228, args.height, args.width
-    rgb = load_benchmark_image(args.image, H, W)
-    image = torch.from_numpy(np.array(rgb)).permute(2, 0, 1)[None].float() / 255.0
-    rng = np.random.default_rng(0)
-    q = rng.random((H * W, D), dtype=np.float32)
-    own = rng.random(H * W, dtype=np.float32)
-    label_weight = rng.random(D, dtype=np.float32)
+    image, q, own, label_weight = message_inputs(args, D)
     numba_threads()
     shipped = crf_settings("shipped")
     record = {"pixels": H * W, "cases": {}}

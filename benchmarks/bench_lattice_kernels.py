@@ -54,12 +54,14 @@ def _run(module, part: str, lattice, buffers, out, inputs) -> None:
             source, target = (splatted, blurred) if direction % 2 == 0 else (blurred, splatted)
             module.blur_step(source, lattice.neighbours, direction, half, *other, target)
     else:
-        two_buffers = _parameters(module.slice_message) == 12
-        blurred_rows = (splatted, splatted[:0]) if two_buffers else (splatted,)
+        # 12 parameters: two buffers and a factor; 11: one buffer and the pixel order (since
+        # the tile-ordered vertices); 10: one buffer, row-major
+        count = _parameters(module.slice_message)
+        blurred_rows = (splatted, splatted[:0]) if count == 12 else (splatted,)
         common = (lattice.vertex_of, lattice.slice_weights, points)
-        factor = (half,) if two_buffers else ()
+        extra = {12: (half,), 11: (lattice.order,)}.get(count, ())
         module.slice_message(
-            *blurred_rows, *common, *factor, out, 0, values, own, label_weight, False
+            *blurred_rows, *common, *extra, out, 0, values, own, label_weight, False
         )
 
 

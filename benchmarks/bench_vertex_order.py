@@ -23,7 +23,7 @@ import argparse
 import statistics
 import time
 
-from _common import environment, run_benchmark
+from _common import add_lattice_image_arguments, environment, message_inputs, run_benchmark
 
 
 def _worker(args: argparse.Namespace) -> dict:
@@ -31,18 +31,13 @@ def _worker(args: argparse.Namespace) -> dict:
     import torch
 
     from crfstereo.crf._permutohedral_numba import NumbaLattice
-    from crfstereo.crf.benchmark import PAPER, crf_settings, load_benchmark_image
+    from crfstereo.crf.benchmark import PAPER, crf_settings
     from crfstereo.crf.mean_field import appearance_features
     from crfstereo.crf.permutohedral import _elevation_scale
     from crfstereo.runtime import numba_threads
 
     D, H, W = 228, args.height, args.width
-    rgb = load_benchmark_image(args.image, H, W)
-    image = torch.from_numpy(np.array(rgb)).permute(2, 0, 1)[None].float() / 255.0
-    rng = np.random.default_rng(0)
-    q = rng.random((H * W, D), dtype=np.float32)
-    own = rng.random(H * W, dtype=np.float32)
-    label_weight = rng.random(D, dtype=np.float32)
+    image, q, own, label_weight = message_inputs(args, D)
     numba_threads()
     record = {"pixels": H * W, "tiles": args.tiles, "cases": {}}
     for name, widths, symmetric in [
@@ -110,10 +105,7 @@ def _worker(args: argparse.Namespace) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--image", required=True, help="image path (the lattice's features)")
-    parser.add_argument("--height", type=int, default=375, help="resized height (375)")
-    parser.add_argument("--width", type=int, default=1242, help="resized width (1242)")
-    parser.add_argument("--repeats", type=int, default=5, help="timed rounds (5)")
+    add_lattice_image_arguments(parser)
     parser.add_argument(
         "--tiles", type=int, nargs="+", default=[0, 32, 64], help="tile sizes, 0 = row-major"
     )
