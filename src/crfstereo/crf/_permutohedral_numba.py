@@ -725,17 +725,16 @@ class NumbaLattice:
                 first,
                 second,
             )
-            order = directions[::-1] if transpose and not self.symmetric else directions
-            for direction in order:
+            steps = directions[::-1] if transpose and not self.symmetric else directions
+            for direction in steps:
                 blur_chains(first, *self.chains[direction], half)
-            result = first
             if self.symmetric:
                 # the second order, on the splat's copy; its last step writes the mean of both
                 # orders over the first one's result
                 for direction in directions[:0:-1]:
                     blur_chains(second, *self.chains[direction], half)
                 blur_step(second, self.neighbours, directions[0], half, True, first)
-            common = (result, self.vertex_of, self.slice_weights, self.points, self.order)
+            common = (first, self.vertex_of, self.slice_weights, self.points, self.order)
             if epilogue is None:
                 slice_(*common, out, start)
             else:
