@@ -6,8 +6,11 @@ of this checkout against another version of ``_permutohedral_numba.py``, in the 
         --image ../shared/data/kitti2015/training/image_2/000000_10.png [--repeats 5] \\
         [--output result.json]
 
-Both versions filter on the same lattice (built once by this checkout; the old version's
-``NumbaLattice`` methods run on a copy of it), the image resized to H x W (375 x 1242). Cases:
+Both versions filter on the same lattice (built once by this checkout, vertices numbered in
+row-major order; the old version's ``NumbaLattice`` methods run on a copy of it), the image
+resized to H x W (375 x 1242). Before that, each version builds its own ``NumbaLattice`` from the
+same features, alternately, ``--repeats`` rounds (``build`` in the JSON; their vertices and
+neighbour tables must be equal). Cases:
 the paper's one-pass appearance lattice (V ~ 1.04 M) and the shipped CRF's symmetrised one
 (theta_alpha = 45, V ~ 0.38 M), each with float32 and bfloat16 buffers; values ``(N, 228)``
 float32 uniform random. Each round times the two versions alternately; medians over
@@ -33,13 +36,50 @@ from _common import (
 )
 
 
+def _time_builds(old, positions, scale, width: int, symmetric: bool, repeats: int) -> dict:
+    """Both versions' ``NumbaLattice`` built from the same positions, alternately (the first
+    round, which compiles or loads the kernels, not kept); their vertex numbering and
+    neighbour tables must be equal (this checkout's in row-major order)."""
+    import numpy as np
+
+    from crfstereo.crf import _permutohedral_numba as new
+
+    pixels = positions.shape[0]
+    common = dict(symmetric=symmetric, weight_dtype=np.float32, storage="native")
+    seconds = {"old": [], "new": []}
+    tables = {}
+    for _ in range(repeats + 1):
+        for key, module in (("old", old), ("new", new)):
+            extra = {"width": width, "tile": 0} if key == "new" else {}
+            start = time.perf_counter()
+            lattice = module.NumbaLattice(
+                positions, scale, pixels, block_channels=None, **common, **extra
+            )
+            seconds[key].append(time.perf_counter() - start)
+            tables[key] = (lattice.vertex_of, lattice.neighbours)
+            del lattice
+    same = all(np.array_equal(a, b) for a, b in zip(tables["old"], tables["new"], strict=True))
+    if not same:
+        raise SystemExit("the two versions built different lattices")
+    old_s, new_s = (statistics.median(seconds[key][1:]) for key in ("old", "new"))
+    return {
+        "old_seconds": seconds["old"][1:],
+        "new_seconds": seconds["new"][1:],
+        "old_median_s": old_s,
+        "new_median_s": new_s,
+        "new_over_old": new_s / old_s,
+        "identical_vertices_and_neighbours": same,
+    }
+
+
 def _worker(args: argparse.Namespace) -> dict:
     import numpy as np
     import torch
 
+    from crfstereo.crf import _permutohedral_numba as new
     from crfstereo.crf.benchmark import PAPER, crf_settings
     from crfstereo.crf.mean_field import appearance_features
-    from crfstereo.crf.permutohedral import PermutohedralLattice
+    from crfstereo.crf.permutohedral import _elevation_scale
     from crfstereo.runtime import numba_threads
 
     old = load_module(args.old_module, "old_permutohedral_kernels")
@@ -55,7 +95,22 @@ def _worker(args: argparse.Namespace) -> dict:
         features = appearance_features(
             image, theta_alpha=widths["theta_alpha"], theta_beta=widths["theta_beta"]
         )
-        built = PermutohedralLattice(features, engine="numba", symmetric=symmetric)._numba
+        positions = features.permute(0, 2, 3, 1).reshape(H * W, -1).to(torch.float64).numpy()
+        positions = np.ascontiguousarray(positions)
+        scale = _elevation_scale(positions.shape[1]).numpy()
+        build = _time_builds(old, positions, scale, W, symmetric, args.repeats)
+        record.setdefault("build", {})[lattice_name] = build
+        # row-major numbering (tile 0): the versions differ by their kernels only
+        built = new.NumbaLattice(
+            positions,
+            scale,
+            H * W,
+            symmetric=symmetric,
+            weight_dtype=np.float32,
+            storage="native",
+            block_channels=None,
+            tile=0,
+        )
         # how far apart in memory a vertex's neighbours lie: what a multi-step, cache-blocked
         # blur would have to keep in cache (docs/crf.md)
         present = built.neighbours >= 0

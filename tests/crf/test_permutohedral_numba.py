@@ -120,6 +120,10 @@ def test_chain_lists_are_the_lattice_lines(crop):
         starts, members = lattice.chains[direction]
         assert starts.shape[0] - 1 > 1024
         forward, backward = neighbours[:, direction, 0], neighbours[:, direction, 1]
+        # the table's two sides agree: w = forward(v) exactly when v = backward(w)
+        has_forward, has_backward = np.flatnonzero(forward >= 0), np.flatnonzero(backward >= 0)
+        assert np.array_equal(backward[forward[has_forward]], has_forward)
+        assert np.array_equal(forward[backward[has_backward]], has_backward)
         linked = (forward >= 0) | (backward >= 0)
         # every vertex with a neighbour along the direction, in exactly one chain
         assert np.array_equal(np.sort(members), np.flatnonzero(linked))

@@ -279,17 +279,23 @@ def number_vertices(codes, order, table_codes, table_vertices, vertex_codes):
 @njit(cache=True, parallel=True)
 def neighbour_table(vertex_codes, table_codes, table_vertices, deltas, neighbours):
     """``neighbours (V, d + 1, 2)`` int32: the vertex at code ``+ deltas[j]`` and ``- deltas[j]``
-    (``-1`` where absent) of every vertex ``(V,)``."""
+    (``-1`` where absent) of every vertex ``(V,)``. Only the forward ones are looked up: ``w``
+    is ``v``'s forward neighbour exactly when ``v`` is ``w``'s backward one, so each found
+    forward link fills the backward entry of its target (every target has one source)."""
     mask = table_codes.shape[0] - 1
     V = vertex_codes.shape[0]
+    for block in prange((V + _BLOCK - 1) // _BLOCK):
+        for vertex in range(block * _BLOCK, min(V, (block + 1) * _BLOCK)):
+            for j in range(deltas.shape[0]):
+                neighbours[vertex, j, 1] = _EMPTY
     for block in prange((V + _BLOCK - 1) // _BLOCK):
         for vertex in range(block * _BLOCK, min(V, (block + 1) * _BLOCK)):
             code = vertex_codes[vertex]
             for j in range(deltas.shape[0]):
                 forward = _find(table_codes, table_vertices, code + deltas[j], mask)
-                backward = _find(table_codes, table_vertices, code - deltas[j], mask)
                 neighbours[vertex, j, 0] = forward
-                neighbours[vertex, j, 1] = backward
+                if forward >= 0:
+                    neighbours[forward, j, 1] = vertex
 
 
 @njit(cache=True)
