@@ -37,6 +37,10 @@ _EMPTY = -1
 _BLOCK = 1024  # pixels or vertices per parallel task (scratch buffers are per block)
 _WORKSPACE_BYTES = 1 << 30  # default bound on a lattice's value buffers (docs/crf.md)
 _AHEAD = 2  # rows (vertices, pixels) ahead whose gathered rows are prefetched
+# chain members ahead whose rows blur_chains prefetches: its loop does less work per gathered
+# row than the slice's, so the row must be asked for earlier (docs/crf.md: 8 against 2 took
+# one chain step at KITTI size from 0.039-0.041 to 0.022-0.027 s)
+_CHAIN_AHEAD = 8
 _TILE = 64  # pixels per side of the tiles in which vertices are numbered and pixels sliced
 
 
@@ -405,7 +409,7 @@ def blur_chains(values, starts, members, half):
             first, last = starts[chain], starts[chain + 1] - 1
             for index in range(first, last + 1):
                 # the members' rows are random gathers: ask for a later one now
-                _prefetch_row(values, members[min(index + _AHEAD, total - 1)], 0, c)
+                _prefetch_row(values, members[min(index + _CHAIN_AHEAD, total - 1)], 0, c)
                 centre = values[members[index]]
                 if index == first:
                     ahead = values[members[index + 1]]
