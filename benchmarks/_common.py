@@ -88,6 +88,35 @@ def message_inputs(args: argparse.Namespace, labels: int):
     return image, q, own, label_weight
 
 
+def lattice_positions(features):
+    """``(positions (N, d) float64 contiguous, elevation scale (d,))`` of ``(1, d, H, W)``
+    features: what ``NumbaLattice`` is built from."""
+    import numpy as np
+    import torch
+
+    from crfstereo.crf.permutohedral import _elevation_scale
+
+    d = features.shape[1]
+    positions = features.permute(0, 2, 3, 1).reshape(-1, d).to(torch.float64).numpy()
+    return np.ascontiguousarray(positions), _elevation_scale(d).numpy()
+
+
+def float32_lattice(module, positions, scale, symmetric: bool, **options):
+    """``module.NumbaLattice`` of one image, float32 buffers, default channel blocks."""
+    import numpy as np
+
+    return module.NumbaLattice(
+        positions,
+        scale,
+        positions.shape[0],
+        symmetric=symmetric,
+        weight_dtype=np.float32,
+        storage="native",
+        block_channels=None,
+        **options,
+    )
+
+
 def comparison_record(record: dict, args: argparse.Namespace, labels: int, torch) -> dict:
     """``record`` with the comparison's module, size and environment."""
     record.update(

@@ -30,6 +30,8 @@ import time
 from _common import (
     add_comparison_arguments,
     comparison_record,
+    float32_lattice,
+    lattice_positions,
     load_module,
     message_inputs,
     run_benchmark,
@@ -44,17 +46,13 @@ def _time_builds(old, positions, scale, width: int, symmetric: bool, repeats: in
 
     from crfstereo.crf import _permutohedral_numba as new
 
-    pixels = positions.shape[0]
-    common = dict(symmetric=symmetric, weight_dtype=np.float32, storage="native")
     seconds = {"old": [], "new": []}
     tables = {}
     for _ in range(repeats + 1):
         for key, module in (("old", old), ("new", new)):
             extra = {"width": width, "tile": 0} if key == "new" else {}
             start = time.perf_counter()
-            lattice = module.NumbaLattice(
-                positions, scale, pixels, block_channels=None, **common, **extra
-            )
+            lattice = float32_lattice(module, positions, scale, symmetric, **extra)
             seconds[key].append(time.perf_counter() - start)
             tables[key] = (lattice.vertex_of, lattice.neighbours)
             del lattice
@@ -79,7 +77,6 @@ def _worker(args: argparse.Namespace) -> dict:
     from crfstereo.crf import _permutohedral_numba as new
     from crfstereo.crf.benchmark import PAPER, crf_settings
     from crfstereo.crf.mean_field import appearance_features
-    from crfstereo.crf.permutohedral import _elevation_scale
     from crfstereo.runtime import numba_threads
 
     old = load_module(args.old_module, "old_permutohedral_kernels")
@@ -95,22 +92,11 @@ def _worker(args: argparse.Namespace) -> dict:
         features = appearance_features(
             image, theta_alpha=widths["theta_alpha"], theta_beta=widths["theta_beta"]
         )
-        positions = features.permute(0, 2, 3, 1).reshape(H * W, -1).to(torch.float64).numpy()
-        positions = np.ascontiguousarray(positions)
-        scale = _elevation_scale(positions.shape[1]).numpy()
+        positions, scale = lattice_positions(features)
         build = _time_builds(old, positions, scale, W, symmetric, args.repeats)
         record.setdefault("build", {})[lattice_name] = build
         # row-major numbering (tile 0): the versions differ by their kernels only
-        built = new.NumbaLattice(
-            positions,
-            scale,
-            H * W,
-            symmetric=symmetric,
-            weight_dtype=np.float32,
-            storage="native",
-            block_channels=None,
-            tile=0,
-        )
+        built = float32_lattice(new, positions, scale, symmetric, tile=0)
         # how far apart in memory a vertex's neighbours lie: what a multi-step, cache-blocked
         # blur would have to keep in cache (docs/crf.md)
         present = built.neighbours >= 0

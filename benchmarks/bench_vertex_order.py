@@ -23,17 +23,23 @@ import argparse
 import statistics
 import time
 
-from _common import add_lattice_image_arguments, environment, message_inputs, run_benchmark
+from _common import (
+    add_lattice_image_arguments,
+    environment,
+    float32_lattice,
+    lattice_positions,
+    message_inputs,
+    run_benchmark,
+)
 
 
 def _worker(args: argparse.Namespace) -> dict:
     import numpy as np
     import torch
 
-    from crfstereo.crf._permutohedral_numba import NumbaLattice
+    from crfstereo.crf import _permutohedral_numba as numba_kernels
     from crfstereo.crf.benchmark import PAPER, crf_settings
     from crfstereo.crf.mean_field import appearance_features
-    from crfstereo.crf.permutohedral import _elevation_scale
     from crfstereo.runtime import numba_threads
 
     D, H, W = 228, args.height, args.width
@@ -47,9 +53,7 @@ def _worker(args: argparse.Namespace) -> dict:
         features = appearance_features(
             image, theta_alpha=widths["theta_alpha"], theta_beta=widths["theta_beta"]
         )
-        positions = features.permute(0, 2, 3, 1).reshape(H * W, -1).to(torch.float64).numpy()
-        positions = np.ascontiguousarray(positions)
-        scale = _elevation_scale(positions.shape[1]).numpy()
+        positions, scale = lattice_positions(features)
         outs = {tile: np.zeros((H * W, D), np.float32) for tile in args.tiles}
         build = {tile: [] for tile in args.tiles}
         message = {tile: [] for tile in args.tiles}
@@ -58,16 +62,8 @@ def _worker(args: argparse.Namespace) -> dict:
         for _ in range(args.repeats + 1):
             for tile in args.tiles:
                 start = time.perf_counter()
-                lattice = NumbaLattice(
-                    positions,
-                    scale,
-                    H * W,
-                    symmetric=symmetric,
-                    weight_dtype=np.float32,
-                    storage="native",
-                    block_channels=None,
-                    width=W,
-                    tile=tile,
+                lattice = float32_lattice(
+                    numba_kernels, positions, scale, symmetric, width=W, tile=tile
                 )
                 build[tile].append(time.perf_counter() - start)
                 for seconds in (first[tile], message[tile]):  # fresh buffers, then warm ones
