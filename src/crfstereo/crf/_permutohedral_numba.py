@@ -240,10 +240,13 @@ def tile_order(images: int, height: int, width: int, tile: int) -> np.ndarray:
     row-major order), row-major inside a tile. The lattice numbers its vertices and slices in
     this order, so that the pixels one vertex's splat gathers and the vertices one pixel's
     slice gathers were visited close together (docs/crf.md)."""
-    y, x = np.divmod(np.arange(height * width), width)
-    tiles_across = -(-width // tile)
-    key = ((y // tile) * tiles_across + x // tile) * (tile * tile) + (y % tile) * tile + x % tile
-    within = np.argsort(key, kind="stable")
+    pixels = np.arange(height * width).reshape(height, width)
+    tiles = [
+        pixels[top : top + tile, left : left + tile].reshape(-1)
+        for top in range(0, height, tile)
+        for left in range(0, width, tile)
+    ]
+    within = np.concatenate(tiles)
     return (np.arange(images)[:, None] * (height * width) + within[None, :]).reshape(-1)
 
 
