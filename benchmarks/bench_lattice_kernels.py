@@ -8,7 +8,8 @@ of ``_permutohedral_numba.py``, on the real lattice of a KITTI-size image, in th
 
 The lattice is the paper's one-pass appearance lattice of the image resized to H x W (375 x 1242:
 V ~ 1.04 M vertices), built by this checkout. Buffers as in one mean-field filtering: float32
-``(V, 114)`` (the default channel block at this size) and bfloat16 ``(V, 228)`` (one block);
+``(V, 114)`` (the default channel block at this size before the in-place blur; one block of 228
+since) and bfloat16 ``(V, 228)`` (one block);
 values ``(N, 228)`` float32 uniform random. Each round times both versions alternately: the six
 blur steps (seconds per step; in place along the chains since they exist, ping-pong before),
 one splat and one fused slice (``slice_message``). Medians over ``--repeats`` rounds; after
