@@ -308,6 +308,48 @@ def test_engine_selection_and_errors(crop):
         PermutohedralLattice(features, engine="numba", block_channels=0)
 
 
+def test_toeplitz_band_keeps_one_coefficient_per_constant_diagonal():
+    from crfstereo.crf._mean_field_numba import band_of, toeplitz_band
+
+    prior = ToeplitzCompatibility(3)
+    with torch.no_grad():
+        prior.prior.copy_(torch.tensor([-1.0, 0.5, 0.25, 0.125]))
+    rows = band_of(prior.as_matrix(10))
+    constants = toeplitz_band(rows)
+    assert constants.shape == (7, 1)
+    assert constants[:, 0].tolist() == [0.125, 0.25, 0.5, -1.0, 0.5, 0.25, 0.125]
+    not_toeplitz = rows.copy()
+    not_toeplitz[2, 4] += 1.0  # one entry of one diagonal differs
+    assert toeplitz_band(not_toeplitz) is not_toeplitz
+    assert toeplitz_band(None) is None
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("half", [0, 1, 2, 3, 4, 8])
+def test_banded_softmax_by_toeplitz_coefficients_is_bit_for_bit_the_rows(dtype, half):
+    # every count of diagonal pairs (two pairs per pass, a pair left over, the odd diagonal)
+    from crfstereo.crf._mean_field_numba import band_of, banded_softmax, toeplitz_band
+
+    rng = np.random.default_rng(half)
+    rows, labels = 300, 37
+    prior = ToeplitzCompatibility(half)
+    with torch.no_grad():
+        prior.prior.copy_(torch.from_numpy(rng.standard_normal(half + 1)))
+    diagonals = band_of(prior.as_matrix(labels).to(torch.float64)).astype(dtype)
+    constants = toeplitz_band(diagonals)
+    assert constants.shape == (2 * half + 1, 1)
+    energy = rng.standard_normal((rows, labels)).astype(dtype)
+    message = (rng.standard_normal((rows, labels)) * 5).astype(dtype)
+    invalid = rng.random((rows, labels)) < 0.3
+    results = []
+    for band in (diagonals, constants):
+        logits, q = message.copy(), np.empty_like(message)
+        banded_softmax(logits, energy, band, invalid, True, -1e4, q, logits)
+        results.append((logits, q))
+    assert np.array_equal(results[0][0], results[1][0])
+    assert np.array_equal(results[0][1], results[1][1])
+
+
 @pytest.mark.parametrize("dtype, tolerance", [(np.float32, 1e-6), (np.float64, 1e-13)])
 @pytest.mark.parametrize("labels", [1, 17, 228])
 def test_banded_softmax_equals_torch_logits_and_softmax(dtype, tolerance, labels):

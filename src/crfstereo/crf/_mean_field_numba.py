@@ -17,7 +17,9 @@ about 1 MB each):
    over the message in the last iteration only, ``q`` from them while the row is in cache,
    with a polynomial ``exp`` that LLVM vectorises, as fast as torch's; Numba's ``np.exp`` calls
    a scalar ``expf``, 4x slower); a dense ``mu`` is one GEMM (``M mu^T``), then the same pass
-   with the identity as its band (``-U - M mu^T``, the mask, the softmax).
+   with the identity as its band (``-U - M mu^T``, the mask, the softmax). A Toeplitz band
+   (constant diagonals: both priors) is applied with one coefficient per diagonal
+   (:func:`toeplitz_band`), the same sums in the same order.
 
 In training, a compatibility banded by construction (``mean_field(compatibility_band=K)``, the
 label-difference prior) is applied by its diagonals in the forward and the backward
@@ -270,16 +272,41 @@ def _logits_row(target, source, padded, unary, diagonals, row_mask, masked, fill
         padded[half : half + D] = source
     for label in range(D):
         target[label] = -unary[label]
-    # two diagonals per pass over the row: half the loads and stores of target
-    for offset in range(0, K - 1, 2):
-        first, second = diagonals[offset], diagonals[offset + 1]
-        shifted, next_shifted = padded[offset : offset + D], padded[offset + 1 : offset + 1 + D]
-        for label in range(D):
-            target[label] -= first[label] * shifted[label] + second[label] * next_shifted[label]
-    if K % 2 == 1:
-        coefficients, shifted = diagonals[K - 1], padded[K - 1 : K - 1 + D]
-        for label in range(D):
-            target[label] -= coefficients[label] * shifted[label]
+    if diagonals.shape[1] == 1:  # Toeplitz: one coefficient per diagonal (toeplitz_band)
+        # the same pairs of diagonals as below, in the same order (the same rounding), two
+        # pairs per pass over the row and each coefficient in a register
+        pairs = K // 2
+        for pair in range(0, pairs - 1, 2):
+            offset = 2 * pair
+            a, b = diagonals[offset, 0], diagonals[offset + 1, 0]
+            c, d = diagonals[offset + 2, 0], diagonals[offset + 3, 0]
+            sa, sb = padded[offset : offset + D], padded[offset + 1 : offset + 1 + D]
+            sc, sd = padded[offset + 2 : offset + 2 + D], padded[offset + 3 : offset + 3 + D]
+            for label in range(D):
+                first = target[label] - (a * sa[label] + b * sb[label])
+                target[label] = first - (c * sc[label] + d * sd[label])
+        if pairs % 2 == 1:
+            offset = 2 * (pairs - 1)
+            a, b = diagonals[offset, 0], diagonals[offset + 1, 0]
+            sa, sb = padded[offset : offset + D], padded[offset + 1 : offset + 1 + D]
+            for label in range(D):
+                target[label] -= a * sa[label] + b * sb[label]
+        if K % 2 == 1:
+            a, sa = diagonals[K - 1, 0], padded[K - 1 : K - 1 + D]
+            for label in range(D):
+                target[label] -= a * sa[label]
+    else:
+        # two diagonals per pass over the row: half the loads and stores of target
+        for offset in range(0, K - 1, 2):
+            first, second = diagonals[offset], diagonals[offset + 1]
+            shifted = padded[offset : offset + D]
+            next_shifted = padded[offset + 1 : offset + 1 + D]
+            for label in range(D):
+                target[label] -= first[label] * shifted[label] + second[label] * next_shifted[label]
+        if K % 2 == 1:
+            coefficients, shifted = diagonals[K - 1], padded[K - 1 : K - 1 + D]
+            for label in range(D):
+                target[label] -= coefficients[label] * shifted[label]
     if masked:
         for label in range(D):
             if row_mask[label]:
@@ -419,8 +446,9 @@ def banded_softmax(message, energy, diagonals, invalid, masked, fill, q, logits)
     scratch and only ``q`` is written (a mean-field iteration before the last needs no logits:
     one volume fewer written back to memory). ``diagonals`` ``(K, D)``: ``diagonals[o, l] =
     mu[l, l + o - K // 2]`` (0 outside the matrix), the band of ``mu`` by diagonal so that the
-    inner loops run over labels. ``q`` ``(M, D)``; with no diagonals (``(0, D)``) the logits are
-    ``-energy`` (masked), as for the initial marginals, and ``message`` is not read.
+    inner loops run over labels, or ``(K, 1)`` for a Toeplitz ``mu`` (:func:`toeplitz_band`).
+    ``q`` ``(M, D)``; with no diagonals (``(0, D)``) the logits are ``-energy`` (masked), as
+    for the initial marginals, and ``message`` is not read.
     ``energy``: pixel-major ``(M, D)``, or label-major ``(B, D, N)`` (the caller's
     ``(B, D, H, W)`` unary as it is: no pixel-major copy of it), see :func:`_energy_rows`."""
     M, D = q.shape
@@ -529,6 +557,26 @@ def band_of(
     return diagonals
 
 
+def toeplitz_band(diagonals: np.ndarray | None) -> np.ndarray | None:
+    """``(K, 1)``: one coefficient per diagonal when every diagonal of :func:`band_of`'s
+    ``(K, D)`` band is constant inside the matrix (a Toeplitz ``mu``, as the paper's and the
+    label-difference priors are), else ``diagonals`` as given. The padded row's zeros stand
+    in for the entries outside the matrix, so :func:`banded_softmax` gives the same logits
+    either way, with a scalar per diagonal instead of a row of them (fewer loads per label)."""
+    if diagonals is None or diagonals.shape[1] <= 1:
+        return diagonals
+    K, D = diagonals.shape
+    half = K // 2
+    constants = np.empty((K, 1), diagonals.dtype)
+    for index in range(K):
+        offset = index - half
+        inside = diagonals[index, max(0, -offset) : min(D, D - offset)]
+        if inside.size == 0 or np.any(inside != inside[0]):
+            return diagonals
+        constants[index, 0] = inside[0]
+    return constants
+
+
 @njit(cache=True, parallel=True)
 def banded_product(values, diagonals, out):
     """``out[p, l] = -sum_o diagonals[o, l] * values[p, l + o - K // 2]`` (``(M, D)``): minus
@@ -623,7 +671,7 @@ def fused_mean_field(
     banded_softmax(logits.numpy(), flat_energy, empty, mask, masked, fill, q_np, first_logits)
     band = band_of(matrix)
     if band is not None:
-        band = band.astype(flat_energy.dtype)
+        band = toeplitz_band(band.astype(flat_energy.dtype))
     plans = _kernel_plans(kernels, M, dtype)
     label_weights = [
         torch.as_tensor(weight, dtype=dtype).expand(D).contiguous().numpy() for _, weight in kernels
@@ -836,7 +884,7 @@ class FusedMeanFieldFunction(torch.autograd.Function):
         # prior): applied by its diagonals, fused with the mask and the softmax (no GEMM)
         diagonals = None
         if setup.get("band") is not None:
-            diagonals = band_of(matrix.detach().to(dtype), half=setup["band"])
+            diagonals = toeplitz_band(band_of(matrix.detach().to(dtype), half=setup["band"]))
         total = POOL.take(M, D, dtype=dtype) if diagonals is None else None
         combined = POOL.take(M, D, dtype=dtype)
         messages: list[Tensor] = []

@@ -41,6 +41,11 @@ _AHEAD = 2  # rows (vertices, pixels) ahead whose gathered rows are prefetched
 # row than the slice's, so the row must be asked for earlier (docs/crf.md: 8 against 2 took
 # one chain step at KITTI size from 0.039-0.041 to 0.022-0.027 s)
 _CHAIN_AHEAD = 8
+# The splat's: entries (pixel rows) ahead in the vertex lists. One splat of 228 channels at KITTI
+# size, alternating in one process (2026-12-19): 0.146 -> 0.099-0.110 s with the shipped CRF,
+# 0.131-0.163 -> 0.117-0.132 s with the paper's widths for 2-12 entries ahead (and at 188x621
+# 0.041 -> 0.024-0.034, 0.032 -> 0.027); the distances within this machine's noise of each other.
+_SPLAT_AHEAD = 8
 _TILE = 64  # pixels per side of the tiles in which vertices are numbered and pixels sliced
 
 
@@ -342,12 +347,16 @@ def splat(values, start, rows, entries, entry_weights, points_per_pixel, out, co
     symmetrised blur's second order starts from the splat again.
     """
     V, c = out.shape
+    E = entries.shape[0]
     twice = copy.shape[0] > 0
     for block in prange((V + _BLOCK - 1) // _BLOCK):
         accumulator = np.empty(c, entry_weights.dtype)
         for vertex in range(block * _BLOCK, min(V, (block + 1) * _BLOCK)):
             accumulator[:] = 0.0
             for index in range(rows[vertex], rows[vertex + 1]):
+                # the entries' pixel rows are gathers: ask for a later one now
+                later = entries[min(index + _SPLAT_AHEAD, E - 1)]
+                _prefetch_row(values, later // points_per_pixel, start, c)
                 entry = entries[index]
                 weight = entry_weights[entry]
                 source = values[entry // points_per_pixel, start : start + c]
