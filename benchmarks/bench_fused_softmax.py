@@ -106,7 +106,8 @@ def _worker(args: argparse.Namespace) -> dict:
         torch.softmax(message_tensor, dim=-1, out=q_tensor)
 
     def new(invalid, masked):
-        fused.banded_softmax(message, energy, band, invalid, masked, fill, q, message)
+        one = np.float32(1.0)
+        fused.banded_softmax(message, energy, one, band, invalid, masked, fill, q, message)
 
     numba_threads()
     record = {"kernel": {}}
@@ -155,8 +156,10 @@ def _worker(args: argparse.Namespace) -> dict:
         }
     if args.forward:
 
-        def two_passes(message, energy, diagonals, invalid, masked, fill, q, logits):
-            # (the logits over the message, also where the caller asks for none: it drops them)
+        def two_passes(message, energy, energy_scale, diagonals, invalid, masked, fill, q, logits):
+            # (the logits over the message, also where the caller asks for none: it drops them;
+            # mean_field runs here without a unary scale)
+            assert energy_scale == 1.0
             banded_logits(message, energy, diagonals, invalid, masked, fill)
             torch.softmax(torch.from_numpy(message), dim=-1, out=torch.from_numpy(q))
 

@@ -176,7 +176,11 @@ def benchmark_pipeline(
 
     Returns:
         A JSON-serialisable dict: ``seconds`` (``cost``, ``crf``, ``sgm``, ``postprocessing``,
-        ``other``, ``total``), ``stages`` (every stage path), ``runs``, ``peak_rss_gib``, ...
+        ``other``, ``total``), ``stages`` (every stage path: inside ``crf``, with the Numba
+        engine, ``crf/filter_build`` (the lattice build and the kernels' normalisation),
+        ``crf/lattice`` (its splat, blur and slice with the message), ``crf/separable``,
+        ``crf/softmax`` (compatibility, unary, mask and softmax) and ``crf/output`` (the
+        output volumes), both views added up), ``runs``, ``peak_rss_gib``, ...
     """
     import torch
 

@@ -232,7 +232,7 @@ class _LazyCRF(nn.Module):
         self.config = config
         self.crfs = nn.ModuleDict()
 
-    def forward(self, similarity, image, match_mask):
+    def forward(self, similarity, image, match_mask, **options):
         from crfstereo.crf import MeanFieldCRF
 
         key = str(similarity.shape[1])
@@ -240,7 +240,7 @@ class _LazyCRF(nn.Module):
             self.crfs[key] = MeanFieldCRF(self.config, num_labels=similarity.shape[1]).to(
                 similarity.device
             )
-        return self.crfs[key](similarity, image, match_mask)
+        return self.crfs[key](similarity, image, match_mask, **options)
 
 
 def _build_wta(*, weights: str | None = None, preset: str | None = None, post: bool = True):
@@ -261,17 +261,17 @@ class _TrainedCRF(nn.Module):
         self.source = source
         self.resized = nn.ModuleDict()
 
-    def forward(self, similarity, image, match_mask):
+    def forward(self, similarity, image, match_mask, **options):
         labels = similarity.shape[1]
         if labels == self.crf.num_labels:
-            return self.crf(similarity, image, match_mask)
+            return self.crf(similarity, image, match_mask, **options)
         key = str(labels)
         if key not in self.resized:
             try:
                 self.resized[key] = self.crf.with_num_labels(labels)
             except InputError as error:
                 raise InputError(f"the CRF in '{self.source}': {error}") from error
-        return self.resized[key](similarity, image, match_mask)
+        return self.resized[key](similarity, image, match_mask, **options)
 
 
 # The original program pairs each network with its own parameter column (DESIGN.md section 4).

@@ -19,6 +19,7 @@ from crfstereo.cost.classical import census_cost
 from crfstereo.crf.mean_field import cost_from_logits
 from crfstereo.postprocess.subpixel import subpixel_enhancement
 from crfstereo.readout import SUBPIXEL_METHODS, refine_subpixel, winner_take_all
+from crfstereo.timing import stage
 
 # The preset whose SGM penalties WinnerTakeAll's "sgm-window" read-out uses by default.
 DEFAULT_SGM_PRESET = "kitti2015-fast"
@@ -131,7 +132,9 @@ class CRFRegularizer(nn.Module):
     image as the appearance guide.
 
     Args:
-        crf: a :class:`crfstereo.crf.MeanFieldCRF` (its ``num_labels`` must match the volume).
+        crf: a :class:`crfstereo.crf.MeanFieldCRF` (its ``num_labels`` must match the volume),
+            called as ``crf(cost, image, match_mask, from_cost=True)``: the similarity ``-cost``
+            without a negated volume.
         output: ``"negative_log_q"`` or ``"negative_q"``.
         keep: also return the left matching cost (``data_cost``) and marginals ``Q``
             (``marginals``) in the :class:`CostVolume`, for a sub-pixel read-out that uses them
@@ -151,9 +154,9 @@ class CRFRegularizer(nn.Module):
         self.keep = keep
 
     def _regularize(self, cost: torch.Tensor, image: torch.Tensor, mask: torch.Tensor):
-        result = self.crf(-cost, image, mask)
-        # 69 ≈ -log(1e-30); one fused pass on the CPU
-        return cost_from_logits(result.logits, output=self.output, clamp=69.0)
+        result = self.crf(cost, image, mask, from_cost=True)  # the similarity -cost
+        with stage("output"):  # 69 ≈ -log(1e-30); one fused pass on the CPU
+            return cost_from_logits(result.logits, output=self.output, clamp=69.0)
 
     def forward(self, volume: CostVolume, left: torch.Tensor, right: torch.Tensor) -> CostVolume:
         cost, q = self._regularize(volume.cost, left, volume.match_mask)

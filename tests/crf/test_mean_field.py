@@ -303,3 +303,52 @@ def test_with_num_labels_transfers_a_toeplitz_crf():
     assert torch.allclose(torch.log_softmax(full, 1), torch.log_softmax(cut, 1), atol=1e-5)
     with pytest.raises(InputError, match="does not transfer"):
         MeanFieldCRF(MeanFieldConfig(), num_labels=6).with_num_labels(4)
+
+
+@pytest.mark.parametrize("engine", ["numba", "torch"])
+def test_unary_scale_equals_the_scaled_unary(crop, engine):
+    # inference: applied as the fused kernels read the unary (numba) or by one product
+    # (torch); either way the same values as scaling the volume first
+    if engine == "numba":
+        pytest.importorskip("numba")
+    torch.manual_seed(3)
+    image = crop(30, 40, 14, 18)
+    cost = torch.randn(1, 7, 14, 18)
+    mask = _match_mask(7, 18)
+    options = dict(
+        theta_alpha=4.0,
+        theta_beta=20.0,
+        theta_gamma=1.5,
+        num_iterations=3,
+        match_mask=mask,
+        engine=engine,
+        compatibility=paper_compatibility(7),
+        bilateral_filter="permutohedral",
+    )
+    scale = torch.tensor(-2.5)
+    with torch.inference_mode():
+        folded = mean_field(cost, image, unary_scale=scale, **options)
+        scaled = mean_field(scale * cost, image, **options)
+    assert torch.equal(folded.q, scaled.q) and torch.equal(folded.logits, scaled.logits)
+    # training: the scale is differentiated like the product it stands for
+    gradients = []
+    for fold in (True, False):
+        leaf = scale.clone().requires_grad_(True)
+        unary = cost if fold else leaf * cost
+        result = mean_field(unary, image, unary_scale=leaf if fold else None, **options)
+        result.q[:, 2].sum().backward()
+        gradients.append(leaf.grad)
+    torch.testing.assert_close(gradients[0], gradients[1])
+    with pytest.raises(InputError, match="scalar unary_scale"):
+        mean_field(cost, image, unary_scale=torch.ones(2), **options)
+
+
+def test_crf_module_from_cost_equals_the_negated_similarity(crop):
+    torch.manual_seed(4)
+    image = crop(30, 40, 14, 18)
+    cost = torch.randn(1, 9, 14, 18)
+    crf = MeanFieldCRF(MeanFieldConfig(compatibility="toeplitz", max_offset=2), num_labels=9)
+    with torch.inference_mode():
+        folded = crf(cost, image, _match_mask(9, 18), from_cost=True)
+        negated = crf(-cost, image, _match_mask(9, 18))
+    assert torch.equal(folded.q, negated.q) and torch.equal(folded.logits, negated.logits)

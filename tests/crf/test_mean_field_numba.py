@@ -268,3 +268,24 @@ def test_cost_from_logits_fused_equals_the_composite(monkeypatch, dtype, output)
     assert float(cost.max()) <= 69.0 if output == "negative_log_q" else float(cost.max()) <= 0
     with pytest.raises(InputError, match="output"):
         cost_from_logits(logits, output="q")
+
+
+def test_fused_inference_marks_its_stages(crop):
+    # crfstereo bench pipeline's breakdown of the CRF stage
+    from crfstereo.timing import record_stages, stage
+
+    unary, image, _, _ = _inputs(crop, labels=9, batch=1, dtype=torch.float32)
+    with torch.inference_mode(), record_stages() as times, stage("crf"):
+        mean_field(
+            unary,
+            image,
+            compatibility=paper_compatibility(9),
+            theta_alpha=3.0,
+            theta_beta=20.0,
+            theta_gamma=1.5,
+            num_iterations=2,
+            engine="numba",
+        )
+    parts = ["crf/filter_build", "crf/lattice", "crf/separable", "crf/softmax"]
+    assert sorted(times) == sorted(["crf", *parts])
+    assert sum(times[path] for path in parts) <= times["crf"]

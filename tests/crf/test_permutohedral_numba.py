@@ -344,7 +344,7 @@ def test_banded_softmax_by_toeplitz_coefficients_is_bit_for_bit_the_rows(dtype, 
     results = []
     for band in (diagonals, constants):
         logits, q = message.copy(), np.empty_like(message)
-        banded_softmax(logits, energy, band, invalid, True, -1e4, q, logits)
+        banded_softmax(logits, energy, dtype(1.0), band, invalid, True, -1e4, q, logits)
         results.append((logits, q))
     assert np.array_equal(results[0][0], results[1][0])
     assert np.array_equal(results[0][1], results[1][1])
@@ -379,11 +379,24 @@ def test_banded_softmax_equals_torch_logits_and_softmax(dtype, tolerance, labels
             if masked:
                 expected.masked_fill_(torch.from_numpy(invalid), fill)
             logits, q = message.copy(), np.empty_like(message)
-            banded_softmax(logits, energy, diagonals, invalid, masked, fill, q, logits)
+            one = dtype(1.0)
+            banded_softmax(logits, energy, one, diagonals, invalid, masked, fill, q, logits)
             # asked for no logits: the same q, the message left as it was
             kept, q_only = message.copy(), np.empty_like(message)
-            banded_softmax(kept, energy, diagonals, invalid, masked, fill, q_only, kept[:0])
+            banded_softmax(kept, energy, one, diagonals, invalid, masked, fill, q_only, kept[:0])
             assert np.array_equal(q_only, q) and np.array_equal(kept, message)
+            # a scale applied as the energy is read: the pre-scaled energy's result, bit for bit
+            scale = dtype(-1.75)
+            scaled, q_scaled = message.copy(), np.empty_like(message)
+            banded_softmax(
+                scaled, energy / scale, scale, diagonals, invalid, masked, fill, q_scaled, scaled
+            )
+            prescaled, q_prescaled = message.copy(), np.empty_like(message)
+            banded_softmax(
+                prescaled, scale * (energy / scale), one, diagonals, invalid, masked, fill,
+                q_prescaled, prescaled,
+            )  # fmt: skip
+            assert np.array_equal(scaled, prescaled) and np.array_equal(q_scaled, q_prescaled)
             # the logits: the GEMM's, up to the order of the 9 products' sum
             scale = np.abs(expected.numpy()).max(axis=1, keepdims=True)
             assert (np.abs(logits - expected.numpy()) <= tolerance * scale).all()

@@ -42,6 +42,8 @@ from numba import njit, prange, types
 from numba.extending import overload
 from torch import Tensor
 
+from crfstereo.timing import stage
+
 _BLOCK = 256  # pixels per parallel task
 _RING_BYTES = 1 << 20  # one strip's horizontally filtered rows: stays in L2 (2 MiB per core)
 
@@ -260,9 +262,9 @@ def separable_message(
 
 
 @njit(cache=True, inline="always")
-def _logits_row(target, source, padded, unary, diagonals, row_mask, masked, fill):
-    # target (D,) = -unary - the band of mu applied to source (copied into padded first, so
-    # source may be target)
+def _logits_row(target, source, padded, unary, scale, diagonals, row_mask, masked, fill):
+    # target (D,) = -(scale * unary) - the band of mu applied to source (copied into padded
+    # first, so source may be target)
     D = target.shape[0]
     K = diagonals.shape[0]
     half = K // 2
@@ -271,7 +273,7 @@ def _logits_row(target, source, padded, unary, diagonals, row_mask, masked, fill
         # from 0.4-0.5 s to 1.4-1.6 s here
         padded[half : half + D] = source
     for label in range(D):
-        target[label] = -unary[label]
+        target[label] = -(scale * unary[label])
     if diagonals.shape[1] == 1:  # Toeplitz: one coefficient per diagonal (toeplitz_band)
         # the same pairs of diagonals as below, in the same order (the same rounding), two
         # pairs per pass over the row and each coefficient in a register
@@ -438,19 +440,22 @@ def _softmax_row(logits, out):
 
 
 @njit(cache=True, parallel=True)
-def banded_softmax(message, energy, diagonals, invalid, masked, fill, q, logits):
-    """``logits[p, l] = -energy[p, l] - sum_o diagonals[o, l] * message[p, l + o - K // 2]``
-    (``fill`` where ``invalid``, read only when ``masked``) and ``q = softmax(logits)`` over
+def banded_softmax(message, energy, energy_scale, diagonals, invalid, masked, fill, q, logits):
+    """``logits[p, l] = -(energy_scale * energy[p, l]) - sum_o diagonals[o, l] * message[p, l +
+    o - K // 2]`` (``fill`` where ``invalid``, read only when ``masked``) and ``q =
+    softmax(logits)`` over
     labels in the same pass, while each row is in cache. ``logits`` ``(M, D)`` may be
     ``message`` itself (written over it), or have no rows: then the logits stay in a row of
     scratch and only ``q`` is written (a mean-field iteration before the last needs no logits:
     one volume fewer written back to memory). ``diagonals`` ``(K, D)``: ``diagonals[o, l] =
     mu[l, l + o - K // 2]`` (0 outside the matrix), the band of ``mu`` by diagonal so that the
     inner loops run over labels, or ``(K, 1)`` for a Toeplitz ``mu`` (:func:`toeplitz_band`).
-    ``q`` ``(M, D)``; with no diagonals (``(0, D)``) the logits are ``-energy`` (masked), as
-    for the initial marginals, and ``message`` is not read.
+    ``q`` ``(M, D)``; with no diagonals (``(0, D)``) the logits are ``-(energy_scale *
+    energy)`` (masked), as for the initial marginals, and ``message`` is not read.
     ``energy``: pixel-major ``(M, D)``, or label-major ``(B, D, N)`` (the caller's
-    ``(B, D, H, W)`` unary as it is: no pixel-major copy of it), see :func:`_energy_rows`."""
+    ``(B, D, H, W)`` unary as it is: no pixel-major copy of it), see :func:`_energy_rows`;
+    ``energy_scale``: a scalar of ``q``'s dtype (the CRF's unary scale, applied as the rows
+    are read instead of in a scaled copy of the volume: the same product)."""
     M, D = q.shape
     K = diagonals.shape[0]
     last = invalid.shape[0] - 1
@@ -466,8 +471,8 @@ def banded_softmax(message, energy, diagonals, invalid, masked, fill, q, logits)
             source = message[pixel] if K > 0 else target  # (not read without diagonals)
             row_mask = invalid[min(pixel, last)]
             _logits_row(
-                target, source, padded, rows[pixel - start], diagonals, row_mask, masked,
-                fill,
+                target, source, padded, rows[pixel - start], energy_scale, diagonals, row_mask,
+                masked, fill,
             )  # fmt: skip
             _softmax_row(target, q[pixel])
 
@@ -618,17 +623,22 @@ def banded_outer(left, right, partial):
                     target[label] += row[label] * shifted[label]
 
 
-def _compatibility_softmax(message, energy, diagonals, mu_t, spare, mask, masked, fill, q, logits):
-    """``q = softmax(-energy - message mu^T)`` with the mask, the logits into ``logits`` (NumPy
+def _compatibility_softmax(
+    message, energy, energy_scale, diagonals, mu_t, spare, mask, masked, fill, q, logits
+):
+    """``q = softmax(-energy_scale * energy - message mu^T)`` with the mask (``energy_scale`` a
+    scalar of ``q``'s dtype), the logits into ``logits`` (NumPy
     ``(M, D)``, or ``(0, D)``: none), for ``message`` ``(M, D)`` (a tensor): by ``mu``'s
     ``diagonals`` in one pass when given, else ``message mu^T`` by one GEMM into ``spare`` and
     the same pass with the identity as its band."""
     if diagonals is not None:
-        banded_softmax(message.numpy(), energy, diagonals, mask, masked, fill, q, logits)
+        banded_softmax(
+            message.numpy(), energy, energy_scale, diagonals, mask, masked, fill, q, logits
+        )
     else:
         torch.mm(message, mu_t, out=spare)
         identity = np.ones((1, q.shape[1]), q.dtype)
-        banded_softmax(spare.numpy(), energy, identity, mask, masked, fill, q, logits)
+        banded_softmax(spare.numpy(), energy, energy_scale, identity, mask, masked, fill, q, logits)
 
 
 def fused_mean_field(
@@ -638,8 +648,11 @@ def fused_mean_field(
     matrix: Tensor,
     num_iterations: int,
     fill: float,
+    *,
+    energy_scale: float = 1.0,
 ) -> tuple[Tensor, Tensor]:
-    """Run ``num_iterations`` fused iterations; returns ``(q, logits)`` ``(B, N, D)``.
+    """Run ``num_iterations`` fused iterations on the energy ``energy_scale * unary``; returns
+    ``(q, logits)`` ``(B, N, D)``.
 
     ``unary`` ``(B, D, H, W)`` CPU energy, read in its own layout (pixel-major when its
     ``(B, H, W, D)`` permutation is contiguous, else label-major: no ``(B, N, D)`` copy);
@@ -660,6 +673,7 @@ def fused_mean_field(
         flat_energy = unary.contiguous().reshape(B, D, N).numpy()
     masked = invalid is not None
     mask = invalid.reshape(M, D).contiguous().numpy() if masked else np.zeros((1, D), np.bool_)
+    scale = flat_energy.dtype.type(energy_scale)  # the product in the energy's dtype
     q = torch.empty(M, D, dtype=dtype)
     logits = torch.empty(M, D, dtype=dtype)
     numba_threads()
@@ -668,7 +682,10 @@ def fused_mean_field(
     # means "write no logits"
     empty = np.zeros((0, D), flat_energy.dtype)
     first_logits = logits.numpy() if num_iterations == 0 else empty
-    banded_softmax(logits.numpy(), flat_energy, empty, mask, masked, fill, q_np, first_logits)
+    with stage("softmax"):
+        banded_softmax(
+            logits.numpy(), flat_energy, scale, empty, mask, masked, fill, q_np, first_logits
+        )
     band = band_of(matrix)
     if band is not None:
         band = toeplitz_band(band.astype(flat_energy.dtype))
@@ -681,14 +698,17 @@ def fused_mean_field(
     for iteration in range(num_iterations):
         message_np = message.numpy()
         for index, (plan, label_weight) in enumerate(zip(plans, label_weights, strict=True)):
-            _kernel_message(plan, q_np, message_np, label_weight, accumulate=index > 0)
+            with stage(plan[0]):  # "lattice" or "separable"
+                _kernel_message(plan, q_np, message_np, label_weight, accumulate=index > 0)
         # the logits in the last iteration only (the result): over the message when banded,
         # over the GEMM's output otherwise (which then becomes the message buffer)
         result = message if band is not None else spare
         out = result.numpy() if iteration == num_iterations - 1 else empty
-        _compatibility_softmax(
-            message, flat_energy, band, matrix.t(), spare, mask, masked, fill, q_np, out
-        )
+        with stage("softmax"):
+            _compatibility_softmax(
+                message, flat_energy, scale, band, matrix.t(), spare, mask, masked, fill, q_np,
+                out,
+            )  # fmt: skip
         if band is None:
             message, spare = spare, message
     return q.reshape(B, N, D), message.reshape(B, N, D)
@@ -878,7 +898,10 @@ class FusedMeanFieldFunction(torch.autograd.Function):
         logits, q_first = torch.empty(M, D, dtype=dtype), torch.empty(M, D, dtype=dtype)
         T = setup["num_iterations"]
         first = logits.numpy() if T == 0 else empty  # only the last logits are returned
-        banded_softmax(empty, energy.numpy(), empty, mask, masked, fill, q_first.numpy(), first)
+        one = ones.dtype.type(1.0)  # the energy as given (scaled by autograd, upstream)
+        banded_softmax(
+            empty, energy.numpy(), one, empty, mask, masked, fill, q_first.numpy(), first
+        )
         marginals = [q_first]
         # a compatibility zero outside |i - j| <= band by construction (the label-difference
         # prior): applied by its diagonals, fused with the mask and the softmax (no GEMM)
@@ -900,7 +923,7 @@ class FusedMeanFieldFunction(torch.autograd.Function):
             q_next = torch.empty(M, D, dtype=dtype)  # kept for the backward
             out = logits.numpy() if iteration == T - 1 else empty
             _compatibility_softmax(
-                combined, energy.numpy(), diagonals, mu_t, total, mask, masked, fill,
+                combined, energy.numpy(), one, diagonals, mu_t, total, mask, masked, fill,
                 q_next.numpy(), out,
             )  # fmt: skip
             marginals.append(q_next)

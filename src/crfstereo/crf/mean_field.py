@@ -44,6 +44,7 @@ from crfstereo.crf.compatibility import (
 )
 from crfstereo.crf.filtering import ENGINES, FILTERS, build_gaussian_filter
 from crfstereo.errors import InputError
+from crfstereo.timing import stage
 
 __all__ = [
     "NORMALIZATIONS",
@@ -232,6 +233,7 @@ def mean_field(
     checkpoint: bool | None = None,
     engine: str = "auto",
     compatibility_band: int | None = None,
+    unary_scale: float | Tensor | None = None,
 ) -> MeanFieldResult:
     """Mean-field inference of the dense CRF, in energy space (see the module docstring).
 
@@ -276,11 +278,24 @@ def mean_field(
             others get a zero gradient there, which the prior's matrix discards anyway; the
             other paths differentiate every entry). Checked: an entry outside the band raises
             ``InputError``. None (default): every entry is differentiated everywhere.
+        unary_scale: a scalar (float or one-element tensor, which may require grad): the
+            energy is ``unary_scale * unary``. On the fused inference path the kernels apply
+            the factor as they read the unary (no scaled volume is made, the same values);
+            elsewhere it is one multiplication. None (default): the unary as given.
 
     Returns:
         :class:`MeanFieldResult` ``(q, logits)``, both ``(B, D, H, W)``.
     """
     _check_inputs(unary, image, match_mask)
+    scale = None
+    if unary_scale is not None:
+        scale = torch.as_tensor(unary_scale, dtype=unary.dtype, device=unary.device)
+        if scale.numel() != 1:
+            raise InputError(
+                f"expected a scalar unary_scale, got shape {tuple(scale.shape)}; fix by "
+                "passing a float or a one-element tensor"
+            )
+        scale = scale.reshape(())
     if num_iterations < 0:
         raise InputError(f"expected num_iterations >= 0, got {num_iterations}")
     if normalization not in NORMALIZATIONS:
@@ -332,7 +347,7 @@ def mean_field(
     weight_appearance = _label_weight(kernel_weights[0], D, unary, "w1 (appearance weight)")
     weight_smoothness = _label_weight(kernel_weights[1], D, unary, "w2 (smoothness weight)")
     kernels = []
-    with torch.no_grad():
+    with torch.no_grad(), stage("filter_build"):  # the lattice build, the normalisations
         if weight_appearance is not None and num_iterations > 0:
             features = appearance_features(
                 image.detach(), theta_alpha=theta_alpha, theta_beta=theta_beta
@@ -364,15 +379,22 @@ def mean_field(
     # Without autograd the iteration reuses its buffers in place (peak memory, not results).
     inplace = not torch.is_grad_enabled()
     tracked = [unary, *([matrix] if matrix is not None else []), *[w for _, w in kernels]]
+    tracked += [scale] if scale is not None else []
     recording = torch.is_grad_enabled() and any(t.requires_grad for t in tracked)
     if not recording and matrix is not None and kernels and _can_fuse(kernels, like):
         from crfstereo.crf._mean_field_numba import fused_mean_field
 
+        factor = 1.0 if scale is None else float(scale)
         with torch.no_grad():  # nothing to differentiate: the inference path
-            q, logits = fused_mean_field(unary, invalid, kernels, matrix, num_iterations, fill)
+            q, logits = fused_mean_field(
+                unary, invalid, kernels, matrix, num_iterations, fill, energy_scale=factor
+            )
         q = q.reshape(B, H, W, D).permute(0, 3, 1, 2)  # (B, N, D) -> (B, D, H, W) views
         logits = logits.reshape(B, H, W, D).permute(0, 3, 1, 2)
         return MeanFieldResult(q, logits)
+    if scale is not None:
+        unary = scale * unary
+        pixel_major = unary.permute(0, 2, 3, 1)
     energy = pixel_major.reshape(B, N, D)
     if recording and matrix is not None and kernels and _can_fuse(kernels, energy):
         # training on the CPU: the whole unrolled mean field as one autograd Function
@@ -595,10 +617,19 @@ class MeanFieldCRF(nn.Module):
         return other
 
     def forward(
-        self, similarity: Tensor, image: Tensor, match_mask: Tensor | None = None
+        self,
+        similarity: Tensor,
+        image: Tensor,
+        match_mask: Tensor | None = None,
+        *,
+        from_cost: bool = False,
     ) -> MeanFieldResult:
         """``similarity`` ``(B, D, H, W)`` (higher = better), ``image`` ``(B, 3, H, W)`` in
-        ``[0, 1]`` -> :class:`MeanFieldResult` ``(q, logits)``, each ``(B, D, H, W)``."""
+        ``[0, 1]`` -> :class:`MeanFieldResult` ``(q, logits)``, each ``(B, D, H, W)``.
+
+        ``from_cost``: the volume is a matching cost (lower = better) standing for the
+        similarity ``-cost``; the negation goes into the unary scale (the energy ``s * cost``,
+        the same values), so no negated volume is made."""
         if not isinstance(similarity, Tensor) or similarity.ndim != 4:
             raise InputError(
                 "expected a similarity volume (B, D, H, W), got "
@@ -629,9 +660,11 @@ class MeanFieldCRF(nn.Module):
         ):
             band = self.compatibility.max_offset  # its matrix is zero outside the band
 
+        scale = self.unary_scale.to(dtype)
         return mean_field(
-            -self.unary_scale.to(dtype) * similarity,
+            similarity,
             image,
+            unary_scale=scale if from_cost else -scale,
             num_iterations=config.num_iterations,
             theta_alpha=config.theta_alpha,
             theta_beta=config.theta_beta,
