@@ -153,16 +153,22 @@ class CRFRegularizer(nn.Module):
         self.output = output
         self.keep = keep
 
-    def _regularize(self, cost: torch.Tensor, image: torch.Tensor, mask: torch.Tensor):
+    def _regularize(
+        self, cost: torch.Tensor, image: torch.Tensor, mask: torch.Tensor, marginals: bool
+    ):
         result = self.crf(cost, image, mask, from_cost=True)  # the similarity -cost
         with stage("output"):  # 69 ≈ -log(1e-30); one fused pass on the CPU
-            return cost_from_logits(result.logits, output=self.output, clamp=69.0)
+            return cost_from_logits(
+                result.logits, output=self.output, clamp=69.0, marginals=marginals
+            )
 
     def forward(self, volume: CostVolume, left: torch.Tensor, right: torch.Tensor) -> CostVolume:
-        cost, q = self._regularize(volume.cost, left, volume.match_mask)
+        cost, q = self._regularize(volume.cost, left, volume.match_mask, self.keep)
         right_cost = None
         if volume.right_cost is not None:
-            right_cost, _ = self._regularize(volume.right_cost, right, volume.right_match_mask)
+            right_cost, _ = self._regularize(
+                volume.right_cost, right, volume.right_match_mask, False
+            )
         if not self.keep:
             return volume.with_cost(cost, right_cost)
         return replace(volume, cost=cost, right_cost=right_cost, data_cost=volume.cost, marginals=q)

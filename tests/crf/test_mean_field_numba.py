@@ -266,6 +266,12 @@ def test_cost_from_logits_fused_equals_the_composite(monkeypatch, dtype, output)
     assert float((q - expected_q).abs().max()) <= tolerance
     assert float((cost - expected_cost).abs().max()) <= tolerance * 69
     assert float(cost.max()) <= 69.0 if output == "negative_log_q" else float(cost.max()) <= 0
+    # without the marginals: the same cost alone, on both paths
+    alone, none = cost_from_logits(logits, output=output, clamp=69.0, marginals=False)
+    assert none is None and torch.equal(alone, expected_cost)
+    monkeypatch.undo()
+    alone, none = cost_from_logits(logits, output=output, clamp=69.0, marginals=False)
+    assert none is None and torch.equal(alone, cost)
     with pytest.raises(InputError, match="output"):
         cost_from_logits(logits, output="q")
 

@@ -481,9 +481,11 @@ def banded_softmax(message, energy, energy_scale, diagonals, invalid, masked, fi
 def marginal_volumes(logits, images, clamp, negate_q, cost, q):
     """From the pixel-major logits ``(M, D)`` (``M = images * N``), in one pass: ``q =
     softmax(logits)`` and ``cost = min(-log q, clamp)`` (or ``-q`` when ``negate_q``), both
-    written label-major ``(images, D, N)`` (the pipeline's NCHW volumes)."""
+    written label-major ``(images, D, N)`` (the pipeline's NCHW volumes); ``q`` of no pixels
+    ``(images, D, 0)``: the cost alone."""
     M, D = logits.shape
     N = M // images
+    with_q = q.shape[2] > 0
     blocks = (N + _BLOCK - 1) // _BLOCK
     for task in prange(images * blocks):
         image, first = task // blocks, (task % blocks) * _BLOCK
@@ -501,10 +503,13 @@ def marginal_volumes(logits, images, clamp, negate_q, cost, q):
                     value = normaliser - row[label]
                     costs[label] = value if value < clamp else clamp
         for label in range(D):  # contiguous runs of pixels per label
-            cost_row, q_row = cost[image, label], q[image, label]
+            cost_row = cost[image, label]
             for i in range(count):
                 cost_row[first + i] = local_cost[i, label]
-                q_row[first + i] = local_q[i, label]
+            if with_q:
+                q_row = q[image, label]
+                for i in range(count):
+                    q_row[first + i] = local_q[i, label]
 
 
 def _energy_rows(energy, start, stop, local):

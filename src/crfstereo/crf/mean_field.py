@@ -467,11 +467,12 @@ def mean_field(
 
 
 def cost_from_logits(
-    logits: Tensor, *, output: str = "negative_log_q", clamp: float = 69.0
-) -> tuple[Tensor, Tensor]:
+    logits: Tensor, *, output: str = "negative_log_q", clamp: float = 69.0, marginals: bool = True
+) -> tuple[Tensor, Tensor | None]:
     """``(cost, q)`` from a CRF's logits ``(B, D, H, W)``: ``q = softmax`` over the labels and
     ``cost = min(-log q, clamp)`` (``output="negative_log_q"``) or ``-q``
-    (``"negative_q"``), both ``(B, D, H, W)`` contiguous.
+    (``"negative_q"``), both ``(B, D, H, W)`` contiguous; ``q`` is None with
+    ``marginals=False`` (the fused pass then writes the cost alone: one volume fewer).
 
     On the CPU without autograd, for float32 / float64 logits that are pixel-major in memory
     (as :func:`mean_field` returns them), one Numba pass
@@ -497,7 +498,7 @@ def cost_from_logits(
 
         numba_threads()
         cost = torch.empty(B, D, H, W, dtype=logits.dtype)
-        q = torch.empty_like(cost)
+        q = torch.empty_like(cost) if marginals else cost[:, :, :0, :0]  # no pixels: unwritten
         flat = rows.detach().reshape(B * H * W, D).numpy()
         bound = flat.dtype.type(clamp)
         negate = output == "negative_q"
@@ -507,14 +508,14 @@ def cost_from_logits(
             bound,
             negate,
             cost.reshape(B, D, H * W).numpy(),
-            q.reshape(B, D, H * W).numpy(),
+            q.reshape(B, D, -1).numpy(),
         )
-        return cost, q
+        return cost, q if marginals else None
     log_q = torch.log_softmax(logits, dim=1)
     q = log_q.exp().contiguous()
     if output == "negative_q":
-        return -q, q
-    return (-log_q).clamp(max=clamp).contiguous(), q
+        return -q, q if marginals else None
+    return (-log_q).clamp(max=clamp).contiguous(), q if marginals else None
 
 
 @dataclass(frozen=True)
