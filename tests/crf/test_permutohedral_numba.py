@@ -169,6 +169,16 @@ def test_blur_chains_in_place_equals_blur_step_bit_for_bit(crop, dtype):
             np.testing.assert_array_equal(target, half * (step + values[::-1]))
 
 
+@pytest.mark.parametrize("pixels", [1, 1023, 2500])
+def test_key_bounds_are_numpy_min_and_max(pixels):
+    from crfstereo.crf._permutohedral_numba import key_bounds
+
+    keys = np.random.default_rng(pixels).integers(-(2**40), 2**40, (pixels, 6, 5))
+    low, high = key_bounds(keys)
+    assert np.array_equal(low, keys.min(axis=(0, 1)))
+    assert np.array_equal(high, keys.max(axis=(0, 1)))
+
+
 def test_tile_order_is_a_permutation_tile_by_tile():
     from crfstereo.crf._permutohedral_numba import tile_order
 

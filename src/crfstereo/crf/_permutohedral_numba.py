@@ -220,6 +220,34 @@ def embed(positions, elevation_scale, keys, weights):
                     keys[pixel, k, i] = rem0_int[i] + k - (d + 1) * (rank[i] > d - k)
 
 
+@njit(cache=True, parallel=True)
+def key_bounds(keys):
+    """``(low, high)``, each ``(d,)`` int64: the smallest and largest of every coordinate of
+    the vertex keys ``(M, d + 1, d)`` (per-block bounds in parallel, then their bounds: one
+    pass over the keys instead of NumPy's two serial reductions, 114 against ~10 ms at KITTI
+    size)."""
+    M, points, d = keys.shape
+    blocks = (M + _BLOCK - 1) // _BLOCK
+    lows = np.empty((blocks, d), np.int64)
+    highs = np.empty((blocks, d), np.int64)
+    for block in prange(blocks):
+        low, high = lows[block], highs[block]
+        low[:] = keys[block * _BLOCK, 0]
+        high[:] = low
+        for pixel in range(block * _BLOCK, min(M, (block + 1) * _BLOCK)):
+            for k in range(points):
+                key = keys[pixel, k]
+                for i in range(d):
+                    low[i] = min(low[i], key[i])
+                    high[i] = max(high[i], key[i])
+    low, high = lows[0].copy(), highs[0].copy()
+    for block in range(1, blocks):
+        for i in range(d):
+            low[i] = min(low[i], lows[block, i])
+            high[i] = max(high[i], highs[block, i])
+    return low, high
+
+
 @njit(cache=True)
 def _hash(code, mask):
     # splitmix64 finaliser: spreads the mixed-radix codes over the table
@@ -623,8 +651,8 @@ class NumbaLattice:
         self.barycentric = weights  # (M, d+1) float64, vertex k has remainder k
         # Mixed-radix codes with a margin of d+1 so that neighbours stay in range (as the
         # PyTorch engine); the image index is the most significant digit.
-        low = keys.min(axis=(0, 1)) - (d + 1)
-        high = keys.max(axis=(0, 1)) + (d + 1)
+        low, high = key_bounds(keys)
+        low, high = low - (d + 1), high + (d + 1)
         strides = np.ones(d, np.int64)
         total = 1
         for i in range(d):
