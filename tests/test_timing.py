@@ -40,6 +40,22 @@ def test_pipeline_parts_are_timed():
     assert set(times) == {"cost", "readout"}
 
 
+def test_crf_pipeline_times_its_crf_parts_and_the_read_out_sgm():
+    # the shipped crf pipeline: both views' CRF (Numba engine), the sgm-window read-out
+    pytest.importorskip("numba")
+    from crfstereo.pipeline import build_pipeline
+
+    torch.manual_seed(0)
+    left = torch.rand(1, 3, 24, 40)
+    with torch.no_grad(), record_stages() as times:
+        build_pipeline("crf")(left, left.roll(-3, dims=-1), max_disparity=8)
+    parts = ["filter_build", "lattice", "separable", "softmax", "output"]
+    assert {f"crf/{part}" for part in parts} <= set(times)
+    assert sum(times[f"crf/{part}"] for part in parts) <= times["crf"]
+    assert "readout/sgm" in times
+    assert summarize_stages(times, sum(times[p] for p in times if "/" not in p))["sgm"] > 0
+
+
 def test_summary_splits_readout_into_sgm_and_postprocessing():
     stages = {"cost": 2.0, "crf": 3.0, "readout": 4.0, "readout/sgm": 1.5, "readout/median": 0.5}
     summary = summarize_stages(stages, total=9.5)

@@ -196,15 +196,16 @@ def sgm_data_cost(volume: CostVolume, left: torch.Tensor, right: torch.Tensor, p
     if volume.data_cost is None:
         raise ValueError("the 'sgm-window' read-out needs CRFRegularizer(keep=True) before it")
     preset = get_preset(preset) if isinstance(preset, str) else preset
-    return semi_global_matching(
-        volume.data_cost,
-        penalties=preset.sgm_penalties(),
-        match_mask=volume.match_mask,
-        left_grey=normalize_grey(left),
-        right_grey=normalize_grey(right),
-        directions=4,
-        reference="left",
-    )
+    with stage("sgm"):  # crfstereo bench pipeline reports it as SGM time
+        return semi_global_matching(
+            volume.data_cost,
+            penalties=preset.sgm_penalties(),
+            match_mask=volume.match_mask,
+            left_grey=normalize_grey(left),
+            right_grey=normalize_grey(right),
+            directions=4,
+            reference="left",
+        )
 
 
 class WinnerTakeAll(nn.Module):
