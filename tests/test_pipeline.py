@@ -263,6 +263,22 @@ def crf_volumes(synthetic_sample):
     return built
 
 
+@pytest.mark.parametrize(
+    "subpixel, data_cost, marginals",
+    [("sgm-window", True, False), ("expectation", True, True), ("parabola", False, False)],
+)
+def test_crf_pipelines_keep_only_the_volumes_their_readout_reads(
+    subpixel, data_cost, marginals, synthetic_sample
+):
+    # sgm-window and cost-parabola read the matching cost; expectation and q-parabola Q
+    sample = synthetic_sample
+    pipeline = build_pipeline("crf", subpixel=subpixel)
+    with torch.no_grad():
+        volume = pipeline.cost_volume(sample.left[None], sample.right[None], 16)
+    assert (volume.data_cost is not None) == data_cost
+    assert (volume.marginals is not None) == marginals
+
+
 @pytest.mark.parametrize("post", [True, False])
 @pytest.mark.parametrize("name", ["crf", "crf-sgm"])
 def test_crf_pipelines_take_each_subpixel_readout(name, post, synthetic_sample, crf_volumes):

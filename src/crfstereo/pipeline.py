@@ -30,6 +30,7 @@ from crfstereo.stages import (
     MCCNNCostStage,
     MCCNNPostProcessing,
     WinnerTakeAll,
+    needs_crf_marginals,
     needs_crf_volumes,
 )
 from crfstereo.timing import stage
@@ -337,7 +338,7 @@ def _build_crf_sgm(
         weights,
         both_views=readout.needs_right_view,
         output="negative_q",
-        keep=needs_crf_volumes(subpixel),
+        subpixel=subpixel,
     )
     return StereoPipeline(cost=cost, regularizer=regularizer, readout=readout, name="crf-sgm")
 
@@ -347,15 +348,17 @@ def _crf_parts(
     *,
     both_views: bool = False,
     output: str = "negative_log_q",
-    keep: bool = False,
+    subpixel: str | None = None,
 ):
     """``(cost stage, CRF regularizer)``: from an MC-CNN + CRF file written by
     ``crfstereo train`` (``weights`` names one), else the MC-CNN ``weights`` with the packaged
-    calibrated CRF settings. ``keep``: the regulariser also passes on the matching cost and
-    ``Q`` (for the sub-pixel read-outs that use them)."""
+    calibrated CRF settings. The regulariser also passes on the matching cost and ``Q``
+    where the sub-pixel read-out ``subpixel`` uses them (:func:`needs_crf_volumes`, ``Q`` only
+    where :func:`needs_crf_marginals`)."""
     from crfstereo.cost.weights import resolve_weights
     from crfstereo.training.crf import is_stereo_crf_file, load_stereo_crf
 
+    options = {"keep": needs_crf_volumes(subpixel), "marginals": needs_crf_marginals(subpixel)}
     path = None if weights is None else resolve_weights(weights)  # sha256 checked once
     if path is not None and is_stereo_crf_file(path):
         from crfstereo.cost import MCCNNCost
@@ -363,10 +366,10 @@ def _crf_parts(
         model = load_stereo_crf(path)
         cost = MCCNNCostStage(MCCNNCost(model.network, border_fix=True), both_views=both_views)
         crf = _TrainedCRF(model.crf, str(weights))
-        return cost, CRFRegularizer(crf, output=output, keep=keep)
+        return cost, CRFRegularizer(crf, output=output, **options)
     crf = _LazyCRF(load_crf_config())
     cost = _mccnn_cost(weights, both_views=both_views)
-    return cost, CRFRegularizer(crf, output=output, keep=keep)
+    return cost, CRFRegularizer(crf, output=output, **options)
 
 
 def _build_crf(
@@ -379,9 +382,8 @@ def _build_crf(
 ):
     weights = _crf_weights(weights)
     subpixel = subpixel or DEFAULT_CRF_SUBPIXEL["crf"]
-    keep = needs_crf_volumes(subpixel)
     if not post:
-        cost, regularizer = _crf_parts(weights, keep=keep)
+        cost, regularizer = _crf_parts(weights, subpixel=subpixel)
         readout = WinnerTakeAll(
             subpixel=subpixel, radius=subpixel_radius, preset=preset or default_preset(weights)
         )
@@ -395,7 +397,9 @@ def _build_crf(
             subpixel=subpixel,
             radius=subpixel_radius,
         )
-        cost, regularizer = _crf_parts(weights, both_views=readout.needs_right_view, keep=keep)
+        cost, regularizer = _crf_parts(
+            weights, both_views=readout.needs_right_view, subpixel=subpixel
+        )
     return StereoPipeline(cost=cost, regularizer=regularizer, readout=readout, name="crf")
 
 

@@ -138,20 +138,31 @@ class CRFRegularizer(nn.Module):
         output: ``"negative_log_q"`` or ``"negative_q"``.
         keep: also return the left matching cost (``data_cost``) and marginals ``Q``
             (``marginals``) in the :class:`CostVolume`, for a sub-pixel read-out that uses them
-            (``"cost-parabola"``, ``"expectation"``, ``"q-parabola"``); costs one more volume.
+            (``"cost-parabola"``, ``"sgm-window"``, ``"expectation"``, ``"q-parabola"``).
+        marginals: with ``keep``, whether ``Q`` is computed and passed on (default: ``keep``);
+            False where the read-out uses the matching cost only (:func:`needs_crf_marginals`),
+            one volume fewer.
     """
 
     OUTPUTS = ("negative_log_q", "negative_q")
     #: The name :class:`~crfstereo.pipeline.StereoPipeline` times this stage under.
     stage_name = "crf"
 
-    def __init__(self, crf: nn.Module, *, output: str = "negative_log_q", keep: bool = False):
+    def __init__(
+        self,
+        crf: nn.Module,
+        *,
+        output: str = "negative_log_q",
+        keep: bool = False,
+        marginals: bool | None = None,
+    ):
         super().__init__()
         if output not in self.OUTPUTS:
             raise ValueError(f"expected output in {self.OUTPUTS}, got {output!r}")
         self.crf = crf
         self.output = output
         self.keep = keep
+        self.marginals = keep if marginals is None else keep and marginals
 
     def _regularize(
         self, cost: torch.Tensor, image: torch.Tensor, mask: torch.Tensor, marginals: bool
@@ -163,7 +174,7 @@ class CRFRegularizer(nn.Module):
             )
 
     def forward(self, volume: CostVolume, left: torch.Tensor, right: torch.Tensor) -> CostVolume:
-        cost, q = self._regularize(volume.cost, left, volume.match_mask, self.keep)
+        cost, q = self._regularize(volume.cost, left, volume.match_mask, self.marginals)
         right_cost = None
         if volume.right_cost is not None:
             right_cost, _ = self._regularize(
@@ -184,6 +195,11 @@ def _check_subpixel(method: str | None) -> None:
 def needs_crf_volumes(method: str | None) -> bool:
     """Whether the read-out ``method`` needs :class:`CostVolume`'s ``data_cost``/``marginals``."""
     return method in ("cost-parabola", "expectation", "q-parabola", "sgm-window")
+
+
+def needs_crf_marginals(method: str | None) -> bool:
+    """Whether the read-out ``method`` needs :class:`CostVolume`'s ``marginals`` ``Q``."""
+    return method in ("expectation", "q-parabola")
 
 
 def sgm_data_cost(volume: CostVolume, left: torch.Tensor, right: torch.Tensor, preset):
