@@ -900,7 +900,9 @@ def build_parser() -> argparse.ArgumentParser:
         "pipeline",
         help="per-stage seconds (cost, CRF, SGM, post-processing) and peak memory of one pair",
         description="Runs the pipeline once untimed (weights, compilation), then --repeats "
-        "timed runs; prints the median seconds of every stage and the peak resident memory.",
+        "timed runs; prints the median seconds of every stage (with the CRF's own parts as "
+        "crf/filter_build, crf/lattice, crf/separable, crf/softmax, crf/output) and the peak "
+        "resident memory.",
     )
     bench_pipeline.add_argument("left", help="left image")
     bench_pipeline.add_argument("right", help="right image")
