@@ -168,6 +168,14 @@ def add_crf_arguments(parser: argparse.ArgumentParser) -> None:
     add_reuse_memory_argument(parser)
 
 
+def add_volume_arguments(parser: argparse.ArgumentParser) -> None:
+    """The volume kernels' benchmarks' options: ``(H W, D)`` size and timed rounds."""
+    parser.add_argument("--height", type=int, default=375, help="image height (375)")
+    parser.add_argument("--width", type=int, default=1242, help="image width (1242)")
+    parser.add_argument("--labels", type=int, default=228, help="labels D (228)")
+    parser.add_argument("--repeats", type=int, default=5, help="timed rounds (5)")
+
+
 def add_reuse_memory_argument(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--reuse-memory", action="store_true", help="as crfstereo --reuse-memory (glibc heap reuse)"

@@ -19,7 +19,7 @@ import argparse
 import statistics
 import time
 
-from _common import environment, run_benchmark
+from _common import add_volume_arguments, environment, run_benchmark
 
 
 def _worker(args: argparse.Namespace) -> dict:
@@ -73,10 +73,7 @@ def _worker(args: argparse.Namespace) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--height", type=int, default=375, help="image height (375)")
-    parser.add_argument("--width", type=int, default=1242, help="image width (1242)")
-    parser.add_argument("--labels", type=int, default=228, help="labels D (228)")
-    parser.add_argument("--repeats", type=int, default=5, help="timed rounds (5)")
+    add_volume_arguments(parser)
     run_benchmark(parser, _worker, __file__)
 
 
