@@ -443,13 +443,13 @@ def _softmax_row(logits, out):
 def banded_softmax(message, energy, energy_scale, diagonals, invalid, masked, fill, q, logits):
     """``logits[p, l] = -(energy_scale * energy[p, l]) - sum_o diagonals[o, l] * message[p, l +
     o - K // 2]`` (``fill`` where ``invalid``, read only when ``masked``) and ``q =
-    softmax(logits)`` over
-    labels in the same pass, while each row is in cache. ``logits`` ``(M, D)`` may be
-    ``message`` itself (written over it), or have no rows: then the logits stay in a row of
-    scratch and only ``q`` is written (a mean-field iteration before the last needs no logits:
-    one volume fewer written back to memory). ``diagonals`` ``(K, D)``: ``diagonals[o, l] =
-    mu[l, l + o - K // 2]`` (0 outside the matrix), the band of ``mu`` by diagonal so that the
-    inner loops run over labels, or ``(K, 1)`` for a Toeplitz ``mu`` (:func:`toeplitz_band`).
+    softmax(logits)`` over labels in the same pass, while each row is in cache. ``logits``
+    ``(M, D)`` may be ``message`` itself (written over it), or have no rows: then the logits stay
+    in a row of scratch and only ``q`` is written (a mean-field iteration before the last needs
+    no logits: one volume fewer written back to memory). ``diagonals`` ``(K, D)``:
+    ``diagonals[o, l] = mu[l, l + o - K // 2]`` (0 outside the matrix), the band of ``mu`` by
+    diagonal so that the inner loops run over labels, or ``(K, 1)`` for a Toeplitz ``mu``
+    (:func:`toeplitz_band`).
     ``q`` ``(M, D)``; with no diagonals (``(0, D)``) the logits are ``-(energy_scale *
     energy)`` (masked), as for the initial marginals, and ``message`` is not read.
     ``energy``: pixel-major ``(M, D)``, or label-major ``(B, D, N)`` (the caller's
@@ -632,8 +632,8 @@ def _compatibility_softmax(
     message, energy, energy_scale, diagonals, mu_t, spare, mask, masked, fill, q, logits
 ):
     """``q = softmax(-energy_scale * energy - message mu^T)`` with the mask (``energy_scale`` a
-    scalar of ``q``'s dtype), the logits into ``logits`` (NumPy
-    ``(M, D)``, or ``(0, D)``: none), for ``message`` ``(M, D)`` (a tensor): by ``mu``'s
+    scalar of ``q``'s dtype), the logits into ``logits`` (NumPy ``(M, D)``, or ``(0, D)``:
+    none), for ``message`` ``(M, D)`` (a tensor): by ``mu``'s
     ``diagonals`` in one pass when given, else ``message mu^T`` by one GEMM into ``spare`` and
     the same pass with the identity as its band."""
     if diagonals is not None:

@@ -41,10 +41,10 @@ _AHEAD = 2  # rows (vertices, pixels) ahead whose gathered rows are prefetched
 # row than the slice's, so the row must be asked for earlier (docs/crf.md: 8 against 2 took
 # one chain step at KITTI size from 0.039-0.041 to 0.022-0.027 s)
 _CHAIN_AHEAD = 8
-# The splat's: entries (pixel rows) ahead in the vertex lists. One splat of 228 channels at KITTI
-# size, alternating in one process (2026-12-19): 0.146 -> 0.099-0.110 s with the shipped CRF,
-# 0.131-0.163 -> 0.117-0.132 s with the paper's widths for 2-12 entries ahead (and at 188x621
-# 0.041 -> 0.024-0.034, 0.032 -> 0.027); the distances within this machine's noise of each other.
+# The splat's: entries (pixel rows) ahead in the vertex lists. One splat at KITTI size against
+# none (docs/crf.md, benchmarks/results/lattice_kernels_375x1242_splat_prefetch.json): 0.057
+# against 0.079 s (float32, 114 channels), 0.064 against 0.086 s (bfloat16, 228); 2 to 12
+# entries ahead were within this machine's noise of each other.
 _SPLAT_AHEAD = 8
 _TILE = 64  # pixels per side of the tiles in which vertices are numbered and pixels sliced
 
@@ -224,8 +224,8 @@ def embed(positions, elevation_scale, keys, weights):
 def key_bounds(keys):
     """``(low, high)``, each ``(d,)`` int64: the smallest and largest of every coordinate of
     the vertex keys ``(M, d + 1, d)`` (per-block bounds in parallel, then their bounds: one
-    pass over the keys instead of NumPy's two serial reductions, 114 against ~10 ms at KITTI
-    size)."""
+    pass over the keys instead of NumPy's two serial reductions: 6 against 119 ms at KITTI
+    size, one call each)."""
     M, points, d = keys.shape
     blocks = (M + _BLOCK - 1) // _BLOCK
     lows = np.empty((blocks, d), np.int64)
