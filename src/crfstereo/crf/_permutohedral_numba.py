@@ -224,8 +224,8 @@ def embed(positions, elevation_scale, keys, weights):
 def key_bounds(keys):
     """``(low, high)``, each ``(d,)`` int64: the smallest and largest of every coordinate of
     the vertex keys ``(M, d + 1, d)`` (per-block bounds in parallel, then their bounds: one
-    pass over the keys instead of NumPy's two serial reductions: 6 against 119 ms at KITTI
-    size, one call each)."""
+    pass over the keys instead of NumPy's two serial reductions; the whole build's time with
+    it against without: benchmarks/results/lattice_build_and_filtering_vs_d930104.json)."""
     M, points, d = keys.shape
     blocks = (M + _BLOCK - 1) // _BLOCK
     lows = np.empty((blocks, d), np.int64)
