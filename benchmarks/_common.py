@@ -15,6 +15,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from crfstereo.benchmarking import status_kib  # noqa: F401  (used by the scripts)
+from crfstereo.runtime import huge_pages_status
 
 
 def memory_record(rss_before_kib: int | None, peak_kib: int | None) -> dict:
@@ -38,6 +39,7 @@ def environment(torch, device) -> dict:
         "python": platform.python_version(),
         "platform": platform.platform(),
         "processor": platform.processor() or platform.machine(),
+        "huge_pages": huge_pages_status(),
     }
     if device.type == "cuda":
         record["cuda_peak_allocated_gib"] = torch.cuda.max_memory_allocated() / 2**30

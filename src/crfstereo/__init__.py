@@ -13,8 +13,12 @@ Example:
     torch.Size([1, 1, 32, 48])
 """
 
-from crfstereo.errors import InputError
-from crfstereo.pipeline import CostVolume, StereoPipeline, build_pipeline, pipeline_names
+from crfstereo import runtime as _runtime
+
+_runtime.request_huge_pages()  # before PyTorch's first CPU allocation (crfstereo.runtime)
+
+from crfstereo.errors import InputError  # noqa: E402
+from crfstereo.pipeline import CostVolume, StereoPipeline, build_pipeline, pipeline_names  # noqa: E402
 
 __version__ = "0.1.0"
 

@@ -96,6 +96,7 @@ def environment(competing_processes: int = 0) -> dict[str, Any]:
         "numpy": np.__version__,
         "platform": platform.platform(),
         "processor": platform.processor() or platform.machine(),
+        "huge_pages": runtime.huge_pages_status(),
     }
     if runtime.numba_available():
         import numba

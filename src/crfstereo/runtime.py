@@ -16,6 +16,14 @@ of 28.7 s wall spent 20.5 s of system time in 8.6 M page faults. :func:`reuse_fr
 freed memory in the process heap instead, so later blocks reuse it without page faults, at the price
 of a higher resident peak (fragmentation) that is not returned to the OS until exit. Measured
 numbers: ``docs/crf.md`` ("Freed memory and page faults").
+
+Fresh pages cost less when they are huge: one fault zeroes 2 MiB instead of 4 KiB. NumPy
+already asks Linux for transparent huge pages (``madvise(MADV_HUGEPAGE)``) on its large arrays;
+PyTorch does so for CPU tensors of 2 MiB or more when ``THP_MEM_ALLOC_ENABLE=1``, which
+``import crfstereo`` sets (:func:`request_huge_pages`) unless the variable is already set.
+PyTorch reads it at its first CPU allocation, so it takes effect when crfstereo is imported
+before any tensor is made (always for the ``crfstereo`` command); :func:`huge_pages_status`
+says whether it did. ``THP_MEM_ALLOC_ENABLE=0`` turns it off.
 """
 
 from __future__ import annotations
@@ -27,9 +35,11 @@ import sys
 
 __all__ = [
     "available_cores",
+    "huge_pages_status",
     "numba_threads",
     "num_threads",
     "numba_available",
+    "request_huge_pages",
     "reuse_freed_memory",
     "set_num_threads",
 ]
@@ -144,3 +154,55 @@ def reuse_freed_memory(enable: bool = True) -> bool:
     )
     malloc_trim(0)
     return restored
+
+
+HUGE_PAGES_VARIABLE = "THP_MEM_ALLOC_ENABLE"  # read by PyTorch's CPU allocator (c10)
+_HUGE_PAGE = 2 << 20
+_THP_SETTING = "/sys/kernel/mm/transparent_hugepage/enabled"
+
+
+def request_huge_pages() -> None:
+    """Ask PyTorch for transparent huge pages on its CPU tensors of 2 MiB or more (Linux):
+    ``THP_MEM_ALLOC_ENABLE=1`` unless the environment already sets it. PyTorch aligns such a
+    tensor to 2 MiB and advises the kernel to back it with huge pages, so first touching it
+    takes 512x fewer page faults; the values are the same. Effective only before PyTorch's
+    first CPU allocation in the process (``import crfstereo`` calls it); child processes inherit
+    it. Measured: ``docs/crf.md`` ("Freed memory and page faults")."""
+    if sys.platform.startswith("linux"):
+        os.environ.setdefault(HUGE_PAGES_VARIABLE, "1")
+
+
+def _kernel_huge_page_mode() -> str | None:
+    try:
+        with open(_THP_SETTING) as setting:
+            words = setting.read().split()
+    except OSError:
+        return None
+    chosen = [word[1:-1] for word in words if word.startswith("[") and word.endswith("]")]
+    return chosen[0] if chosen else None
+
+
+def huge_pages_status() -> str:
+    """Whether PyTorch's large CPU tensors get transparent huge pages in this process: ``"on
+    (...)"`` or ``"off (why)"``, recorded by every benchmark. Probes three 2 MiB tensors:
+    PyTorch aligns them to the page only when its huge-page allocation is on (else to 64
+    bytes, which a page boundary matches by chance once in 64 per tensor)."""
+    if not sys.platform.startswith("linux"):
+        return "off (transparent huge pages are Linux's)"
+    mode = _kernel_huge_page_mode()
+    if mode == "never":
+        return f"off (the kernel's {_THP_SETTING} is 'never')"
+    import torch
+
+    page = os.sysconf("SC_PAGESIZE")
+    probes = [torch.empty(_HUGE_PAGE, dtype=torch.uint8) for _ in range(3)]
+    aligned = all(probe.data_ptr() % page == 0 for probe in probes)
+    value = os.environ.get(HUGE_PAGES_VARIABLE)
+    if aligned:
+        return f"on ({HUGE_PAGES_VARIABLE}={value}, kernel mode {mode!r})"
+    if value != "1":
+        return f"off ({HUGE_PAGES_VARIABLE}={value!r})"
+    return (
+        f"off (PyTorch ignored {HUGE_PAGES_VARIABLE}=1: it allocated CPU memory before "
+        "crfstereo was imported, or this PyTorch version does not read it)"
+    )

@@ -106,7 +106,7 @@ def _run_ours(task: dict) -> dict:
     from crfstereo.crf.compatibility import ToeplitzCompatibility, paper_compatibility
     from crfstereo.crf.mean_field import mean_field
     from crfstereo.crf.permutohedral import resolve_lattice_engine
-    from crfstereo.runtime import numba_threads
+    from crfstereo.runtime import huge_pages_status, numba_threads
 
     reuse_memory_applied = _apply_memory_setting(task)
     from crfstereo.runtime import set_num_threads
@@ -181,6 +181,7 @@ def _run_ours(task: dict) -> dict:
         warmup_seconds=warmup_seconds,
         engine_used=resolve_lattice_engine(task["engine"], device, torch.float32),
         numba_threads=numba_threads() if task["engine"] != "torch" else None,
+        huge_pages=huge_pages_status(),
     )
     if device.type == "cuda":
         result["cuda_peak_mb"] = torch.cuda.max_memory_allocated(device) / 2**20
@@ -388,6 +389,7 @@ def benchmark_crf(
         "warmup_seconds": ours["warmup_seconds"],
         "engine_used": ours["engine_used"],
         "numba_threads": ours["numba_threads"],
+        "huge_pages": ours["huge_pages"],
         "seconds": ours["seconds"],
         "all_seconds": ours["all_seconds"],
         "peak_mb": ours["peak_mb"],
