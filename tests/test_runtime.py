@@ -1,5 +1,5 @@
 """crfstereo.runtime: the thread count of torch and the kernels; freed tensor memory reused
-without page faults when asked."""
+without page faults when asked; transparent huge pages for PyTorch's large CPU tensors."""
 
 from __future__ import annotations
 
@@ -32,9 +32,15 @@ print(applied, *faults)
 """
 
 
-def _faults(mode: str) -> tuple[str, list[int]]:
+def _faults(mode: str, huge_pages: str = "0") -> tuple[str, list[int]]:
+    # huge pages off by default here: these tests count the 4 KiB faults that reuse avoids
+    environment = {**os.environ, "THP_MEM_ALLOC_ENABLE": huge_pages}
     output = subprocess.run(
-        [sys.executable, "-c", _SCRIPT, mode], capture_output=True, text=True, check=True
+        [sys.executable, "-c", _SCRIPT, mode],
+        capture_output=True,
+        text=True,
+        check=True,
+        env=environment,
     ).stdout.split()
     return output[0], [int(count) for count in output[1:]]
 
@@ -44,8 +50,7 @@ def test_reuse_freed_memory_avoids_the_page_faults_of_later_large_tensors():
     applied, reused = _faults("reuse")
     _, default = _faults("default")
     assert applied == "True"
-    # glibc's default maps a fresh 256 MiB every round (65536 pages of 4 KiB, fewer with huge
-    # pages); with reuse the heap settles within the first rounds (small allocations may split
+    # glibc's default maps a fresh 256 MiB every round (65536 pages of 4 KiB); with reuse the heap settles within the first rounds (small allocations may split
     # a freed block once or twice) and later rounds touch no new page
     assert min(default[3:]) > 100
     assert sum(reused[3:]) < sum(default[3:]) / 100
@@ -55,6 +60,70 @@ def test_reuse_freed_memory_avoids_the_page_faults_of_later_large_tensors():
 def test_reuse_freed_memory_can_be_switched_back():
     assert reuse_freed_memory() is True
     assert reuse_freed_memory(False) is True
+
+
+def _kernel_offers_huge_pages() -> bool:
+    from crfstereo.runtime import _kernel_huge_page_mode
+
+    return sys.platform.startswith("linux") and _kernel_huge_page_mode() in ("always", "madvise")
+
+
+huge_pages = pytest.mark.skipif(
+    not _kernel_offers_huge_pages(),
+    reason="needs Linux with /sys/kernel/mm/transparent_hugepage/enabled set to always or madvise",
+)
+
+
+def test_request_huge_pages_sets_the_variable_only_when_it_is_unset(monkeypatch):
+    from crfstereo import runtime
+
+    monkeypatch.setattr(runtime.sys, "platform", "linux")
+    monkeypatch.delenv("THP_MEM_ALLOC_ENABLE", raising=False)
+    runtime.request_huge_pages()
+    assert os.environ["THP_MEM_ALLOC_ENABLE"] == "1"
+    monkeypatch.setenv("THP_MEM_ALLOC_ENABLE", "0")
+    runtime.request_huge_pages()
+    assert os.environ["THP_MEM_ALLOC_ENABLE"] == "0"  # the user's choice stands
+
+
+_STATUS = """
+import sys
+if sys.argv[1] == "tensor-first":
+    import torch
+    torch.ones(4)
+import crfstereo
+from crfstereo.runtime import huge_pages_status
+print(huge_pages_status())
+"""
+
+
+def _status(mode: str, **variables: str) -> str:
+    environment = {k: v for k, v in os.environ.items() if k != "THP_MEM_ALLOC_ENABLE"}
+    environment.update(variables)
+    return subprocess.run(
+        [sys.executable, "-c", _STATUS, mode],
+        capture_output=True,
+        text=True,
+        check=True,
+        env=environment,
+    ).stdout.strip()
+
+
+@huge_pages
+def test_importing_crfstereo_first_gives_torch_huge_pages_and_the_status_says_why_not():
+    assert _status("import-first").startswith("on (THP_MEM_ALLOC_ENABLE=1")
+    assert _status("import-first", THP_MEM_ALLOC_ENABLE="0") == "off (THP_MEM_ALLOC_ENABLE='0')"
+    assert _status("tensor-first").startswith("off (PyTorch ignored THP_MEM_ALLOC_ENABLE=1")
+
+
+@huge_pages
+def test_huge_pages_take_hundreds_of_times_fewer_faults_for_a_large_tensor():
+    _, small_pages = _faults("default", huge_pages="0")
+    _, large_pages = _faults("default", huge_pages="1")
+    # a fresh 256 MiB each round: 65536 faults of 4 KiB pages, or 128 of 2 MiB ones (where the
+    # kernel has free huge pages; it falls back to small pages, so bound the sum loosely)
+    assert min(small_pages) > 60000
+    assert sum(large_pages) < sum(small_pages) / 20
 
 
 def test_thread_count_defaults_to_the_process_affinity_and_sets_torch_and_numba():
