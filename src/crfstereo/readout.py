@@ -90,7 +90,7 @@ def winner_take_all(
     """
     check_volume(cost, match_mask, what="cost")
     if resolve_engine(engine, cost, what="winner_take_all") == "numba":
-        from crfstereo._readout_numba import winner_take_all_kernel
+        from crfstereo._readout_numba import winner_take_all_kernel, winner_take_all_rows
         from crfstereo.runtime import numba_threads
 
         B, D, H, W = cost.shape
@@ -101,9 +101,11 @@ def winner_take_all(
             else np.ones((1, 1, 1, 1), np.bool_)
         )
         numba_threads()
-        winner_take_all_kernel(
-            cost.detach().numpy(), mask, match_mask is not None, out[:, 0].numpy()
-        )
+        # rows of x contiguous (label-major): a pass per label along each row; else (SGM's
+        # disparity-last buffer) each pixel's labels in one pass
+        rows = cost.stride(3) == 1 < cost.stride(1)
+        kernel = winner_take_all_rows if rows else winner_take_all_kernel
+        kernel(cost.detach().numpy(), mask, match_mask is not None, out[:, 0].numpy())
         return out
     masked = _masked(cost, match_mask, float("inf"))
     return masked.argmin(dim=1, keepdim=True).to(cost.dtype)

@@ -26,16 +26,39 @@ def _views(B=2, D=12, H=17, W=23, seed=0):
     return cost_left, cost_right, x - d >= 0, x + d <= W - 1
 
 
-@pytest.mark.parametrize("layout", ["contiguous", "disparity-last"])
+@pytest.mark.parametrize("layout", ["contiguous", "disparity-last", "strided"])
 @pytest.mark.parametrize("masked", [False, True])
 def test_winner_take_all_numba_equals_torch(layout, masked):
+    # contiguous: the label-major row kernel; the others: the per-pixel kernel
     cost, _, mask, _ = _views()
     cost[:, 3:5] = cost[:, 2:3]  # ties: the first label wins in both
     if layout == "disparity-last":  # SGM's buffer, seen as (B, D, H, W)
         cost = cost.permute(0, 2, 3, 1).contiguous().permute(0, 3, 1, 2)
+    elif layout == "strided":  # every other column of a wider volume
+        cost = torch.cat([cost, cost.flip(-1)], dim=-1)[..., ::2]
+        mask = torch.cat([mask, mask], dim=-1)[..., ::2]
     mask = mask if masked else None
     expected = winner_take_all(cost, mask, engine="torch")
     assert torch.equal(winner_take_all(cost, mask, engine="numba"), expected)
+
+
+def test_winner_take_all_kernels_agree_on_ties_nan_and_unmatched_first_labels():
+    from crfstereo._readout_numba import winner_take_all_kernel, winner_take_all_rows
+
+    cost, _, mask, _ = _views(B=1, D=9, H=5, W=37, seed=3)
+    cost[:, 4] = cost[:, 1]  # ties
+    cost[0, 0, 2, :5] = float("nan")  # NaN compares false in both
+    cost[0, 6, 1, 3:9] = float("nan")
+    mask = mask.expand_as(cost).clone()
+    mask[0, :3, 3, 10:20] = False  # the first labels without a match
+    for masked in (False, True):
+        outputs = []
+        for kernel in (winner_take_all_kernel, winner_take_all_rows):
+            out = torch.full((1, 5, 37), -1.0)
+            kernel(cost.numpy(), mask.numpy(), masked, out.numpy())
+            outputs.append(out)
+        assert torch.equal(outputs[0], outputs[1])
+        assert (outputs[0] >= 0).all()
 
 
 @pytest.mark.parametrize("seed", [0, 1])
