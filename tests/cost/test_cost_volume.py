@@ -171,6 +171,8 @@ def test_both_costs_numba_equals_torch(max_disparity, border_fix):
     for ours, theirs in zip(out[:2], expected[:2], strict=True):
         # one dot product over 64 channels, summed in another order: float32 rounding
         torch.testing.assert_close(ours, theirs, rtol=0, atol=2e-6)
+        # (B, D, H, W) views of pixel-major memory, as the CRF and SGM read them
+        assert ours.shape == theirs.shape and ours.permute(0, 2, 3, 1).is_contiguous()
     for ours, theirs in zip(out[2:], expected[2:], strict=True):
         assert torch.equal(ours, theirs)
 

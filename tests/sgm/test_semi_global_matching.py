@@ -197,6 +197,24 @@ def test_numba_engine_equals_torch_scan(
         assert torch.equal(out[unmatched], cost[unmatched])
 
 
+@pytest.mark.parametrize("penalties", [CONSTANT, ADAPTIVE], ids=["constant", "mccnn"])
+@pytest.mark.parametrize("mask_kind", ["none", "view", "random"])
+def test_numba_engine_reads_a_pixel_major_volume_in_place_with_the_same_result(
+    penalties, mask_kind
+):
+    # MC-CNN's volumes are (B, D, H, W) views of (B, H, W, D) memory: the scan copies them
+    # row by row (and restores unmatched entries from them) instead of transposing
+    cost, left, right, masks = _float32_inputs(2, 9, 7, 11, seed=5)
+    mask = masks["left" if mask_kind == "view" else mask_kind]
+    pixel_major = cost.permute(0, 2, 3, 1).contiguous().permute(0, 3, 1, 2)
+    kwargs = dict(penalties=penalties, match_mask=mask, left_grey=left, right_grey=right)
+    expected = semi_global_matching(cost, engine="numba", **kwargs)
+    out = semi_global_matching(pixel_major, engine="numba", **kwargs)
+    assert torch.equal(out, expected)
+    reference = semi_global_matching(pixel_major, engine="torch", **kwargs)
+    assert (out - reference).abs().max() <= 1e-5 * reference.abs().max().clamp(min=1)
+
+
 def test_numba_engine_follows_the_consistent_right_view_rule():
     cost, left, right, masks = _float32_inputs(1, 6, 6, 10, seed=4)
     consistent = MCCNNPenalties(**{**ADAPTIVE.__dict__, "right_view_images": "consistent"})

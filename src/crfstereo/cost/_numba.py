@@ -29,7 +29,9 @@ def both_costs_kernel(left, right, max_disparity, border_columns, cost_left, cos
     Args:
         left, right: ``(B, H, C, W)`` descriptors (channels before columns, contiguous).
         max_disparity: ``D``. border_columns: ``n`` (0: no border fix).
-        cost_left, cost_right: ``(B, D, H, W)`` outputs.
+        cost_left, cost_right: ``(B, D, H, W)`` outputs, any strides (the caller's are
+            pixel-major memory: a row of one label is then strided, but one image row of
+            both volumes, 2 W D values, stays in the cache while its labels are written).
     """
     B, H, C, W = left.shape
     D = max_disparity

@@ -412,6 +412,11 @@ class MCCNNCost(nn.Module):
         ``engine``: ``"numba"`` computes each dot product once for both views in one compiled
         pass (CPU, no gradients; equal to the torch path up to float32 summation order),
         ``"torch"`` is :meth:`both`, ``"auto"`` the numba pass where it applies.
+
+        The numba pass's volumes are ``(B, D, H, W)`` views of ``(B, H, W, D)`` memory: each
+        pixel's labels side by side, as the CRF's fused kernels and SGM's scan read them (a
+        label-major unary costs the fused softmax a gather per pass; ``.contiguous()`` gives
+        NCHW memory where that is needed).
         """
         from crfstereo._engine import resolve_engine
 
@@ -442,8 +447,9 @@ class MCCNNCost(nn.Module):
         # (B, C, H, W) -> (B, H, C, W): one row's channels, each over contiguous columns
         left_rows = left_features.detach().permute(0, 2, 1, 3).contiguous()
         right_rows = right_features.detach().permute(0, 2, 1, 3).contiguous()
-        cost_left = left_features.new_empty(B, max_disparity, H, W)
-        cost_right = left_features.new_empty(B, max_disparity, H, W)
+        # pixel-major memory, seen as (B, D, H, W); the kernel writes any layout
+        cost_left = left_features.new_empty(B, H, W, max_disparity).permute(0, 3, 1, 2)
+        cost_right = left_features.new_empty(B, H, W, max_disparity).permute(0, 3, 1, 2)
         numba_threads()
         both_costs_kernel(
             left_rows.numpy(), right_rows.numpy(), max_disparity, border_columns,

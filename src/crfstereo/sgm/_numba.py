@@ -18,7 +18,15 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-__all__ = ["edge_classes", "path_starts", "restore_unmatched", "scan_direction", "to_path_layout"]
+__all__ = [
+    "edge_classes",
+    "path_starts",
+    "restore_unmatched",
+    "restore_unmatched_pixel_major",
+    "scan_direction",
+    "to_path_layout",
+    "to_path_layout_pixel_major",
+]
 
 
 def path_starts(batch: int, height: int, width: int, dy: int, dx: int) -> np.ndarray:
@@ -324,6 +332,41 @@ def to_path_layout(cost, match_mask, masked, no_match, work):
                     if masked and not match_mask[b, d, y, x]:
                         value = no_match
                     work[b, y, x, d] = value
+
+
+@njit(cache=True, parallel=True)
+def to_path_layout_pixel_major(cost, match_mask, masked, no_match, work):
+    """:func:`to_path_layout` for a cost already in the scan's layout: ``cost`` ``(B, H, W,
+    D)`` (``cost[b, y, x, d]`` the ``(B, D, H, W)`` volume's ``[b, d, y, x]``), copied row by
+    row with ``no_match`` where ``match_mask`` (``(B, D, H, W)``, any strides) is False."""
+    B, H, W, D = cost.shape
+    for row in prange(B * H):
+        b = row // H
+        y = row % H
+        for x in range(W):
+            source = cost[b, y, x]
+            target = work[b, y, x]
+            if masked:
+                for d in range(D):
+                    target[d] = source[d] if match_mask[b, d, y, x] else no_match
+            else:
+                for d in range(D):
+                    target[d] = source[d]
+
+
+@njit(cache=True, parallel=True)
+def restore_unmatched_pixel_major(accumulator, cost, match_mask):
+    """:func:`restore_unmatched` for a cost in the scan's layout ``(B, H, W, D)``."""
+    B, H, W, D = accumulator.shape
+    for row in prange(B * H):
+        b = row // H
+        y = row % H
+        for x in range(W):
+            total = accumulator[b, y, x]
+            source = cost[b, y, x]
+            for d in range(D):
+                if not match_mask[b, d, y, x]:
+                    total[d] = source[d]
 
 
 @njit(cache=True, parallel=True)

@@ -524,7 +524,18 @@ def _semi_global_matching_numba(
 
     B, D, H, W = cost.shape
     dtype = cost.dtype
-    cost_np = cost.detach().contiguous().numpy()
+    # a pixel-major volume (MC-CNN's, seen as (B, D, H, W)) is read in place as (B, H, W, D);
+    # any other is read as NCHW memory
+    pixel_major = cost.permute(0, 2, 3, 1).is_contiguous()
+    cost_np = (
+        cost.detach().permute(0, 2, 3, 1).numpy()
+        if pixel_major
+        else cost.detach().contiguous().numpy()
+    )
+    to_path_layout = kernels.to_path_layout_pixel_major if pixel_major else kernels.to_path_layout
+    restore_unmatched = (
+        kernels.restore_unmatched_pixel_major if pixel_major else kernels.restore_unmatched
+    )
     masked = match_mask is not None
     mask_np = (
         match_mask.expand(B, D, H, W).numpy() if masked else np.ones((1, 1, 1, 1), np.bool_)
@@ -535,7 +546,7 @@ def _semi_global_matching_numba(
         numba.set_num_threads(threads)
     no_match = torch.tensor(_NO_MATCH, dtype=dtype).numpy()[()]
     work = np.empty((B, H, W, D), cost_np.dtype)
-    kernels.to_path_layout(cost_np, mask_np, masked, no_match, work)
+    to_path_layout(cost_np, mask_np, masked, no_match, work)
     # The result in the scan's layout; returned as a (B, D, H, W) view of it.
     accumulator = torch.empty((B, H, W, D), dtype=dtype)
     accumulator_np = accumulator.numpy()
@@ -587,7 +598,7 @@ def _semi_global_matching_numba(
             )  # fmt: skip
     del work
     if masked:
-        kernels.restore_unmatched(accumulator_np, cost_np, mask_np)
+        restore_unmatched(accumulator_np, cost_np, mask_np)
     return accumulator.permute(0, 3, 1, 2)  # (B, H, W, D) -> (B, D, H, W) view
 
 
