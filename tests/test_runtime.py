@@ -50,8 +50,9 @@ def test_reuse_freed_memory_avoids_the_page_faults_of_later_large_tensors():
     applied, reused = _faults("reuse")
     _, default = _faults("default")
     assert applied == "True"
-    # glibc's default maps a fresh 256 MiB every round (65536 pages of 4 KiB); with reuse the heap settles within the first rounds (small allocations may split
-    # a freed block once or twice) and later rounds touch no new page
+    # glibc's default maps a fresh 256 MiB every round (65536 pages of 4 KiB); with reuse the
+    # heap settles within the first rounds (small allocations may split a freed block once or
+    # twice) and later rounds touch no new page
     assert min(default[3:]) > 100
     assert sum(reused[3:]) < sum(default[3:]) / 100
 
