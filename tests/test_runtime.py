@@ -32,16 +32,21 @@ print(applied, *faults)
 """
 
 
+def _run(script: str, mode: str, huge_pages: str | None) -> str:
+    """``script``'s output in a fresh interpreter, with ``THP_MEM_ALLOC_ENABLE`` set to
+    ``huge_pages`` (``None``: unset, crfstereo's default applies)."""
+    environment = {k: v for k, v in os.environ.items() if k != "THP_MEM_ALLOC_ENABLE"}
+    if huge_pages is not None:
+        environment["THP_MEM_ALLOC_ENABLE"] = huge_pages
+    command = [sys.executable, "-c", script, mode]
+    return subprocess.run(
+        command, capture_output=True, text=True, check=True, env=environment
+    ).stdout
+
+
 def _faults(mode: str, huge_pages: str = "0") -> tuple[str, list[int]]:
     # huge pages off by default here: these tests count the 4 KiB faults that reuse avoids
-    environment = {**os.environ, "THP_MEM_ALLOC_ENABLE": huge_pages}
-    output = subprocess.run(
-        [sys.executable, "-c", _SCRIPT, mode],
-        capture_output=True,
-        text=True,
-        check=True,
-        env=environment,
-    ).stdout.split()
+    output = _run(_SCRIPT, mode, huge_pages).split()
     return output[0], [int(count) for count in output[1:]]
 
 
@@ -98,22 +103,14 @@ print(huge_pages_status())
 """
 
 
-def _status(mode: str, **variables: str) -> str:
-    environment = {k: v for k, v in os.environ.items() if k != "THP_MEM_ALLOC_ENABLE"}
-    environment.update(variables)
-    return subprocess.run(
-        [sys.executable, "-c", _STATUS, mode],
-        capture_output=True,
-        text=True,
-        check=True,
-        env=environment,
-    ).stdout.strip()
+def _status(mode: str, huge_pages: str | None = None) -> str:
+    return _run(_STATUS, mode, huge_pages).strip()
 
 
 @huge_pages
 def test_importing_crfstereo_first_gives_torch_huge_pages_and_the_status_says_why_not():
     assert _status("import-first").startswith("on (THP_MEM_ALLOC_ENABLE=1")
-    assert _status("import-first", THP_MEM_ALLOC_ENABLE="0") == "off (THP_MEM_ALLOC_ENABLE='0')"
+    assert _status("import-first", huge_pages="0") == "off (THP_MEM_ALLOC_ENABLE='0')"
     assert _status("tensor-first").startswith("off (PyTorch ignored THP_MEM_ALLOC_ENABLE=1")
 
 
