@@ -68,15 +68,21 @@ def test_reuse_freed_memory_can_be_switched_back():
     assert reuse_freed_memory(False) is True
 
 
-def _kernel_offers_huge_pages() -> bool:
+def _kernel_huge_page_mode() -> str | None:
     from crfstereo.runtime import _kernel_huge_page_mode
 
-    return sys.platform.startswith("linux") and _kernel_huge_page_mode() in ("always", "madvise")
+    return _kernel_huge_page_mode() if sys.platform.startswith("linux") else None
 
 
-huge_pages = pytest.mark.skipif(
-    not _kernel_offers_huge_pages(),
+needs_huge_pages = pytest.mark.skipif(
+    _kernel_huge_page_mode() not in ("always", "madvise"),
     reason="needs Linux with /sys/kernel/mm/transparent_hugepage/enabled set to always or madvise",
+)
+# with 'always' the kernel backs 4 KiB-aligned tensors with huge pages too: nothing to compare
+needs_madvise_mode = pytest.mark.skipif(
+    _kernel_huge_page_mode() != "madvise",
+    reason="needs /sys/kernel/mm/transparent_hugepage/enabled set to madvise (huge pages only "
+    "where asked for)",
 )
 
 
@@ -107,14 +113,14 @@ def _status(mode: str, huge_pages: str | None = None) -> str:
     return _run(_STATUS, mode, huge_pages).strip()
 
 
-@huge_pages
+@needs_huge_pages
 def test_importing_crfstereo_first_gives_torch_huge_pages_and_the_status_says_why_not():
     assert _status("import-first").startswith("on (THP_MEM_ALLOC_ENABLE=1")
     assert _status("import-first", huge_pages="0") == "off (THP_MEM_ALLOC_ENABLE='0')"
     assert _status("tensor-first").startswith("off (PyTorch ignored THP_MEM_ALLOC_ENABLE=1")
 
 
-@huge_pages
+@needs_madvise_mode
 def test_huge_pages_take_hundreds_of_times_fewer_faults_for_a_large_tensor():
     _, small_pages = _faults("default", huge_pages="0")
     _, large_pages = _faults("default", huge_pages="1")

@@ -163,11 +163,12 @@ _THP_SETTING = "/sys/kernel/mm/transparent_hugepage/enabled"
 
 def request_huge_pages() -> None:
     """Ask PyTorch for transparent huge pages on its CPU tensors of 2 MiB or more (Linux):
-    ``THP_MEM_ALLOC_ENABLE=1`` unless the environment already sets it. PyTorch aligns such a
-    tensor to 2 MiB and advises the kernel to back it with huge pages, so first touching it
-    takes 512x fewer page faults; the values are the same. Effective only before PyTorch's
-    first CPU allocation in the process (``import crfstereo`` calls it); child processes inherit
-    it. Measured: ``docs/crf.md`` ("Freed memory and page faults")."""
+    ``THP_MEM_ALLOC_ENABLE=1`` unless the environment already sets it. PyTorch then
+    page-aligns such a tensor and advises the kernel to back it with huge pages
+    (``madvise(MADV_HUGEPAGE)``), so first touching it takes up to 512x fewer page faults; the
+    values are the same. Effective only before PyTorch's first CPU allocation in the process
+    (``import crfstereo`` calls it); child processes inherit it. Measured: ``docs/crf.md``
+    ("Transparent huge pages for PyTorch's tensors")."""
     if sys.platform.startswith("linux"):
         os.environ.setdefault(HUGE_PAGES_VARIABLE, "1")
 
