@@ -178,6 +178,16 @@ def add_volume_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--repeats", type=int, default=5, help="timed rounds (5)")
 
 
+def run_volume_benchmark(
+    worker: Callable[[argparse.Namespace], dict], script: str, description: str
+) -> None:
+    """``main()`` of a volume kernel's benchmark: :func:`add_volume_arguments`'s options, then
+    :func:`run_benchmark`."""
+    parser = argparse.ArgumentParser(description=description)
+    add_volume_arguments(parser)
+    run_benchmark(parser, worker, script)
+
+
 def add_reuse_memory_argument(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--reuse-memory", action="store_true", help="as crfstereo --reuse-memory (glibc heap reuse)"

@@ -16,7 +16,7 @@ import argparse
 import statistics
 import time
 
-from _common import add_volume_arguments, environment, run_benchmark
+from _common import environment, run_volume_benchmark
 
 
 def _worker(args: argparse.Namespace) -> dict:
@@ -56,9 +56,7 @@ def _worker(args: argparse.Namespace) -> dict:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    add_volume_arguments(parser)
-    run_benchmark(parser, _worker, __file__)
+    run_volume_benchmark(_worker, __file__, __doc__.splitlines()[0])
 
 
 if __name__ == "__main__":
