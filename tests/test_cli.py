@@ -198,6 +198,15 @@ def test_bench_prints_json_with_seconds_and_peak_memory(arguments, capsys):
     assert result["seconds"] > 0 and result["peak_mb"] > 0
 
 
+@pytest.mark.parametrize("layout", ["pixel-major", "label-major"])
+def test_bench_crf_records_the_unary_layout(layout, capsys):
+    arguments = ["bench", "crf", "--height", "24", "--width", "40", "--labels", "8"]
+    arguments += ["--iterations", "2", "--repeats", "1", "--no-backward", "--no-peer", "--json"]
+    assert main([*arguments, "--unary-layout", layout]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["unary_layout"] == layout and result["check_passed"]
+
+
 def test_reuse_memory_flag_reaches_the_benchmark_children(capsys):
     from crfstereo.runtime import reuse_freed_memory
 

@@ -274,6 +274,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             config=args.config,
             engine=args.engine,
             bilateral_filter=args.bilateral_filter,
+            unary_layout=args.unary_layout,
             device=args.device,
             threads=args.threads,  # crfstereo --threads N reaches the benchmark's children
         )
@@ -877,6 +878,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--bilateral-filter",
         help="appearance filter name (default: the configuration's: permutohedral-onepass "
         "for paper, permutohedral for shipped)",
+    )
+    bench_crf.add_argument(
+        "--unary-layout",
+        choices=("pixel-major", "label-major"),
+        default="pixel-major",
+        help="memory order of our (1, D, H, W) unary, made before timing: pixel-major (each "
+        "pixel's labels side by side, as MC-CNN's cost reaches the CRF in the pipelines; "
+        "default) or label-major (NCHW); pydensecrf2 always gets its own (D, H*W)",
     )
     bench_crf.add_argument("--device", default="cpu", help="cpu or cuda")
     bench_crf.add_argument(

@@ -3,7 +3,8 @@
 Each implementation runs in its own spawned subprocess so that its peak memory can be read from
 ``resource.getrusage(RUSAGE_SELF).ru_maxrss`` of that process alone (the whole process: Python,
 torch and the inputs included; on CUDA ``torch.cuda.max_memory_allocated`` is reported too). The
-unaries are seeded random normal energies ``(D, H, W)`` regenerated identically in every child;
+unaries are seeded random normal energies ``(D, H, W)`` regenerated identically in every child
+(ours laid out pixel-major by default, as the pipelines hand it over; see ``unary_layout``);
 the image (resized to ``H x W``) drives the appearance kernel. Forward time is the median of
 ``repeats`` runs (lattice construction included); the backward pass (``sum(q * r)`` for a fixed
 random ``r``, gradient to the unary) is timed in a separate child. After timing, a correctness
@@ -26,7 +27,9 @@ import numpy as np
 
 from crfstereo.errors import InputError
 
-__all__ = ["benchmark_crf", "load_benchmark_image"]
+__all__ = ["UNARY_LAYOUTS", "benchmark_crf", "load_benchmark_image"]
+
+UNARY_LAYOUTS = ("pixel-major", "label-major")  # memory orders of our unary, see benchmark_crf
 
 PAPER = {"theta_alpha": 18.65, "theta_beta": 4.39, "theta_gamma": 2.13, "w1": 18.68, "w2": 68.68}
 CONFIGS = ("paper", "shipped")
@@ -116,6 +119,8 @@ def _run_ours(task: dict) -> dict:
     settings = task["settings"]
     D, H, W = task["num_labels"], task["height"], task["width"]
     unary = torch.from_numpy(_unary(D, H, W, task["seed"], settings["unary_scale"]))[None]
+    if task["unary_layout"] == "pixel-major":  # as MC-CNN's compiled cost hands it over
+        unary = unary.permute(0, 2, 3, 1).contiguous().permute(0, 3, 1, 2)
     unary = unary.to(device)
     image = torch.from_numpy(task["rgb"]).to(device).permute(2, 0, 1)[None].float() / 255.0
     if task["compatibility"] == "toeplitz":
@@ -316,6 +321,7 @@ def benchmark_crf(
     reuse_memory: bool = False,
     config: str = "paper",
     engine: str = "auto",
+    unary_layout: str = "pixel-major",
 ) -> dict:
     """Time ``mean_field`` (both kernels) and pydensecrf2 on the same unaries and image.
 
@@ -324,6 +330,12 @@ def benchmark_crf(
     unaries. ``bilateral_filter`` overrides the configuration's lattice; ``engine`` is the
     lattice engine (``"auto"``, ``"numba"``, ``"torch"``). ``warmup_seconds`` is the first call
     on a 16x16 crop (Numba's compilation or its load from the disk cache), outside the timings.
+
+    ``unary_layout``: the memory order of our ``(1, D, H, W)`` unary, made before the timings:
+    ``"pixel-major"`` (each pixel's labels side by side, as MC-CNN's compiled cost gives it to
+    the CRF in every pipeline) or ``"label-major"`` (NCHW memory; the benchmark's input until
+    2026-12-20). pydensecrf2 always gets its own layout, ``(D, H W)`` label-major. The values
+    are the same either way.
 
     ``reuse_memory``: both children call :func:`crfstereo.runtime.reuse_freed_memory` first
     (``crfstereo --reuse-memory``); recorded as ``reuse_memory`` in the result.
@@ -346,6 +358,8 @@ def benchmark_crf(
 
     if engine not in ENGINES:
         raise InputError(f"expected an engine in {ENGINES}, got {engine!r}")
+    if unary_layout not in UNARY_LAYOUTS:
+        raise InputError(f"expected a unary layout in {UNARY_LAYOUTS}, got {unary_layout!r}")
     rgb = load_benchmark_image(image, height, width)
     load_before = os.getloadavg()
     task = {
@@ -365,6 +379,7 @@ def benchmark_crf(
         "compatibility": compatibility,
         "backward": False,
         "reuse_memory": reuse_memory,
+        "unary_layout": unary_layout,
     }
     ours = _in_child(_run_ours, task)
     report = {
@@ -386,6 +401,7 @@ def benchmark_crf(
         "compatibility": compatibility,
         "reuse_memory": reuse_memory,
         "reuse_memory_applied": ours["reuse_memory_applied"],
+        "unary_layout": unary_layout,
         "warmup_seconds": ours["warmup_seconds"],
         "engine_used": ours["engine_used"],
         "numba_threads": ours["numba_threads"],
