@@ -81,7 +81,7 @@ def load_benchmark_image(image, height: int, width: int) -> np.ndarray:
         if array.dtype != np.uint8:
             array = np.clip(np.round(array * 255.0), 0, 255).astype(np.uint8)
     resized = Image.fromarray(np.ascontiguousarray(array)).resize((width, height), Image.BILINEAR)
-    return np.ascontiguousarray(np.asarray(resized, dtype=np.uint8))
+    return np.array(resized, dtype=np.uint8)  # a writable copy (torch.from_numpy reads it)
 
 
 def _unary(num_labels: int, height: int, width: int, seed: int, scale: float = 1.0) -> np.ndarray:
