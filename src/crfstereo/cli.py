@@ -884,8 +884,9 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("pixel-major", "label-major"),
         default="pixel-major",
         help="memory order of our (1, D, H, W) unary, made before timing: pixel-major (each "
-        "pixel's labels side by side, as MC-CNN's cost reaches the CRF in the pipelines; "
-        "default) or label-major (NCHW); pydensecrf2 always gets its own (D, H*W)",
+        "pixel's labels side by side, as MC-CNN's cost reaches the CRF in the pipelines that "
+        "compute both views' costs; default) or label-major (NCHW); pydensecrf2 always "
+        "gets its own (D, H*W)",
     )
     bench_crf.add_argument("--device", default="cpu", help="cpu or cuda")
     bench_crf.add_argument(

@@ -4,7 +4,8 @@ Each implementation runs in its own spawned subprocess so that its peak memory c
 ``resource.getrusage(RUSAGE_SELF).ru_maxrss`` of that process alone (the whole process: Python,
 torch and the inputs included; on CUDA ``torch.cuda.max_memory_allocated`` is reported too). The
 unaries are seeded random normal energies ``(D, H, W)`` regenerated identically in every child
-(ours laid out pixel-major by default, as the pipelines hand it over; see ``unary_layout``);
+(ours laid out pixel-major by default, as the two-view pipelines hand it over; see
+``unary_layout``);
 the image (resized to ``H x W``) drives the appearance kernel. Forward time is the median of
 ``repeats`` runs (lattice construction included); the backward pass (``sum(q * r)`` for a fixed
 random ``r``, gradient to the unary) is timed in a separate child. After timing, a correctness
@@ -333,9 +334,9 @@ def benchmark_crf(
 
     ``unary_layout``: the memory order of our ``(1, D, H, W)`` unary, made before the timings:
     ``"pixel-major"`` (each pixel's labels side by side, as MC-CNN's compiled cost gives it to
-    the CRF in every pipeline) or ``"label-major"`` (NCHW memory; the benchmark's input until
-    2026-12-20). pydensecrf2 always gets its own layout, ``(D, H W)`` label-major. The values
-    are the same either way.
+    the CRF in the pipelines that compute both views' costs) or ``"label-major"`` (NCHW
+    memory; the benchmark's input until 2026-12-20). pydensecrf2 always gets its own layout,
+    ``(D, H W)`` label-major. The values are the same either way.
 
     ``reuse_memory``: both children call :func:`crfstereo.runtime.reuse_freed_memory` first
     (``crfstereo --reuse-memory``); recorded as ``reuse_memory`` in the result.
