@@ -121,7 +121,7 @@ def test_importing_crfstereo_first_gives_torch_huge_pages_and_the_status_says_wh
 
 
 @needs_madvise_mode
-def test_huge_pages_take_hundreds_of_times_fewer_faults_for_a_large_tensor():
+def test_huge_pages_take_over_20x_fewer_faults_for_a_large_tensor():
     _, small_pages = _faults("default", huge_pages="0")
     _, large_pages = _faults("default", huge_pages="1")
     # a fresh 256 MiB each round: 65536 faults of 4 KiB pages, or 128 of 2 MiB ones (where the
