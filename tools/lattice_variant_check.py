@@ -1,8 +1,8 @@
 """Does a lattice variant change the CRF's results? The shipped pipeline run twice per pair.
 
 ``--compare fp16`` (default): float32 appearance lattice (the symmetric ``permutohedral`` of the
-shipped CRF configs) vs its float16-buffer twin (PyTorch engine: Numba has no float16);
-``--compare bf16``: vs its bfloat16-buffer twin (Numba engine on the CPU). ``--compare engine``:
+shipped CRF configs) vs its float16-buffer twin; ``--compare bf16``: vs its bfloat16-buffer
+twin (both on the Numba engine on the CPU, the PyTorch one elsewhere). ``--compare engine``:
 the PyTorch lattice and mean field (``engine="torch"``, the reference) vs the compiled Numba
 kernels (``"numba"``, the CPU default). For each dev validation pair (KITTI 2015 / 2012 and
 FlyingThings3D split "val", synthetic seed 0) prints bad3 / bad1 (all valid pixels) of both,

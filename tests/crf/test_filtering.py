@@ -172,11 +172,14 @@ def test_bad_input():
         SeparableGaussian(torch.rand(1, 5, 4, 4))
 
 
+@pytest.mark.parametrize("engine", ["torch", "auto"])  # auto: Numba's float16 on this CPU
 @pytest.mark.parametrize("symmetric", [True, False])
-def test_float16_lattice_buffers_match_float32_within_bound(image, symmetric):
+def test_float16_lattice_buffers_match_float32_within_bound(image, symmetric, engine):
     features = appearance_features(image.float(), theta_alpha=18.65, theta_beta=4.39)
-    exact = PermutohedralLattice(features, symmetric=symmetric)
-    half = PermutohedralLattice(features, symmetric=symmetric, value_dtype=torch.float16)
+    exact = PermutohedralLattice(features, symmetric=symmetric, engine=engine)
+    half = PermutohedralLattice(
+        features, symmetric=symmetric, value_dtype=torch.float16, engine=engine
+    )
     torch.manual_seed(3)
     values = torch.rand(1, 40, 24, 32)
     expected, result = exact.filter(values), half.filter(values)

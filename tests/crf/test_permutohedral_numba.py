@@ -140,7 +140,7 @@ def test_chain_lists_are_the_lattice_lines(crop):
         assert np.array_equal(again_starts, starts) and np.array_equal(again_members, members)
 
 
-@pytest.mark.parametrize("dtype", [np.float64, np.float32, "bfloat16"])
+@pytest.mark.parametrize("dtype", [np.float64, np.float32, "bfloat16", "float16"])
 def test_blur_chains_in_place_equals_blur_step_bit_for_bit(crop, dtype):
     from crfstereo.crf._permutohedral_numba import blur_chains, blur_step
 
@@ -150,6 +150,8 @@ def test_blur_chains_in_place_equals_blur_step_bit_for_bit(crop, dtype):
     if dtype == "bfloat16":
         stored = torch.from_numpy(values).float().to(torch.bfloat16)
         values, half = stored.view(torch.int16).numpy().view(np.uint16), np.float32(0.5)
+    elif dtype == "float16":  # stored as int16 bits
+        values, half = values.astype(np.float16).view(np.int16), np.float32(0.5)
     else:
         values, half = values.astype(dtype), np.dtype(dtype).type(0.5)
     for threads in (1, 2):
@@ -165,7 +167,7 @@ def test_blur_chains_in_place_equals_blur_step_bit_for_bit(crop, dtype):
         step = np.empty_like(values)
         blur_step(values, lattice.neighbours, 0, half, False, step)
         blur_step(values, lattice.neighbours, 0, half, True, target)
-        if dtype != "bfloat16":
+        if dtype not in ("bfloat16", "float16"):
             np.testing.assert_array_equal(target, half * (step + values[::-1]))
 
 
@@ -260,6 +262,109 @@ def test_bfloat16_buffers_round_like_torch(crop):
     assert np.array_equal(back, expected.float().numpy())
 
 
+def test_float16_buffers_round_like_numpy():
+    from numba import njit
+
+    from crfstereo.crf._permutohedral_numba import _from_float16, _to_float16
+
+    @njit
+    def round_trip(values, bits, back):
+        for index in range(values.shape[0]):
+            bits[index] = _to_float16(values[index])
+            back[index] = _from_float16(bits[index])
+
+    rng = np.random.default_rng(0)
+    values = [rng.standard_normal(10_000) * 100, [0, -0.0, 65504, 65520, 1e6, -1e6]]
+    # ties to even (1 + 2^-11 is half-way), subnormals (below 2^-14) and underflow to zero
+    values += [[1 + 2**-11, 1 + 3 * 2**-11, 2**-15, 3e-6, 2**-26, 1e-9]]
+    values = np.concatenate(values).astype(np.float32)
+    bits, back = np.empty(values.shape, np.int16), np.empty(values.shape, np.float32)
+    round_trip(values, bits, back)
+    with np.errstate(over="ignore"):
+        expected = values.astype(np.float16)  # IEEE round to nearest even, inf above 65504
+    assert np.array_equal(bits, expected.view(np.int16))
+    assert np.array_equal(back, expected.astype(np.float32))
+    assert np.isinf(back[values >= 65520]).all()
+
+
+def _float16_lattice(features, symmetric: bool = True):
+    return PermutohedralLattice(
+        features, engine="numba", symmetric=symmetric, value_dtype=torch.float16
+    )
+
+
+@pytest.mark.parametrize("symmetric", [True, False])
+@pytest.mark.parametrize("scale", [1.0, 1e6, 1e-9])
+def test_float16_buffers_are_scaled_into_range(crop, symmetric, scale):
+    # one flat colour under a kernel wider than the image: every pixel on the same few
+    # vertices, so the unscaled buffers would hold more than float16's 65504 at unit inputs
+    ys, xs = torch.meshgrid(torch.arange(320.0), torch.arange(400.0), indexing="ij")
+    flat = torch.zeros(1, 5, 320, 400)
+    flat[0, 0], flat[0, 1] = xs / 400, ys / 400
+    for features in (flat, _features(crop, "appearance", torch.float32, batch=2)):
+        B, _, H, W = features.shape
+        half = _float16_lattice(features, symmetric)
+        exact = PermutohedralLattice(features, engine="numba", symmetric=symmetric)
+        torch.manual_seed(5)
+        values = (torch.rand(B, H * W, 6) - 0.25) * scale
+        expected = exact.filter_pixels(values)
+        result = half.filter_pixels(values)
+        assert torch.isfinite(result).all()
+        error = float((result - expected).abs().max() / expected.abs().max())
+        assert 0 < error < 2e-3  # float16 rounds to 2^-11 relative; bfloat16 would be ~1e-2
+        flat_values = values.reshape(-1, 6)
+        adjoint = half._apply(flat_values, transpose=True)
+        expected_adjoint = exact._apply(flat_values, transpose=True)
+        error = float((adjoint - expected_adjoint).abs().max() / expected_adjoint.abs().max())
+        assert error < 2e-3
+    # the flat region did need the scale: unit inputs alone would overflow float16
+    assert _float16_lattice(flat)._numba._value_bound() > 65504
+
+
+@pytest.mark.parametrize("symmetric", [True, False])
+def test_float16_value_bound_bounds_every_stored_value(crop, symmetric):
+    from crfstereo.crf._permutohedral_numba import blur_chains, splat
+
+    features = _features(crop, "appearance", torch.float32, batch=2)
+    lattice = PermutohedralLattice(features, engine="numba", symmetric=symmetric)._numba
+    values = np.random.default_rng(4).random((lattice.vertex_of.shape[0] // 6, 5), np.float32)
+    values *= np.where(values > 0.5, 1, -1).astype(np.float32)  # both signs, |x| <= 1
+    V = lattice.num_vertices
+    first, second = np.empty((V, 5), np.float32), np.empty((V, 5), np.float32)
+    splat(values, 0, lattice.splat_rows, lattice.splat_entries, lattice.splat_weights, 6,
+          first, second)  # fmt: skip
+    largest = np.abs(first).max()
+    for forward, buffer in ((True, first), (False, second)):  # each order, every step
+        for direction in range(6) if forward else range(5, -1, -1):
+            blur_chains(buffer, *lattice.chains[direction], np.float32(0.5))
+            largest = max(largest, np.abs(buffer).max())
+    bound = lattice._value_bound()
+    assert largest <= bound < 4 * largest
+    # scaled lattices (mean field's n^-1/2 K n^-1/2) get their own bound: the splat's scale
+    # reaches the buffers, the slice's does not
+    scaled = lattice.scaled(np.full(values.shape[0], 0.25, np.float32))
+    assert scaled._value_bound() == pytest.approx(bound / 4, rel=1e-5)
+
+
+def test_float16_messages_with_a_known_bound(crop):
+    # marginals are bounded by 1: mean field passes value_bound=1 and spares the max
+    features = _features(crop, "appearance", torch.float32, batch=2)
+    lattice = _float16_lattice(features)._numba
+    exact = PermutohedralLattice(features, engine="numba")._numba
+    M = lattice.vertex_of.shape[0] // 6
+    rng = np.random.default_rng(6)
+    q = rng.random((M, 9), np.float32) * 0.5
+    own, weights = rng.random(M, np.float32), rng.random(9, np.float32)
+    outputs = []
+    for operator, bound in ((exact, None), (lattice, None), (lattice, 1.0)):
+        out = np.zeros_like(q)
+        operator.message(q, out, own, weights, accumulate=False, value_bound=bound)
+        outputs.append(out)
+    scale = np.abs(outputs[0]).max()
+    for out in outputs[1:]:
+        assert 0 < np.abs(out - outputs[0]).max() / scale < 2e-3
+
+
 def _mean_field_inputs(crop, labels: int = 12, batch: int = 2):
     torch.manual_seed(labels)
     image = torch.cat([crop(40 + 25 * b, 50, 16, 20, dtype=torch.float64) for b in range(batch)])
@@ -308,14 +413,27 @@ def test_fused_mean_field_float32_close_to_the_reference(crop):
 def test_engine_selection_and_errors(crop):
     features = _features(crop, "appearance", torch.float32)
     assert resolve_lattice_engine("auto", torch.device("cpu"), torch.float32) == "numba"
-    assert resolve_lattice_engine("auto", torch.device("cpu"), torch.float16) == "torch"
     assert resolve_lattice_engine("auto", torch.device("cuda"), torch.float32) == "torch"
-    with pytest.raises(InputError, match="no torch.float16 buffers"):
-        PermutohedralLattice(features, engine="numba", value_dtype=torch.float16)
+    float8 = torch.float8_e4m3fn
+    assert resolve_lattice_engine("auto", torch.device("cpu"), float8) == "torch"
+    with pytest.raises(InputError, match="no torch.float8_e4m3fn buffers"):
+        PermutohedralLattice(features, engine="numba", value_dtype=float8)
     with pytest.raises(InputError, match="lattice engine in"):
         PermutohedralLattice(features, engine="fast")
     with pytest.raises(InputError, match="block_channels"):
         PermutohedralLattice(features, engine="numba", block_channels=0)
+
+
+def test_float16_engine_needs_hardware_conversions(crop, monkeypatch):
+    from crfstereo.crf import _permutohedral_numba
+
+    features = _features(crop, "appearance", torch.float32)
+    if _permutohedral_numba.float16_supported():
+        assert resolve_lattice_engine("auto", torch.device("cpu"), torch.float16) == "numba"
+    monkeypatch.setattr(_permutohedral_numba, "float16_supported", lambda: False)
+    assert resolve_lattice_engine("auto", torch.device("cpu"), torch.float16) == "torch"
+    with pytest.raises(InputError, match="no float16 conversions"):
+        PermutohedralLattice(features, engine="numba", value_dtype=torch.float16)
 
 
 def test_toeplitz_band_keeps_one_coefficient_per_constant_diagonal():

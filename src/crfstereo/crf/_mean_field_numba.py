@@ -704,7 +704,9 @@ def fused_mean_field(
         message_np = message.numpy()
         for index, (plan, label_weight) in enumerate(zip(plans, label_weights, strict=True)):
             with stage(plan[0]):  # "lattice" or "separable"
-                _kernel_message(plan, q_np, message_np, label_weight, accumulate=index > 0)
+                _kernel_message(
+                    plan, q_np, message_np, label_weight, accumulate=index > 0, value_bound=1.0
+                )
         # the logits in the last iteration only (the result): over the message when banded,
         # over the GEMM's output otherwise (which then becomes the message buffer)
         result = message if band is not None else spare
@@ -852,14 +854,19 @@ def _kernel_plans(kernels: list, M: int, dtype: torch.dtype) -> list:
     return plans
 
 
-def _kernel_message(plan, values, out, label_weight, *, accumulate, transpose=False):
+def _kernel_message(
+    plan, values, out, label_weight, *, accumulate, transpose=False, value_bound=None
+):
     """``out (+)= label_weight * (Kt x - c x)`` for ``x = values`` ``(M, D)`` (NumPy), with the
-    lattice's adjoint when ``transpose`` (the separable Gaussian is its own adjoint)."""
+    lattice's adjoint when ``transpose`` (the separable Gaussian is its own adjoint).
+    ``value_bound`` bounds ``|x|`` where the caller knows it (1 for marginals: a lattice with
+    float16 buffers then needs no pass over ``x`` to find it)."""
     kind, operator, own, extra = plan
     if kind == "lattice":
         operator.apply(
-            values, out, transpose=transpose, epilogue=(values, own, label_weight, accumulate)
-        )
+            values, out, transpose=transpose, epilogue=(values, own, label_weight, accumulate),
+            value_bound=value_bound,
+        )  # fmt: skip
     else:
         scale, taps = extra
         separable_message(
@@ -922,7 +929,7 @@ class FusedMeanFieldFunction(torch.autograd.Function):
             q = marginals[-1].numpy()
             current = reused if reused is not None else POOL.take(K, M, D, dtype=dtype)
             for plan, buffer in zip(plans, current.numpy(), strict=True):
-                _kernel_message(plan, q, buffer, ones, accumulate=False)
+                _kernel_message(plan, q, buffer, ones, accumulate=False, value_bound=1.0)
             combine_messages(current.numpy(), stacked, q, combined.numpy(), unused, False)
             # logits = -(E + M mu^T) (written in the last iteration only), mask and softmax
             q_next = torch.empty(M, D, dtype=dtype)  # kept for the backward
@@ -995,7 +1002,7 @@ class FusedMeanFieldFunction(torch.autograd.Function):
                 messages = recomputed
                 q = marginals[t].numpy()
                 for plan, buffer in zip(plans, messages.numpy(), strict=True):
-                    _kernel_message(plan, q, buffer, ones, accumulate=False)
+                    _kernel_message(plan, q, buffer, ones, accumulate=False, value_bound=1.0)
             combine_messages(
                 messages.numpy(), stacked, grad_message.numpy(), combined.numpy(), grad_weights,
                 True,

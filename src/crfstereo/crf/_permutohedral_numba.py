@@ -19,13 +19,17 @@ floating-point sums:
   atomics, no allocation. :func:`blur_step` is the two-buffer blur step, the reference of
   :func:`blur_chains` and the symmetrised blur's last (averaging) step.
 
-Value buffers are float32, or bfloat16 stored as ``uint16`` (the top half of a float32, rounded
-to nearest even on store), with every sum accumulated in float32.
+Value buffers are float32; bfloat16 stored as ``uint16`` (the top half of a float32, rounded
+to nearest even on store); or IEEE float16 stored as ``int16`` (converted by the CPU's own
+instructions, F16C on x86, round to nearest even), with every sum accumulated in float32.
+float16 holds at most 65504, so :class:`NumbaLattice` scales a float16 filtering by a power of
+two chosen from an exact bound on every value the buffers will hold (:meth:`NumbaLattice.apply`).
 """
 
 from __future__ import annotations
 
 import copy
+import math
 
 import numpy as np
 from llvmlite import binding, ir
@@ -47,6 +51,10 @@ _CHAIN_AHEAD = 8
 # entries ahead were within this machine's noise of each other.
 _SPLAT_AHEAD = 8
 _TILE = 64  # pixels per side of the tiles in which vertices are numbered and pixels sliced
+# float16 buffers: the bound of the largest stored value is scaled to just below 2^_FLOAT16_TOP
+# (float16's largest is 65504 < 2^16), by at most 2^_FLOAT16_SHIFT either way
+_FLOAT16_TOP = 15
+_FLOAT16_SHIFT = 64
 
 
 # ---------------------------------------------------------------------------- bfloat16
@@ -63,12 +71,52 @@ def _from_bfloat16(value):
     return np.uint32(np.uint32(value) << np.uint32(16)).view(np.float32)
 
 
+# ---------------------------------------------------------------------------- float16
+# LLVM's half type, converted by fpext / fptrunc: on x86 with F16C (every AVX2 CPU) these are
+# vcvtph2ps / vcvtps2ph, vectorised with the loops around them. The bits live in int16 arrays
+# (Numba has no float16 type on the CPU), which is how the kernels tell them from bfloat16.
+def float16_supported() -> bool:
+    """Whether this CPU converts float16 in hardware (x86: F16C; other architectures: their
+    LLVM lowering, assumed native). Without it LLVM would call runtime helpers that Numba's
+    JIT may not link, so the engine then leaves float16 buffers to PyTorch."""
+    import platform
+
+    if platform.machine().lower() not in ("x86_64", "amd64", "i386", "i686"):
+        return True
+    return bool(binding.get_host_cpu_features().get("f16c", False))
+
+
+@intrinsic
+def _from_float16(typingctx, bits):
+    """int16 bits of an IEEE half -> float32 (exact)."""
+    if bits != types.int16:
+        return None
+
+    def codegen(context, builder, signature, args):
+        return builder.fpext(builder.bitcast(args[0], ir.HalfType()), ir.FloatType())
+
+    return types.float32(types.int16), codegen
+
+
+@intrinsic
+def _to_float16(typingctx, value):
+    """float32 -> int16 bits of the nearest IEEE half (ties to even; above 65504: inf)."""
+    if value != types.float32:
+        return None
+
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(builder.fptrunc(args[0], ir.HalfType()), ir.IntType(16))
+
+    return types.int16(types.float32), codegen
+
+
 def _get(row, index):
-    """``row[index]`` in its accumulation dtype (bfloat16 stored as uint16 -> float32)."""
+    """``row[index]`` in its accumulation dtype (bfloat16 stored as uint16, float16 as int16
+    -> float32)."""
 
 
 def _put(row, index, value):
-    """``row[index] = value`` (rounded to bfloat16 for a uint16 row)."""
+    """``row[index] = value`` (rounded to bfloat16 for a uint16 row, float16 for int16)."""
 
 
 @overload(_get, inline="always")
@@ -76,6 +124,8 @@ def _get_typed(row, index):
     # chosen at compile time from the buffer's dtype
     if row.dtype == types.uint16:
         return lambda row, index: _from_bfloat16(row[index])
+    if row.dtype == types.int16:
+        return lambda row, index: _from_float16(row[index])
     return lambda row, index: row[index]
 
 
@@ -87,6 +137,12 @@ def _put_typed(row, index, value):
             row[index] = _to_bfloat16(value)
 
         return put_bfloat16
+    if row.dtype == types.int16:
+
+        def put_float16(row, index, value):
+            row[index] = _to_float16(np.float32(value))
+
+        return put_float16
 
     def put(row, index, value):
         row[index] = value
@@ -371,8 +427,8 @@ def splat(values, start, rows, entries, entry_weights, points_per_pixel, out, co
 
     ``values`` ``(M, C)`` pixel-major (float32 or float64, the accumulation type);
     ``entry_weights`` ``(M * (d + 1),)`` of the same dtype; ``out`` ``(V, c)`` of the same dtype
-    or bfloat16 stored as uint16. ``copy`` ``(V, c)`` (not ``(0, c)``) gets the same rows: the
-    symmetrised blur's second order starts from the splat again.
+    or bfloat16 / float16 stored as uint16 / int16. ``copy`` ``(V, c)`` (not ``(0, c)``) gets
+    the same rows: the symmetrised blur's second order starts from the splat again.
     """
     V, c = out.shape
     E = entries.shape[0]
@@ -614,7 +670,9 @@ class NumbaLattice:
     the embedding's ``elevation_scale`` ``(d,)``;
     :meth:`apply` filters ``(M, C)`` values in channel blocks of ``block_channels``.
     ``weight_dtype`` (float32 or float64) is the accumulation dtype, ``storage`` the dtype of
-    the lattice buffers: the same, or ``"bfloat16"`` (float32 accumulation). With the images'
+    the lattice buffers: the same (``"native"``), ``"bfloat16"`` or ``"float16"`` (float32
+    accumulation; float16 filterings are scaled by a power of two so that no buffer value
+    exceeds ``2^15``, see :meth:`apply`). With the images'
     ``width``, vertices are numbered and pixels sliced tile by tile (``tile`` pixels square,
     :func:`tile_order`); without it, or with ``tile=0``, in row-major order. Either way the
     filter's output is the same bit for bit (only the vertices' places in the buffers move).
@@ -689,6 +747,13 @@ class NumbaLattice:
         self.splat_weights = flat
         self.slice_weights = flat * self.weight_dtype.type(1.0 / (1.0 + 2.0 ** (-d)))
         self._buffers: list[np.ndarray] = []
+        self._reset_float16()
+
+    def _reset_float16(self) -> None:
+        # per set of weights: the bound of the buffers' values per unit input (_value_bound)
+        # and the weights scaled by 2^-k / 2^k, per exponent k (_float16_weights)
+        self._bound: float | None = None
+        self._scaled_weights: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
     def scaled(self, scale: np.ndarray) -> NumbaLattice:
         """The filter ``diag(scale) K diag(scale)`` (``scale`` ``(M,)``), sharing the lattice."""
@@ -697,9 +762,54 @@ class NumbaLattice:
         other.splat_weights = self.splat_weights * per_entry
         other.slice_weights = self.slice_weights * per_entry
         other._buffers = self._buffers  # the same workspace: one filtering at a time
+        other._reset_float16()
         return other
 
+    def _value_bound(self) -> float:
+        """The largest value any buffer holds, in splat, blur or either order, when every
+        input is 1 in absolute value: ``max (B S |w|)`` over both blur orders. The splat's and
+        the blur's coefficients are nonnegative and each step only adds, so the values a
+        filtering of ``x`` stores are at most ``max|x|`` times this (the final values of the
+        two orders bound every earlier one, and their mean). Computed once per set of weights,
+        in one channel of the accumulation dtype."""
+        if self._bound is None:
+            M = self.vertex_of.shape[0] // self.points
+            V = self.num_vertices
+            ones = np.ones((M, 1), self.weight_dtype)
+            first = np.empty((V, 1), self.weight_dtype)
+            second = np.empty((V, 1), self.weight_dtype)
+            weights = np.abs(self.splat_weights)
+            splat(ones, 0, self.splat_rows, self.splat_entries, weights, self.points, first, second)
+            half = self.weight_dtype.type(0.5)
+            for direction in range(self.points):
+                blur_chains(first, *self.chains[direction], half)
+            for direction in range(self.points - 1, -1, -1):
+                blur_chains(second, *self.chains[direction], half)
+            top = max(float(first.max(initial=0.0)), float(second.max(initial=0.0)))
+            self._bound = top * (1.0 + 1e-5)  # above the sums' float rounding
+        return self._bound
+
+    def _float16_weights(self, values: np.ndarray, value_bound: float | None):
+        """``(splat weights * 2^-k, slice weights * 2^k)`` for a float16 filtering of
+        ``values``: ``k`` puts the bound of the largest stored value (``max|values|``, or
+        ``value_bound`` when the caller knows one, times :meth:`_value_bound`) just below
+        ``2^15``, well inside float16's 65504 and as far above its subnormals as it goes.
+        Scaling by a power of two is exact, so only the stores round."""
+        if value_bound is None:
+            value_bound = float(np.abs(values).max(initial=0.0))
+        top = value_bound * self._value_bound()
+        exponent = 0
+        if top > 0.0 and math.isfinite(top):
+            exponent = min(max(math.frexp(top)[1] - _FLOAT16_TOP, -_FLOAT16_SHIFT), _FLOAT16_SHIFT)
+        if exponent not in self._scaled_weights:
+            down = self.weight_dtype.type(2.0**-exponent)
+            up = self.weight_dtype.type(2.0**exponent)
+            self._scaled_weights[exponent] = (self.splat_weights * down, self.slice_weights * up)
+        return self._scaled_weights[exponent]
+
     def _storage_dtype(self) -> np.dtype:
+        if self.storage == "float16":
+            return np.dtype(np.int16)
         return np.dtype(np.uint16) if self.storage == "bfloat16" else self.weight_dtype
 
     def _block_width(self, channels: int) -> int:
@@ -738,10 +848,14 @@ class NumbaLattice:
         label_weight: np.ndarray,
         *,
         accumulate: bool,
+        value_bound: float | None = None,
     ) -> None:
         """Mean-field message fused into the slice: ``out (M, D) (+)= label_weight * (K q -
         self_coefficient * q)`` (``self_coefficient`` ``(M,)``, ``label_weight`` ``(D,)``)."""
-        self.apply(q, out, epilogue=(q, self_coefficient, label_weight, accumulate))
+        self.apply(
+            q, out, epilogue=(q, self_coefficient, label_weight, accumulate),
+            value_bound=value_bound,
+        )  # fmt: skip
 
     def apply(
         self,
@@ -750,10 +864,16 @@ class NumbaLattice:
         *,
         transpose: bool = False,
         epilogue: tuple | None = None,
+        value_bound: float | None = None,
     ) -> None:
         """``out (M, C) = S^T B S values (M, C)``; ``transpose`` applies the adjoint (the
-        reverse blur order; only differs when not symmetric)."""
+        reverse blur order; only differs when not symmetric). ``value_bound``: an upper bound
+        on ``|values|`` (1 for marginals), which spares float16 buffers a pass over the values
+        to find it; unused by the other storages."""
         M, C = values.shape
+        splat_weights, slice_weights = self.splat_weights, self.slice_weights
+        if self.storage == "float16":
+            splat_weights, slice_weights = self._float16_weights(values, value_bound)
         width = self._block_width(C)
         directions = list(range(self.points))
         half = self.weight_dtype.type(0.5)
@@ -770,7 +890,7 @@ class NumbaLattice:
                 start,
                 self.splat_rows,
                 self.splat_entries,
-                self.splat_weights,
+                splat_weights,
                 self.points,
                 first,
                 second,
@@ -784,7 +904,7 @@ class NumbaLattice:
                 for direction in directions[:0:-1]:
                     blur_chains(second, *self.chains[direction], half)
                 blur_step(second, self.neighbours, directions[0], half, True, first)
-            common = (first, self.vertex_of, self.slice_weights, self.points, self.order)
+            common = (first, self.vertex_of, slice_weights, self.points, self.order)
             if epilogue is None:
                 slice_(*common, out, start)
             else:

@@ -52,7 +52,8 @@ __all__ = [
     "resolve_lattice_engine",
 ]
 
-_NUMBA_DTYPES = (torch.float32, torch.float64, torch.bfloat16)
+_NUMBA_DTYPES = (torch.float32, torch.float64, torch.bfloat16, torch.float16)
+_NUMBA_STORAGE = {torch.bfloat16: "bfloat16", torch.float16: "float16"}  # else "native"
 _warned_no_numba = False
 
 
@@ -62,9 +63,10 @@ def resolve_lattice_engine(engine: str, device: torch.device, value_dtype: torch
     Unlike the other operators' :func:`crfstereo._engine.resolve_engine`, gradients do not
     matter: the Numba lattice has its exact adjoint behind a ``torch.autograd.Function``.
 
-    ``"auto"`` takes Numba on the CPU when it imports and the buffers are float32, float64 or
-    bfloat16 (Numba has no float16), else PyTorch (CUDA, float16, or no Numba: a one-line
-    notice, once). ``"numba"`` insists and raises ``InputError`` where it cannot run.
+    ``"auto"`` takes Numba on the CPU when it imports and the buffers are float32, float64,
+    bfloat16 or float16 (float16 where the CPU converts it in hardware: F16C on x86), else
+    PyTorch (CUDA, or no Numba: a one-line notice, once). ``"numba"`` insists and raises
+    ``InputError`` where it cannot run.
     """
     global _warned_no_numba
     if engine not in ENGINES:
@@ -80,6 +82,8 @@ def resolve_lattice_engine(engine: str, device: torch.device, value_dtype: torch
         problem = f"its kernels have no {value_dtype} buffers (use torch.bfloat16 or float32)"
     elif not numba_available():
         problem = "numba does not import (pip install numba)"
+    elif value_dtype == torch.float16 and not _float16_supported():
+        problem = "this CPU has no float16 conversions (x86: F16C); use torch.bfloat16"
     if problem is None:
         return "numba"
     if engine == "numba":
@@ -93,6 +97,12 @@ def resolve_lattice_engine(engine: str, device: torch.device, value_dtype: torch
             f"crfstereo: {problem}: the dense CRF uses the slower PyTorch lattice", stacklevel=3
         )
     return "torch"
+
+
+def _float16_supported() -> bool:
+    from crfstereo.crf._permutohedral_numba import float16_supported
+
+    return float16_supported()
 
 
 _MAX_CODE = 2**62
@@ -205,9 +215,10 @@ class PermutohedralLattice:
             the blur cost); False blurs in one order like Krähenbühl's code (the backward pass
             then applies the reverse order, the exact adjoint).
         value_dtype: dtype of the lattice buffers (splat, blur, slice), default the features'
-            dtype. ``torch.float16`` halves the memory traffic (~2x faster on CPU; sums still
-            accumulate in float32 inside ``embedding_bag``) at ~1e-3 relative error; inputs and
-            outputs keep the features' dtype.
+            dtype. ``torch.float16`` and ``torch.bfloat16`` halve the buffers' memory traffic;
+            sums still accumulate in float32, inputs and outputs keep the features' dtype.
+            float16 rounds each stored value to ~5e-4 relative (bfloat16: ~4e-3); the Numba
+            engine scales a float16 filtering by a power of two so that nothing overflows.
         max_chunk_elements: upper bound on ``V * channels`` for one pass of the blur; channels
             are processed in chunks so that the lattice buffers stay below it (PyTorch engine).
         engine: ``"auto"`` (default: the compiled Numba kernels on the CPU, PyTorch elsewhere,
@@ -431,7 +442,7 @@ class PermutohedralLattice:
                 H * W,
                 symmetric=self.symmetric,
                 weight_dtype=np.float64 if self.dtype == torch.float64 else np.float32,
-                storage="bfloat16" if self.value_dtype == torch.bfloat16 else "native",
+                storage=_NUMBA_STORAGE.get(self.value_dtype, "native"),
                 block_channels=block_channels,
                 width=W,
             )
