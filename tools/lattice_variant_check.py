@@ -1,7 +1,8 @@
 """Does a lattice variant change the CRF's results? The shipped pipeline run twice per pair.
 
-``--compare fp16`` (default): float32 appearance lattice (the symmetric ``permutohedral`` of the
-shipped CRF configs) vs its float16-buffer twin; ``--compare bf16``: vs its bfloat16-buffer
+``--compare fp16`` (default): float32 appearance lattice (the symmetric ``permutohedral``
+of the shipped CRF configs, whose packaged calibrated one has float16 buffers:
+``permutohedral-fp16``) vs its float16-buffer twin; ``--compare bf16``: vs its bfloat16-buffer
 twin (both on the Numba engine on the CPU, the PyTorch one elsewhere). ``--compare engine``:
 the PyTorch lattice and mean field (``engine="torch"``, the reference) vs the compiled Numba
 kernels (``"numba"``, the CPU default). For each dev validation pair (KITTI 2015 / 2012 and
@@ -55,9 +56,12 @@ def _predict(
     pipeline = build_pipeline(pipeline_name, post=post)
     for module in pipeline.modules():  # label-count copies inherit the config
         if isinstance(module, MeanFieldCRF):
-            if variant in ("fp16", "bf16"):  # the same lattice with half-precision buffers
-                name = module.config.bilateral_filter
-                module.config = replace(module.config, bilateral_filter=f"{name}-{variant}")
+            # the same lattice with float32 or half-precision buffers (the shipped filter's
+            # suffix removed first: the packaged CRF has float16 buffers since 2026-12-20)
+            name = module.config.bilateral_filter.removesuffix("-fp16").removesuffix("-bf16")
+            if variant in ("fp32", "fp16", "bf16"):
+                suffix = "" if variant == "fp32" else f"-{variant}"
+                module.config = replace(module.config, bilateral_filter=name + suffix)
             elif variant in ("torch", "numba"):
                 module.config = replace(module.config, engine=variant)
     start = time.perf_counter()

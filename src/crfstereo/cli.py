@@ -877,7 +877,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench_crf.add_argument(
         "--bilateral-filter",
         help="appearance filter name (default: the configuration's: permutohedral-onepass "
-        "for paper, permutohedral for shipped)",
+        "for paper, permutohedral-fp16 (float16 buffers) for shipped)",
     )
     bench_crf.add_argument(
         "--unary-layout",

@@ -14,9 +14,10 @@ itself, ``(B, N, 1)`` or a scalar) so that mean field can exclude the self-conne
 - ``"permutohedral-onepass"``: the same lattice blurred in one direction order (Krähenbühl's
   variant): slightly asymmetric, exact adjoint in the backward pass;
 - ``"permutohedral-fp16"``, ``"permutohedral-onepass-fp16"``: the same with float16 lattice
-  buffers (inputs and outputs keep their dtype; PyTorch engine only, Numba has no float16);
+  buffers and float32 sums (~5e-4 relative error; inputs and outputs keep their dtype); the
+  packaged calibrated CRF's appearance filter (``weights/crf-default.json``);
 - ``"permutohedral-bf16"``, ``"permutohedral-onepass-bf16"``: bfloat16 lattice buffers with
-  float32 sums (~2e-3 relative error).
+  float32 sums (~4e-3 relative error).
 
 The lattice filters run on an engine (``engine=`` of :func:`build_gaussian_filter`):
 ``"auto"`` (compiled Numba kernels on the CPU, PyTorch on CUDA), ``"numba"`` or ``"torch"``
