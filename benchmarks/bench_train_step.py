@@ -1,7 +1,8 @@
 """Benchmark: one end-to-end training step of MC-CNN + dense CRF on a crop.
 
     python benchmarks/bench_train_step.py [--height 256 --width 512 --labels 228]
-        [--stage crf|joint] [--compatibility full|toeplitz] [--repeats 3] [--threads N]
+        [--stage crf|joint] [--compatibility full|toeplitz] [--bilateral-filter NAME]
+        [--repeats 3] [--threads N]
         [--device cpu|cuda] [--engine auto|numba|torch] [--loss-engine auto|numba|torch]
         [--ab band|pool|loss] [--reuse-memory] [--output result.json]
 
@@ -86,6 +87,8 @@ def _worker(args: argparse.Namespace) -> dict:
     from dataclasses import replace
 
     config = replace(load_crf_config(None), compatibility=args.compatibility, engine=args.engine)
+    if args.bilateral_filter is not None:
+        config = replace(config, bilateral_filter=args.bilateral_filter)
     model = StereoCRFNet(load_mccnn("mccnn-fast-kitti2012"), config, args.labels).to(device)
     for parameter in model.network.parameters():
         parameter.requires_grad_(args.stage == "joint")
@@ -141,6 +144,7 @@ def _worker(args: argparse.Namespace) -> dict:
         "shape": {"height": args.height, "width": args.width, "labels": args.labels},
         "stage": args.stage,
         "compatibility": args.compatibility,
+        "bilateral_filter": config.bilateral_filter,
         "engine": args.engine,
         "loss_engine": args.loss_engine,
         "trainable_parameters": sum(p.numel() for p in trainable),
@@ -166,6 +170,11 @@ def main() -> None:
     parser.add_argument("--labels", type=int, default=228)
     parser.add_argument("--stage", choices=["crf", "joint"], default="crf")
     parser.add_argument("--compatibility", choices=["full", "toeplitz"], default="full")
+    parser.add_argument(
+        "--bilateral-filter",
+        help="appearance filter (default: the packaged CRF's, permutohedral; "
+        "permutohedral-fp16 for float16 buffers)",
+    )
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--device", default="cpu")
     parser.add_argument(

@@ -207,6 +207,32 @@ def test_bench_crf_records_the_unary_layout(layout, capsys):
     assert result["unary_layout"] == layout and result["check_passed"]
 
 
+@pytest.mark.parametrize(
+    ("buffers", "expected"),
+    [
+        ("auto", "permutohedral-fp16"),
+        ("float32", "permutohedral"),
+        ("bfloat16", "permutohedral-bf16"),
+    ],
+)
+def test_lattice_buffers_flag_sets_the_shipped_crf_filter(buffers, expected, capsys):
+    from crfstereo import runtime
+
+    arguments = ["--lattice-buffers", buffers, "bench", "crf", "--height", "24", "--width", "40"]
+    arguments += ["--labels", "8", "--iterations", "1", "--repeats", "1", "--no-backward"]
+    try:
+        assert main([*arguments, "--no-peer", "--config", "shipped", "--json"]) == 0
+        assert runtime.lattice_buffers() == buffers
+    finally:
+        runtime.set_lattice_buffers("auto")
+    result = json.loads(capsys.readouterr().out)
+    from crfstereo.crf._permutohedral_numba import float16_supported
+
+    if buffers == "auto" and not float16_supported():
+        expected = "permutohedral"  # no float16 conversions in this CPU: the config's
+    assert result["bilateral_filter"] == expected and result["check_passed"]
+
+
 def test_reuse_memory_flag_reaches_the_benchmark_children(capsys):
     from crfstereo.runtime import reuse_freed_memory
 

@@ -164,3 +164,17 @@ def test_cli_threads_option_reaches_the_runtime(monkeypatch, tmp_path):
     )
     assert main(["score", "--prediction", missing, "--ground-truth", missing]) == 2
     assert seen == [3, None]
+
+
+def test_lattice_buffers_setting_is_checked():
+    from crfstereo import runtime
+
+    assert runtime.lattice_buffers() == "auto"
+    try:
+        assert runtime.set_lattice_buffers("float32") == "float32"
+        assert runtime.lattice_buffers() == "float32"
+        with pytest.raises(ValueError, match="lattice buffers in"):
+            runtime.set_lattice_buffers("fp16")
+        assert runtime.lattice_buffers() == "float32"
+    finally:
+        runtime.set_lattice_buffers("auto")

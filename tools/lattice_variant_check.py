@@ -1,17 +1,20 @@
 """Does a lattice variant change the CRF's results? The shipped pipeline run twice per pair.
 
-``--compare fp16`` (default): float32 appearance lattice (the symmetric ``permutohedral``
-of the shipped CRF configs, whose packaged calibrated one has float16 buffers:
-``permutohedral-fp16``) vs its float16-buffer twin; ``--compare bf16``: vs its bfloat16-buffer
-twin (both on the Numba engine on the CPU, the PyTorch one elsewhere). ``--compare engine``:
-the PyTorch lattice and mean field (``engine="torch"``, the reference) vs the compiled Numba
-kernels (``"numba"``, the CPU default). For each dev validation pair (KITTI 2015 / 2012 and
+``--compare fp16`` (default): the pipelines' appearance lattice (the symmetric
+``permutohedral`` of the shipped CRFs) with float32 buffers vs float16 buffers (``crfstereo
+--lattice-buffers float32`` / ``float16``; the pipelines' default ``auto`` is float16 on the
+CPU); ``--compare bf16``: float32 vs bfloat16 buffers (both on the Numba engine on the CPU).
+``--compare engine``: the PyTorch lattice and mean field (``engine="torch"``, the reference)
+vs the compiled Numba kernels (``"numba"``, the CPU default), both with float32 buffers.
+``--weights`` chooses the CRF: the pipelines' default (the trained ``crf-trained-kitti``) or,
+with an MC-CNN name such as ``mccnn-fast-kitti2012``, the calibrated CRF of
+``weights/crf-default.json``. For each dev validation pair (KITTI 2015 / 2012 and
 FlyingThings3D split "val", synthetic seed 0) prints bad3 / bad1 (all valid pixels) of both,
 the share of pixels whose disparity changed by more than 0.5 px, and both times (the whole
 pipeline: cost, CRF, read-out).
 
     python tools/lattice_variant_check.py [--compare fp16|bf16|engine] [--pipeline crf|crf-sgm]
-        [--post] [--threads 1] [--output runs/fp16-check.json]
+        [--weights NAME] [--post] [--threads 1] [--output runs/fp16-check.json]
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ from crfstereo.crf import MeanFieldCRF
 from crfstereo.data import build_dataset
 from crfstereo.metrics import disparity_metrics
 from crfstereo.pipeline import build_pipeline
+from crfstereo.runtime import set_lattice_buffers
 
 DATA = Path(
     os.environ.get("CRFSTEREO_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data")
@@ -48,22 +52,19 @@ def _datasets():
 
 
 VARIANTS = {"fp16": ("fp32", "fp16"), "bf16": ("fp32", "bf16"), "engine": ("torch", "numba")}
+BUFFERS = {"fp32": "float32", "fp16": "float16", "bf16": "bfloat16"}
 
 
 def _predict(
-    sample, labels: int, post: bool, variant: str, pipeline_name: str
+    sample, labels: int, post: bool, variant: str, pipeline_name: str, weights: str | None
 ) -> tuple[torch.Tensor, float]:
-    pipeline = build_pipeline(pipeline_name, post=post)
+    pipeline = build_pipeline(pipeline_name, weights=weights, post=post)
+    # the pipelines' lattice buffers (crfstereo --lattice-buffers); the engines are compared
+    # on float32 buffers
+    set_lattice_buffers(BUFFERS.get(variant, "float32"))
     for module in pipeline.modules():  # label-count copies inherit the config
-        if isinstance(module, MeanFieldCRF):
-            # the same lattice with float32 or half-precision buffers (the shipped filter's
-            # suffix removed first: the packaged CRF has float16 buffers since 2026-12-20)
-            name = module.config.bilateral_filter.removesuffix("-fp16").removesuffix("-bf16")
-            if variant in ("fp32", "fp16", "bf16"):
-                suffix = "" if variant == "fp32" else f"-{variant}"
-                module.config = replace(module.config, bilateral_filter=name + suffix)
-            elif variant in ("torch", "numba"):
-                module.config = replace(module.config, engine=variant)
+        if isinstance(module, MeanFieldCRF) and variant in ("torch", "numba"):
+            module.config = replace(module.config, engine=variant)
     start = time.perf_counter()
     with torch.no_grad():
         disparity = pipeline(sample.left[None], sample.right[None], labels)[0]
@@ -76,6 +77,11 @@ def main() -> None:
     parser.add_argument("--compare", choices=sorted(VARIANTS), default="fp16")
     parser.add_argument("--pipeline", choices=["crf", "crf-sgm"], default="crf")
     parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument(
+        "--weights",
+        help="the pipelines' weights (default: theirs, the trained crf-trained-kitti; "
+        "mccnn-fast-kitti2012 for the calibrated CRF of weights/crf-default.json)",
+    )
     parser.add_argument("--output", type=Path, default=None)
     args = parser.parse_args()
     from crfstereo.runtime import set_num_threads
@@ -89,7 +95,9 @@ def main() -> None:
             row = {"pair": sample.name, "labels": labels}
             predictions = {}
             for lattice in (first, second):
-                disparity, seconds = _predict(sample, labels, args.post, lattice, args.pipeline)
+                disparity, seconds = _predict(
+                    sample, labels, args.post, lattice, args.pipeline, args.weights
+                )
                 metrics = disparity_metrics(
                     disparity, sample.disparity, sample.valid_mask, max_disparity=labels
                 )
@@ -105,6 +113,7 @@ def main() -> None:
             "post": args.post,
             "compare": args.compare,
             "pipeline": args.pipeline,
+            "weights": args.weights or "crf-trained-kitti (the pipelines' default)",
             "threads": torch.get_num_threads(),
             "load_average_at_end": os.getloadavg(),
             "rows": rows,

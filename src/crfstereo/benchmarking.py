@@ -97,6 +97,7 @@ def environment(competing_processes: int = 0) -> dict[str, Any]:
         "platform": platform.platform(),
         "processor": platform.processor() or platform.machine(),
         "huge_pages": runtime.huge_pages_status(),
+        "lattice_buffers": runtime.lattice_buffers(),
     }
     if runtime.numba_available():
         import numba

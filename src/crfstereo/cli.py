@@ -275,6 +275,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             engine=args.engine,
             bilateral_filter=args.bilateral_filter,
             unary_layout=args.unary_layout,
+            lattice_buffers=args.lattice_buffers,
             device=args.device,
             threads=args.threads,  # crfstereo --threads N reaches the benchmark's children
         )
@@ -570,6 +571,15 @@ def build_parser() -> argparse.ArgumentParser:
         type=_positive_int,
         help="CPU threads for torch and the compiled kernels (default: the cores this process "
         "may use, from its CPU affinity)",
+    )
+    parser.add_argument(
+        "--lattice-buffers",
+        choices=("auto", "float32", "float16", "bfloat16"),
+        default="auto",
+        help="precision of the CRF appearance lattice's buffers in the pipelines (and bench "
+        "crf --config shipped): auto (default) = float16 in inference where the compiled CPU "
+        "kernels run them, else what the CRF config names; float32 = the configs' own "
+        "(the published tables' setting). Sums are float32 either way (docs/crf.md)",
     )
     parser.add_argument(
         "--reuse-memory",
@@ -877,7 +887,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench_crf.add_argument(
         "--bilateral-filter",
         help="appearance filter name (default: the configuration's: permutohedral-onepass "
-        "for paper, permutohedral-fp16 (float16 buffers) for shipped)",
+        "for paper; for shipped, permutohedral with the buffers of crfstereo "
+        "--lattice-buffers, as the pipelines run it: permutohedral-fp16 on the CPU by default)",
     )
     bench_crf.add_argument(
         "--unary-layout",
@@ -957,9 +968,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    from crfstereo.runtime import set_num_threads
+    from crfstereo.runtime import set_lattice_buffers, set_num_threads
 
     set_num_threads(args.threads)
+    set_lattice_buffers(args.lattice_buffers)
     if args.reuse_memory:
         from crfstereo.runtime import reuse_freed_memory
 

@@ -1,5 +1,10 @@
-"""Process-wide runtime settings: CPU threads for torch and the Numba kernels, and how freed
-tensor memory is handled on Linux (glibc).
+"""Process-wide runtime settings: CPU threads for torch and the Numba kernels, the precision of
+the pipelines' CRF lattice buffers, and how freed tensor memory is handled on Linux (glibc).
+
+Lattice buffers: :func:`lattice_buffers` (``crfstereo --lattice-buffers``, default ``"auto"``:
+float16 buffers for the appearance lattice in inference on the CPU, see
+:func:`crfstereo.crf.mean_field.run_bilateral_filter`) is what the pipelines' CRF stage runs
+with; ``"float32"`` gives the buffers the CRF configs name.
 
 Threads: :func:`num_threads` is the one place every compiled (Numba) kernel reads its thread count
 from; :func:`set_num_threads` (``crfstereo --threads N``) sets it together with torch's pool. The
@@ -36,15 +41,37 @@ import sys
 __all__ = [
     "available_cores",
     "huge_pages_status",
+    "lattice_buffers",
     "numba_threads",
     "num_threads",
     "numba_available",
     "request_huge_pages",
     "reuse_freed_memory",
+    "set_lattice_buffers",
     "set_num_threads",
 ]
 
 _threads: int | None = None  # set by set_num_threads; None = available_cores()
+#: Choices of :func:`set_lattice_buffers`.
+LATTICE_BUFFER_CHOICES = ("auto", "float32", "float16", "bfloat16")
+_lattice_buffers = "auto"
+
+
+def lattice_buffers() -> str:
+    """The precision the pipelines' CRF runs its appearance lattice's buffers in (one of
+    :data:`LATTICE_BUFFER_CHOICES`; :func:`set_lattice_buffers`)."""
+    return _lattice_buffers
+
+
+def set_lattice_buffers(choice: str) -> str:
+    """Set the pipelines' lattice buffers: ``"auto"`` (default: float16 in inference where
+    the compiled engine runs them, else the config's), ``"float32"``, ``"float16"`` or
+    ``"bfloat16"`` (docs/crf.md). CLI: ``crfstereo --lattice-buffers``."""
+    global _lattice_buffers
+    if choice not in LATTICE_BUFFER_CHOICES:
+        raise ValueError(f"expected lattice buffers in {LATTICE_BUFFER_CHOICES}, got {choice!r}")
+    _lattice_buffers = choice
+    return choice
 
 
 def available_cores() -> int:

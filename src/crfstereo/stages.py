@@ -133,8 +133,10 @@ class CRFRegularizer(nn.Module):
 
     Args:
         crf: a :class:`crfstereo.crf.MeanFieldCRF` (its ``num_labels`` must match the volume),
-            called as ``crf(cost, image, match_mask, from_cost=True)``: the similarity ``-cost``
-            without a negated volume.
+            called as ``crf(cost, image, match_mask, from_cost=True, lattice_buffers=...)``:
+            the similarity ``-cost`` without a negated volume, the appearance lattice's
+            buffers as :func:`crfstereo.runtime.lattice_buffers` says (default ``"auto"``:
+            float16 in inference on the CPU).
         output: ``"negative_log_q"`` or ``"negative_q"``.
         keep: also return the left matching cost (``data_cost``) and marginals ``Q``
             (``marginals``) in the :class:`CostVolume`, for a sub-pixel read-out that uses them
@@ -167,7 +169,10 @@ class CRFRegularizer(nn.Module):
     def _regularize(
         self, cost: torch.Tensor, image: torch.Tensor, mask: torch.Tensor, marginals: bool
     ):
-        result = self.crf(cost, image, mask, from_cost=True)  # the similarity -cost
+        from crfstereo.runtime import lattice_buffers
+
+        # the similarity -cost
+        result = self.crf(cost, image, mask, from_cost=True, lattice_buffers=lattice_buffers())
         with stage("output"):  # 69 ≈ -log(1e-30); one fused pass on the CPU
             return cost_from_logits(
                 result.logits, output=self.output, clamp=69.0, marginals=marginals

@@ -233,3 +233,17 @@ def test_every_filter_rejects_values_of_another_image(name):
         gaussian.filter(torch.rand(1, 3, 6, 8))
     with pytest.raises(InputError, match=r"expected values of shape \(B, C, H, W\)"):
         gaussian.filter(torch.rand(3, 6, 7))
+
+
+def test_filter_with_buffers_sets_the_precision_of_lattice_filters_only():
+    from crfstereo.crf.filtering import filter_with_buffers
+
+    assert filter_with_buffers("permutohedral", "float16") == "permutohedral-fp16"
+    assert filter_with_buffers("permutohedral-onepass-bf16", "float16") == (
+        "permutohedral-onepass-fp16"
+    )
+    assert filter_with_buffers("permutohedral-fp16", "float32") == "permutohedral"
+    assert filter_with_buffers("permutohedral-onepass", "bfloat16") == "permutohedral-onepass-bf16"
+    assert filter_with_buffers("separable", "float16") == "separable"
+    with pytest.raises(InputError, match="lattice buffers in"):
+        filter_with_buffers("permutohedral", "float64")

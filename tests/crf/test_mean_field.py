@@ -352,3 +352,46 @@ def test_crf_module_from_cost_equals_the_negated_similarity(crop):
         folded = crf(cost, image, _match_mask(9, 18), from_cost=True)
         negated = crf(-cost, image, _match_mask(9, 18))
     assert torch.equal(folded.q, negated.q) and torch.equal(folded.logits, negated.logits)
+
+
+def test_run_bilateral_filter_gives_float16_buffers_in_cpu_inference_only(monkeypatch):
+    from crfstereo.crf import _permutohedral_numba
+    from crfstereo.crf.mean_field import run_bilateral_filter
+
+    cpu = torch.device("cpu")
+    with torch.no_grad():  # inference on the CPU: float16 where the Numba engine runs it
+        supported = _permutohedral_numba.float16_supported()
+        half = "permutohedral-fp16" if supported else "permutohedral"
+        assert run_bilateral_filter("permutohedral", "auto", cpu) == half
+        assert run_bilateral_filter("permutohedral-bf16", "auto", cpu) == "permutohedral-bf16"
+        assert run_bilateral_filter("permutohedral", "auto", cpu, "torch") == "permutohedral"
+        assert run_bilateral_filter("permutohedral", "auto", torch.device("cuda")) == (
+            "permutohedral"
+        )
+        assert run_bilateral_filter("brute-force", "auto", cpu) == "brute-force"
+        assert run_bilateral_filter("permutohedral-fp16", "float32", cpu) == "permutohedral"
+        monkeypatch.setattr(_permutohedral_numba, "float16_supported", lambda: False)
+        assert run_bilateral_filter("permutohedral", "auto", cpu) == "permutohedral"
+    monkeypatch.undo()
+    # with autograd (training) the config's filter is kept unless a precision is asked for
+    assert run_bilateral_filter("permutohedral-onepass", "auto", cpu) == "permutohedral-onepass"
+    assert run_bilateral_filter("permutohedral", "float16", cpu) == "permutohedral-fp16"
+    with pytest.raises(InputError, match="lattice buffers in"):
+        run_bilateral_filter("permutohedral", "half", cpu)
+
+
+def test_crf_module_lattice_buffers_equal_the_named_filter(crop):
+    torch.manual_seed(5)
+    image = crop(30, 40, 14, 18)
+    cost = torch.randn(1, 9, 14, 18)
+    # the same parameters: both start from their config's values
+    crf = MeanFieldCRF(MeanFieldConfig(bilateral_filter="permutohedral"), num_labels=9)
+    half = MeanFieldCRF(MeanFieldConfig(bilateral_filter="permutohedral-fp16"), num_labels=9)
+    with torch.no_grad():
+        chosen = crf(cost, image, lattice_buffers="float16")
+        expected = half(cost, image)
+        exact = crf(cost, image, lattice_buffers="float32")
+        plain = crf(cost, image)
+    assert torch.equal(chosen.q, expected.q)
+    assert torch.equal(exact.q, plain.q) and not torch.equal(exact.q, chosen.q)
+    assert float((exact.q - chosen.q).abs().max()) < 5e-2  # five iterations on a random cost

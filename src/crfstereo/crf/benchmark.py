@@ -323,14 +323,19 @@ def benchmark_crf(
     config: str = "paper",
     engine: str = "auto",
     unary_layout: str = "pixel-major",
+    lattice_buffers: str = "auto",
 ) -> dict:
     """Time ``mean_field`` (both kernels) and pydensecrf2 on the same unaries and image.
 
     ``config``: ``"paper"`` (the paper's widths and weights) or ``"shipped"`` (the packaged
     calibrated CRF), see :func:`crf_settings`; pydensecrf2 gets the same widths, weights and
     unaries. ``bilateral_filter`` overrides the configuration's lattice; ``engine`` is the
-    lattice engine (``"auto"``, ``"numba"``, ``"torch"``). ``warmup_seconds`` is the first call
-    on a 16x16 crop (Numba's compilation or its load from the disk cache), outside the timings.
+    lattice engine (``"auto"``, ``"numba"``, ``"torch"``). ``lattice_buffers`` sets the
+    shipped configuration's lattice buffers as the pipelines do
+    (:func:`~crfstereo.crf.mean_field.run_bilateral_filter` in inference; ``"auto"``: float16
+    where the Numba engine runs them, as ``crfstereo --lattice-buffers`` says).
+    ``warmup_seconds`` is the first call on a 16x16 crop (Numba's compilation or its load from
+    the disk cache), outside the timings.
 
     ``unary_layout``: the memory order of our ``(1, D, H, W)`` unary, made before the timings:
     ``"pixel-major"`` (each pixel's labels side by side, as MC-CNN's compiled cost gives it to
@@ -355,10 +360,18 @@ def benchmark_crf(
             f"expected num_iterations >= 0 and repeats >= 1, got {num_iterations}, {repeats}"
         )
     settings = crf_settings(config)
+    import torch
+
+    from crfstereo.crf.mean_field import run_bilateral_filter
     from crfstereo.crf.permutohedral import ENGINES
 
     if engine not in ENGINES:
         raise InputError(f"expected an engine in {ENGINES}, got {engine!r}")
+    if config == "shipped":  # the lattice the pipelines run (inference: no autograd)
+        with torch.no_grad():
+            settings["bilateral_filter"] = run_bilateral_filter(
+                settings["bilateral_filter"], lattice_buffers, torch.device(device), engine
+            )
     if unary_layout not in UNARY_LAYOUTS:
         raise InputError(f"expected a unary layout in {UNARY_LAYOUTS}, got {unary_layout!r}")
     rgb = load_benchmark_image(image, height, width)

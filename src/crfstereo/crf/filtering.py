@@ -41,9 +41,11 @@ from crfstereo.errors import InputError
 __all__ = [
     "ENGINES",
     "FILTERS",
+    "LATTICE_BUFFERS",
     "LATTICE_FILTERS",
     "GaussianFilter",
     "build_gaussian_filter",
+    "filter_with_buffers",
     "gaussian_filter",
 ]
 
@@ -73,6 +75,20 @@ FILTERS: dict[str, Callable[[Tensor], GaussianFilter]] = {
     ),
 }
 LATTICE_FILTERS = frozenset(name for name in FILTERS if name.startswith("permutohedral"))
+#: Precisions of a lattice filter's buffers, and the suffix each gives its name.
+LATTICE_BUFFERS = {"float32": "", "float16": "-fp16", "bfloat16": "-bf16"}
+
+
+def filter_with_buffers(name: str, buffers: str) -> str:
+    """The lattice filter ``name`` with ``buffers`` (a key of :data:`LATTICE_BUFFERS`), e.g.
+    ``("permutohedral", "float16") -> "permutohedral-fp16"``; other filters are returned as
+    they are (they have no buffers)."""
+    if buffers not in LATTICE_BUFFERS:
+        raise InputError(f"expected lattice buffers in {sorted(LATTICE_BUFFERS)}, got {buffers!r}")
+    if name not in LATTICE_FILTERS:
+        return name
+    base = name.removesuffix("-fp16").removesuffix("-bf16")
+    return base + LATTICE_BUFFERS[buffers]
 
 
 def build_gaussian_filter(name: str, features: Tensor, *, engine: str = "auto") -> GaussianFilter:

@@ -42,8 +42,16 @@ from crfstereo.crf.compatibility import (
     apply_compatibility,
     paper_compatibility,
 )
-from crfstereo.crf.filtering import ENGINES, FILTERS, build_gaussian_filter
+from crfstereo.crf.filtering import (
+    ENGINES,
+    FILTERS,
+    LATTICE_FILTERS,
+    build_gaussian_filter,
+    filter_with_buffers,
+)
+from crfstereo.crf.permutohedral import resolve_lattice_engine
 from crfstereo.errors import InputError
+from crfstereo.runtime import LATTICE_BUFFER_CHOICES
 from crfstereo.timing import stage
 
 __all__ = [
@@ -624,13 +632,16 @@ class MeanFieldCRF(nn.Module):
         match_mask: Tensor | None = None,
         *,
         from_cost: bool = False,
+        lattice_buffers: str | None = None,
     ) -> MeanFieldResult:
         """``similarity`` ``(B, D, H, W)`` (higher = better), ``image`` ``(B, 3, H, W)`` in
         ``[0, 1]`` -> :class:`MeanFieldResult` ``(q, logits)``, each ``(B, D, H, W)``.
 
         ``from_cost``: the volume is a matching cost (lower = better) standing for the
         similarity ``-cost``; the negation goes into the unary scale (the energy ``s * cost``,
-        the same values), so no negated volume is made."""
+        the same values), so no negated volume is made. ``lattice_buffers``: the precision of
+        the appearance lattice's buffers for this call instead of the one the config's filter
+        names (:func:`run_bilateral_filter`; the pipelines pass ``"auto"``)."""
         if not isinstance(similarity, Tensor) or similarity.ndim != 4:
             raise InputError(
                 "expected a similarity volume (B, D, H, W), got "
@@ -673,9 +684,42 @@ class MeanFieldCRF(nn.Module):
             kernel_weights=(self.appearance_weight.to(dtype), self.smoothness_weight.to(dtype)),
             compatibility=compatibility,
             match_mask=match_mask,
-            bilateral_filter=config.bilateral_filter,
+            bilateral_filter=config.bilateral_filter
+            if lattice_buffers is None
+            else run_bilateral_filter(
+                config.bilateral_filter, lattice_buffers, similarity.device, config.engine
+            ),
             spatial_filter=config.spatial_filter,
             normalization=config.normalization,
             engine=config.engine,
             compatibility_band=band,
         )
+
+
+def run_bilateral_filter(
+    name: str, lattice_buffers: str, device: torch.device, engine: str = "auto"
+) -> str:
+    """The appearance filter to run for a config's filter ``name`` under ``lattice_buffers``.
+
+    ``"auto"`` (what the pipelines pass by default) gives float16 buffers to a lattice filter
+    whose name sets no precision (``permutohedral``, ``permutohedral-onepass``) in inference
+    (autograd off) where the compiled Numba engine runs them (``engine`` not ``"torch"``, a
+    CPU ``device`` with float16 conversions in hardware): half the lattice's memory traffic,
+    and results on the dev pairs that differ from float32's in the third decimal of bad3 at
+    most (docs/crf.md). Training, CUDA, the PyTorch engine and names that set a precision
+    keep the name. ``"float32"``, ``"float16"`` and ``"bfloat16"`` set that precision on any
+    lattice filter (:func:`~crfstereo.crf.filtering.filter_with_buffers`).
+    """
+    if lattice_buffers not in LATTICE_BUFFER_CHOICES:
+        raise InputError(
+            f"expected lattice buffers in {LATTICE_BUFFER_CHOICES}, got {lattice_buffers!r}"
+        )
+    if lattice_buffers != "auto":
+        return filter_with_buffers(name, lattice_buffers)
+    if name not in LATTICE_FILTERS or filter_with_buffers(name, "float32") != name:
+        return name
+    if torch.is_grad_enabled() or engine == "torch":
+        return name
+    if resolve_lattice_engine("auto", torch.device(device), torch.float16) != "numba":
+        return name
+    return filter_with_buffers(name, "float16")
