@@ -317,29 +317,42 @@ def test_float16_buffers_are_scaled_into_range(crop, symmetric, scale):
         expected_adjoint = exact._apply(flat_values, transpose=True)
         error = float((adjoint - expected_adjoint).abs().max() / expected_adjoint.abs().max())
         assert error < 2e-3
-    # the flat region did need the scale: unit inputs alone would overflow float16
-    assert _float16_lattice(flat)._numba._value_bound() > 65504
+    # the flat region did need the scale: unit inputs alone store more than float16 holds
+    lattice = PermutohedralLattice(flat, engine="numba", symmetric=symmetric)._numba
+    assert _largest_stored(lattice, np.ones((320 * 400, 1), np.float32)) > 65504
+
+
+def _largest_stored(lattice, values):
+    """The largest ``|value|`` float32 buffers hold in a filtering of ``values``: after the
+    splat and after every step of both blur orders."""
+    from crfstereo.crf._permutohedral_numba import blur_chains, splat
+
+    V, c = lattice.num_vertices, values.shape[1]
+    first, second = np.empty((V, c), np.float32), np.empty((V, c), np.float32)
+    splat(values, 0, lattice.splat_rows, lattice.splat_entries, lattice.splat_weights,
+          lattice.points, first, second)  # fmt: skip
+    largest = np.abs(first).max()
+    for forward, buffer in ((True, first), (False, second)):  # each order, every step
+        directions = range(lattice.points) if forward else range(lattice.points - 1, -1, -1)
+        for direction in directions:
+            blur_chains(buffer, *lattice.chains[direction], np.float32(0.5))
+            largest = max(largest, np.abs(buffer).max())
+    return largest
 
 
 @pytest.mark.parametrize("symmetric", [True, False])
 def test_float16_value_bound_bounds_every_stored_value(crop, symmetric):
-    from crfstereo.crf._permutohedral_numba import blur_chains, splat
-
     features = _features(crop, "appearance", torch.float32, batch=2)
     lattice = PermutohedralLattice(features, engine="numba", symmetric=symmetric)._numba
     values = np.random.default_rng(4).random((lattice.vertex_of.shape[0] // 6, 5), np.float32)
     values *= np.where(values > 0.5, 1, -1).astype(np.float32)  # both signs, |x| <= 1
-    V = lattice.num_vertices
-    first, second = np.empty((V, 5), np.float32), np.empty((V, 5), np.float32)
-    splat(values, 0, lattice.splat_rows, lattice.splat_entries, lattice.splat_weights, 6,
-          first, second)  # fmt: skip
-    largest = np.abs(first).max()
-    for forward, buffer in ((True, first), (False, second)):  # each order, every step
-        for direction in range(6) if forward else range(5, -1, -1):
-            blur_chains(buffer, *lattice.chains[direction], np.float32(0.5))
-            largest = max(largest, np.abs(buffer).max())
+    largest = _largest_stored(lattice, values)
     bound = lattice._value_bound()
-    assert largest <= bound < 4 * largest
+    assert largest <= bound
+    # at unit inputs the splat alone stores the largest mass: the bound is at most the blur's
+    # growth 2^(d + 1) above what those buffers hold
+    ones = np.ones((values.shape[0], 1), np.float32)
+    assert bound <= 2**6 * _largest_stored(lattice, ones) * (1 + 1e-4)
     # scaled lattices (mean field's n^-1/2 K n^-1/2) get their own bound: the splat's scale
     # reaches the buffers, the slice's does not
     scaled = lattice.scaled(np.full(values.shape[0], 0.25, np.float32))

@@ -766,27 +766,19 @@ class NumbaLattice:
         return other
 
     def _value_bound(self) -> float:
-        """The largest value any buffer holds, in splat, blur or either order, when every
-        input is 1 in absolute value: ``max (B S |w|)`` over both blur orders. The splat's and
-        the blur's coefficients are nonnegative and each step only adds, so the values a
-        filtering of ``x`` stores are at most ``max|x|`` times this (the final values of the
-        two orders bound every earlier one, and their mean). Computed once per set of weights,
-        in one channel of the accumulation dtype."""
+        """A bound on every value the buffers hold, in splat, blur or either order, when every
+        input is at most 1 in absolute value: ``2^(d + 1)`` times the largest splat mass
+        ``sum |w|`` of a vertex. The splat puts at most its mass on a vertex, and a blur step
+        ``v + (v_- + v_+) / 2`` at most doubles the largest value (the symmetrised blur's mean
+        is below the larger order), so a filtering of ``x`` stores at most ``max|x|`` times
+        this. Looser than the buffers' true maximum (12-33x on a KITTI image), which costs no
+        precision: the scaled values stay far above float16's subnormals. One pass over the
+        splat weights per set of weights (:meth:`scaled` makes its own)."""
         if self._bound is None:
-            M = self.vertex_of.shape[0] // self.points
-            V = self.num_vertices
-            ones = np.ones((M, 1), self.weight_dtype)
-            first = np.empty((V, 1), self.weight_dtype)
-            second = np.empty((V, 1), self.weight_dtype)
-            weights = np.abs(self.splat_weights)
-            splat(ones, 0, self.splat_rows, self.splat_entries, weights, self.points, first, second)
-            half = self.weight_dtype.type(0.5)
-            for direction in range(self.points):
-                blur_chains(first, *self.chains[direction], half)
-            for direction in range(self.points - 1, -1, -1):
-                blur_chains(second, *self.chains[direction], half)
-            top = max(float(first.max(initial=0.0)), float(second.max(initial=0.0)))
-            self._bound = top * (1.0 + 1e-5)  # above the sums' float rounding
+            mass = np.bincount(
+                self.vertex_of, weights=np.abs(self.splat_weights), minlength=self.num_vertices
+            )
+            self._bound = float(mass.max(initial=0.0)) * 2.0**self.points * (1.0 + 1e-4)
         return self._bound
 
     def _float16_weights(self, values: np.ndarray, value_bound: float | None):
@@ -795,8 +787,8 @@ class NumbaLattice:
         ``value_bound`` when the caller knows one, times :meth:`_value_bound`) just below
         ``2^15``, well inside float16's 65504 and as far above its subnormals as it goes.
         Scaling by a power of two is exact, so only the stores round."""
-        if value_bound is None:
-            value_bound = float(np.abs(values).max(initial=0.0))
+        if value_bound is None:  # max |values| without an |values| temporary
+            value_bound = max(float(values.max(initial=0.0)), -float(values.min(initial=0.0)))
         top = value_bound * self._value_bound()
         exponent = 0
         if top > 0.0 and math.isfinite(top):
