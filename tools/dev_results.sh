@@ -7,7 +7,9 @@
 # names the output, e.g. tools/dev_results.sh wta,sgm,opencv-sgbm,census baselines).
 # THREADS=N sets torch's CPU threads; WEIGHTS=FILE replaces every dataset's MC-CNN weights (e.g. a
 # trained MC-CNN + CRF file: WEIGHTS=... tools/dev_results.sh crf,crf-sgm crf-trained).
-# ONLY="kitti2015-val synthetic-val" runs just those sets.
+# ONLY="kitti2015-val synthetic-val" runs just those sets. LATTICE_BUFFERS=float32 runs the CRF
+# lattice with the float32 buffers of the tables published before 2026-12-20 (default: the
+# pipelines' auto, float16 on the CPU).
 # The full outputs (HTML report, images) go to runs/results/<dataset>/; only table.md and
 # table.json are copied into docs/results/.
 set -euo pipefail
@@ -20,7 +22,7 @@ run() {  # name dataset root split weights [extra...]
   if [ -n "${ONLY:-}" ] && [[ " $ONLY " != *" $1 "* ]]; then return 0; fi
   local name=$1$SUFFIX dataset=$2 root=$3 split=$4 weights=$5
   shift 5
-  local args=(${THREADS:+--threads $THREADS} table --dataset "$dataset" --root "$DATA/$root" --output "runs/results/$name"
+  local args=(${THREADS:+--threads $THREADS} ${LATTICE_BUFFERS:+--lattice-buffers $LATTICE_BUFFERS} table --dataset "$dataset" --root "$DATA/$root" --output "runs/results/$name"
               --weights "${WEIGHTS:-$weights}" "$@")
   [ "$split" != "-" ] && args+=(--split "$split")
   [ -n "$PIPELINES" ] && args+=(--pipelines "$PIPELINES")

@@ -14,8 +14,9 @@ itself, ``(B, N, 1)`` or a scalar) so that mean field can exclude the self-conne
 - ``"permutohedral-onepass"``: the same lattice blurred in one direction order (Krähenbühl's
   variant): slightly asymmetric, exact adjoint in the backward pass;
 - ``"permutohedral-fp16"``, ``"permutohedral-onepass-fp16"``: the same with float16 lattice
-  buffers and float32 sums (~5e-4 relative error; inputs and outputs keep their dtype); the
-  packaged calibrated CRF's appearance filter (``weights/crf-default.json``);
+  buffers and float32 sums (~5e-4 relative error; inputs and outputs keep their dtype); what
+  the pipelines run for the other two in CPU inference (``crfstereo --lattice-buffers auto``,
+  :func:`filter_with_buffers`, :func:`crfstereo.crf.mean_field.run_bilateral_filter`);
 - ``"permutohedral-bf16"``, ``"permutohedral-onepass-bf16"``: bfloat16 lattice buffers with
   float32 sums (~4e-3 relative error).
 
