@@ -155,6 +155,42 @@ def test_crf_pipelines_default_to_the_trained_crf_and_its_preset(name):
     assert not isinstance(calibrated.regularizer.crf, _TrainedCRF)
 
 
+@pytest.mark.parametrize("weights", ["crf-trained-kitti", "mccnn-fast-kitti2012"])
+def test_crf_pipelines_run_the_lattice_buffers_of_the_runtime_setting(
+    weights, synthetic_sample, monkeypatch
+):
+    """Both CRFs (trained and calibrated) name ``permutohedral``; the pipelines run float16
+    buffers by default on the CPU and the configs' float32 ones with ``float32``."""
+    import importlib
+
+    from crfstereo import runtime
+    from crfstereo.crf._permutohedral_numba import float16_supported
+
+    # the module itself: the attribute crfstereo.crf.mean_field is the function of that name
+    mean_field_module = importlib.import_module("crfstereo.crf.mean_field")
+    original, filters = mean_field_module.mean_field, []
+
+    def recording(*args, **kwargs):
+        filters.append(kwargs["bilateral_filter"])
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(mean_field_module, "mean_field", recording)
+    sample = synthetic_sample
+    pipeline = build_pipeline("crf", weights=weights, post=False)
+    outputs = {}
+    try:
+        for buffers in ("auto", "float32"):
+            runtime.set_lattice_buffers(buffers)
+            with torch.no_grad():
+                outputs[buffers] = pipeline(sample.left[None], sample.right[None], 16)
+    finally:
+        runtime.set_lattice_buffers("auto")
+    half = "permutohedral-fp16" if float16_supported() else "permutohedral"
+    assert filters == [half, "permutohedral"]
+    moved = (outputs["auto"] - outputs["float32"]).abs() > 0.5
+    assert float(moved.float().mean()) < 1e-3
+
+
 def test_trained_crf_bundle_keeps_the_original_mccnn():
     """The CRF was trained with MC-CNN frozen: its MC-CNN is the original KITTI network."""
     from crfstereo.cost import load_mccnn
