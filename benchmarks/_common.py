@@ -119,14 +119,20 @@ def float32_lattice(module, positions, scale, symmetric: bool, **options):
     )
 
 
-def comparison_record(record: dict, args: argparse.Namespace, labels: int, torch) -> dict:
-    """``record`` with the comparison's module, size and environment."""
+def lattice_record(record: dict, args: argparse.Namespace, labels: int, torch) -> dict:
+    """``record`` with the size of a benchmark on the lattice of one image and the
+    environment."""
     record.update(
-        old_module=str(args.old_module),
         size={"height": args.height, "width": args.width, "labels": labels},
         environment=environment(torch, torch.device("cpu")),
     )
     return record
+
+
+def comparison_record(record: dict, args: argparse.Namespace, labels: int, torch) -> dict:
+    """``record`` with the comparison's module, size and environment."""
+    record["old_module"] = str(args.old_module)
+    return lattice_record(record, args, labels, torch)
 
 
 def run_benchmark(

@@ -24,8 +24,8 @@ import time
 
 from _common import (
     add_lattice_image_arguments,
-    environment,
     lattice_positions,
+    lattice_record,
     message_inputs,
     run_benchmark,
 )
@@ -98,11 +98,7 @@ def _worker(args: argparse.Namespace) -> dict:
         for storage in STORAGES[1:]:
             case[storage]["median_over_float32"] = case[storage]["message_median_s"] / native
         record["cases"][name] = case
-    record.update(
-        size={"height": H, "width": W, "labels": D},
-        environment=environment(torch, torch.device("cpu")),
-    )
-    return record
+    return lattice_record(record, args, D, torch)
 
 
 def main() -> None:

@@ -25,9 +25,9 @@ import time
 
 from _common import (
     add_lattice_image_arguments,
-    environment,
     float32_lattice,
     lattice_positions,
+    lattice_record,
     message_inputs,
     run_benchmark,
 )
@@ -92,11 +92,7 @@ def _worker(args: argparse.Namespace) -> dict:
                 for tile in args.tiles
             },
         }
-    record.update(
-        size={"height": H, "width": W, "labels": D},
-        environment=environment(torch, torch.device("cpu")),
-    )
-    return record
+    return lattice_record(record, args, D, torch)
 
 
 def main() -> None:

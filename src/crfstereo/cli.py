@@ -560,6 +560,7 @@ def _add_device_option(parser: argparse.ArgumentParser) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     from crfstereo import __version__
+    from crfstereo.runtime import LATTICE_BUFFER_CHOICES
 
     parser = argparse.ArgumentParser(
         prog="crfstereo",
@@ -574,7 +575,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--lattice-buffers",
-        choices=("auto", "float32", "float16", "bfloat16"),
+        choices=LATTICE_BUFFER_CHOICES,
         default="auto",
         help="precision of the CRF appearance lattice's buffers in the pipelines (and bench "
         "crf --config shipped): auto (default) = float16 in inference where the compiled CPU "

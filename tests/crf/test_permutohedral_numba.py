@@ -317,6 +317,11 @@ def test_float16_buffers_are_scaled_into_range(crop, symmetric, scale):
         expected_adjoint = exact._apply(flat_values, transpose=True)
         error = float((adjoint - expected_adjoint).abs().max() / expected_adjoint.abs().max())
         assert error < 2e-3
+    # and against the reference operator, the PyTorch lattice, on the crop (the last features)
+    reference = PermutohedralLattice(features, engine="torch", symmetric=symmetric)
+    expected = reference.filter_pixels(values)
+    error = float((half.filter_pixels(values) - expected).abs().max() / expected.abs().max())
+    assert 0 < error < 2e-3
     # the flat region did need the scale: unit inputs alone store more than float16 holds
     lattice = PermutohedralLattice(flat, engine="numba", symmetric=symmetric)._numba
     assert _largest_stored(lattice, np.ones((320 * 400, 1), np.float32)) > 65504

@@ -79,7 +79,10 @@ def resolve_lattice_engine(engine: str, device: torch.device, value_dtype: torch
     if torch.device(device).type != "cpu":
         problem = f"the features are on {device}"
     elif value_dtype not in _NUMBA_DTYPES:
-        problem = f"its kernels have no {value_dtype} buffers (use torch.bfloat16 or float32)"
+        problem = (
+            f"its kernels have no {value_dtype} buffers (use torch.float32, float64, bfloat16 "
+            "or float16)"
+        )
     elif not numba_available():
         problem = "numba does not import (pip install numba)"
     elif value_dtype == torch.float16 and not _float16_supported():
