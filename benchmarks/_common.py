@@ -103,6 +103,23 @@ def lattice_positions(features):
     return np.ascontiguousarray(positions), _elevation_scale(d).numpy()
 
 
+def lattice_cases(image):
+    """``(name, symmetric, positions, scale)`` of the two appearance lattices the lattice
+    benchmarks time on ``image`` ``(1, 3, H, W)``: the paper's widths with the one-pass blur
+    and the shipped CRF's with the symmetrised one."""
+    from crfstereo.crf.benchmark import PAPER, crf_settings
+    from crfstereo.crf.mean_field import appearance_features
+
+    for name, widths, symmetric in [
+        ("paper_onepass", PAPER, False),
+        ("shipped_symmetric", crf_settings("shipped"), True),
+    ]:
+        features = appearance_features(
+            image, theta_alpha=widths["theta_alpha"], theta_beta=widths["theta_beta"]
+        )
+        yield (name, symmetric, *lattice_positions(features))
+
+
 def float32_lattice(module, positions, scale, symmetric: bool, **options):
     """``module.NumbaLattice`` of one image, float32 buffers, default channel blocks."""
     import numpy as np

@@ -31,7 +31,7 @@ from _common import (
     add_comparison_arguments,
     comparison_record,
     float32_lattice,
-    lattice_positions,
+    lattice_cases,
     load_module,
     message_inputs,
     run_benchmark,
@@ -75,24 +75,14 @@ def _worker(args: argparse.Namespace) -> dict:
     import torch
 
     from crfstereo.crf import _permutohedral_numba as new
-    from crfstereo.crf.benchmark import PAPER, crf_settings
-    from crfstereo.crf.mean_field import appearance_features
     from crfstereo.runtime import numba_threads
 
     old = load_module(args.old_module, "old_permutohedral_kernels")
     D, H, W = 228, args.height, args.width
     image, q, own, label_weight = message_inputs(args, D)
     numba_threads()
-    shipped = crf_settings("shipped")
     record = {"pixels": H * W, "cases": {}}
-    for lattice_name, widths, symmetric in [
-        ("paper_onepass", PAPER, False),
-        ("shipped_symmetric", shipped, True),
-    ]:
-        features = appearance_features(
-            image, theta_alpha=widths["theta_alpha"], theta_beta=widths["theta_beta"]
-        )
-        positions, scale = lattice_positions(features)
+    for lattice_name, symmetric, positions, scale in lattice_cases(image):
         build = _time_builds(old, positions, scale, W, symmetric, args.repeats)
         record.setdefault("build", {})[lattice_name] = build
         # row-major numbering (tile 0): the versions differ by their kernels only

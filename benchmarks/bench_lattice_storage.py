@@ -24,7 +24,7 @@ import time
 
 from _common import (
     add_lattice_image_arguments,
-    lattice_positions,
+    lattice_cases,
     lattice_record,
     message_inputs,
     run_benchmark,
@@ -39,8 +39,6 @@ def _worker(args: argparse.Namespace) -> dict:
     import torch
 
     from crfstereo.crf import _permutohedral_numba as numba_kernels
-    from crfstereo.crf.benchmark import PAPER, crf_settings
-    from crfstereo.crf.mean_field import appearance_features
     from crfstereo.runtime import numba_threads
 
     D, H, W = 228, args.height, args.width
@@ -50,14 +48,7 @@ def _worker(args: argparse.Namespace) -> dict:
     q = (q / q.sum(axis=1, keepdims=True)).astype(np.float32)
     numba_threads()
     record = {"pixels": H * W, "storages": list(STORAGES), "cases": {}}
-    for name, widths, symmetric in [
-        ("paper_onepass", PAPER, False),
-        ("shipped_symmetric", crf_settings("shipped"), True),
-    ]:
-        features = appearance_features(
-            image, theta_alpha=widths["theta_alpha"], theta_beta=widths["theta_beta"]
-        )
-        positions, scale = lattice_positions(features)
+    for name, symmetric, positions, scale in lattice_cases(image):
 
         def lattice(weight_dtype, storage, positions=positions, scale=scale, symmetric=symmetric):
             return numba_kernels.NumbaLattice(

@@ -26,7 +26,7 @@ import time
 from _common import (
     add_lattice_image_arguments,
     float32_lattice,
-    lattice_positions,
+    lattice_cases,
     lattice_record,
     message_inputs,
     run_benchmark,
@@ -38,22 +38,13 @@ def _worker(args: argparse.Namespace) -> dict:
     import torch
 
     from crfstereo.crf import _permutohedral_numba as numba_kernels
-    from crfstereo.crf.benchmark import PAPER, crf_settings
-    from crfstereo.crf.mean_field import appearance_features
     from crfstereo.runtime import numba_threads
 
     D, H, W = 228, args.height, args.width
     image, q, own, label_weight = message_inputs(args, D)
     numba_threads()
     record = {"pixels": H * W, "tiles": args.tiles, "cases": {}}
-    for name, widths, symmetric in [
-        ("paper_onepass", PAPER, False),
-        ("shipped_symmetric", crf_settings("shipped"), True),
-    ]:
-        features = appearance_features(
-            image, theta_alpha=widths["theta_alpha"], theta_beta=widths["theta_beta"]
-        )
-        positions, scale = lattice_positions(features)
+    for name, symmetric, positions, scale in lattice_cases(image):
         outs = {tile: np.zeros((H * W, D), np.float32) for tile in args.tiles}
         build = {tile: [] for tile in args.tiles}
         message = {tile: [] for tile in args.tiles}
