@@ -63,3 +63,19 @@ def test_bad_crop_sizes():
         center_crop(_sample(), 0, 4)
     with pytest.raises(InputError, match="crop window inside"):
         crop(_sample(), 4, 0, 3, 3)
+
+
+def test_crop_moves_the_principal_point_with_the_window():
+    from dataclasses import replace
+
+    from crfstereo.io import StereoCalibration
+
+    calibration = StereoCalibration(focal_length=10.0, baseline=0.1, cx=4.0, cy=2.5, doffs=1.0)
+    cut = crop(replace(_sample(), calibration=calibration), 1, 2, 3, 4).calibration
+    assert (cut.cx, cut.cy, cut.width, cut.height) == (2.0, 1.5, 4, 3)
+    assert (cut.focal_length, cut.baseline, cut.doffs) == (10.0, 0.1, 1.0)
+    centred = crop(replace(_sample(), calibration=replace(calibration, cx=None)), 0, 1, 6, 7)
+    assert centred.calibration.cx == 3.0  # the image centre (9 - 1) / 2, then 1 to the left
+    wrong = replace(_sample(), calibration=replace(calibration, width=10))
+    with pytest.raises(InputError, match=r"calibration of 'toy/0' is for 10x\? .*pair is 9x6"):
+        crop(wrong, 0, 0, 2, 2)

@@ -150,3 +150,15 @@ def test_cli_evaluate_prints_eth3d_metrics(tmp_path, capsys):
     assert code == 0
     assert "ETH3D all: bad0.5 0.00  bad1 0.00  bad2 0.00  bad4 0.00  avgerr 0.000 px" in output
     assert "ETH3D noc:" in output
+
+
+def test_samples_carry_the_calibration_and_a_scene_missing_files_fails_alone(tmp_path):
+    scenes = tmp_path / "two_view_training"
+    make_scene(scenes / "a_scene")
+    make_scene(scenes / "b_scene", seed=1, right=False)
+    dataset = ETH3D(tmp_path)
+    calibration = dataset[0].calibration
+    assert calibration.baseline == pytest.approx(0.0599342) and calibration.cx == 553.869
+    assert list(dataset.problems) == ["eth3d/b_scene"]
+    with pytest.raises(InputError, match="right view .*b_scene/im1.png for ETH3D scene b_scene"):
+        dataset[1]

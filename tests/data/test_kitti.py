@@ -115,9 +115,12 @@ def test_kitti2015_wrong_roots(tmp_path):
 def test_kitti2015_missing_files(tmp_path):
     make_kitti2015(tmp_path, 2)
     (tmp_path / "training/disp_occ_0/000001_10.png").unlink()
+    dataset = KITTI2015(tmp_path)  # one bad pair: indexed, and refused when it is loaded
+    assert len(dataset) == 2 and dataset[0].name == "kitti2015/000000_10"
+    assert list(dataset.problems) == ["kitti2015/000001_10"]
     with pytest.raises(InputError, match="expected ground truth .*disp_occ_0/000001_10.png"):
-        KITTI2015(tmp_path)
-    (tmp_path / "training/image_3/000000_10.png").unlink()
+        dataset[1]
+    (tmp_path / "training/image_3/000000_10.png").unlink()  # no pair left: refused at once
     with pytest.raises(InputError, match="expected the right view .*image_3/000000_10.png"):
         KITTI2015(tmp_path)
 
@@ -172,3 +175,60 @@ def test_kitti2012_grey_only_tree_and_wrong_root(tmp_path):
     assert KITTI2012(tmp_path).color is False
     with pytest.raises(InputError, match=r"expected .*training/colored_0 .*KITTI 2012"):
         KITTI2012(tmp_path / "training/image_0")
+
+
+def _projection(focal, cx, cy, x):
+    return f"{focal} 0 {cx} {-focal * x} 0 {focal} {cy} 0 0 0 1 0"
+
+
+def test_kitti_samples_carry_the_calibration_folder(tmp_path):
+    make_kitti2015(tmp_path, 2)
+    assert KITTI2015(tmp_path)[0].calibration is None  # no calibration archive unpacked
+    folder = tmp_path / "training/calib_cam_to_cam"
+    folder.mkdir()
+    (folder / "000000.txt").write_text(
+        f"S_rect_02: {WIDTH} {HEIGHT}\n"
+        f"P_rect_02: {_projection(700.0, 2.5, 1.5, -0.06)}\n"
+        f"P_rect_03: {_projection(700.0, 2.5, 1.5, 0.48)}\n"
+    )
+    dataset = KITTI2015(tmp_path)
+    calibration = dataset[0].calibration
+    assert calibration.baseline == pytest.approx(0.54) and calibration.cx == 2.5
+    assert (calibration.width, calibration.height) == (WIDTH, HEIGHT)
+    assert dataset[1].calibration is None  # 000001.txt is missing: no calibration, no error
+    batch = collate_samples([dataset[0], dataset[1]])
+    assert batch["calibration"] == [calibration, None]
+
+
+def test_kitti2012_grey_views_read_the_grey_pair_of_calib(tmp_path):
+    for index, folder in enumerate(("image_0", "image_1")):
+        _image(tmp_path / "training" / folder / "000000_10.png", index, grey=True)
+    _disparity(tmp_path / "training/disp_occ/000000_10.png", 0)
+    (tmp_path / "training/calib").mkdir()
+    (tmp_path / "training/calib/000000.txt").write_text(
+        "".join(
+            f"P{camera}: {_projection(700.0, 2.0, 1.0, x)}\n"
+            for camera, x in enumerate((0.0, 0.5, -0.06, 0.48))
+        )
+    )
+    assert KITTI2012(tmp_path)[0].calibration.baseline == pytest.approx(0.5)
+
+
+def test_a_missing_right_view_is_reported_by_the_batch_commands(tmp_path, capsys):
+    from crfstereo.cli import main
+
+    make_kitti2015(tmp_path / "kitti", 2)
+    (tmp_path / "kitti/training/image_3/000001_10.png").unlink()
+    arguments = ["--dataset", "kitti2015", "--root", str(tmp_path / "kitti")]
+    status = main(
+        ["--threads", "1", "predict", *arguments, "--output-dir", str(tmp_path / "out")]
+        + ["--pipeline", "census", "--max-disparity", "4", "--device", "cpu"]
+    )
+    error = capsys.readouterr().err
+    assert status == 1
+    assert "failed pair kitti2015/000001_10: expected the right view" in error
+    assert (tmp_path / "out/disp_0/000000_10.png").is_file()
+    status = main(["evaluate", *arguments, "--predictions", str(tmp_path / "out")])
+    error = capsys.readouterr().err
+    assert status == 1
+    assert "skipped pair kitti2015/000001_10: expected the right view" in error

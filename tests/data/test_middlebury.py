@@ -155,3 +155,26 @@ def test_classic_wrong_roots_and_options(tmp_path):
         MiddleburyClassic(tmp_path, year=2014)
     with pytest.raises(InputError, match="positive GT scale"):
         MiddleburyClassic(tmp_path, year=2003, scale=0)
+
+
+def test_2014_samples_carry_the_calibration_of_calib_txt(tmp_path):
+    make_2014_scene(tmp_path / "Motorcycle")
+    assert Middlebury2014(tmp_path)[0].calibration is None  # cam0 but no baseline: no geometry
+    (tmp_path / "Motorcycle" / "calib.txt").write_text(
+        "cam0=[999.421 0 2; 0 999.421 1.5; 0 0 1]\ncam1=[999.421 0 34.778; 0 999.421 1.5; 0 0 1]\n"
+        f"doffs=32.778\nbaseline=193.001\nwidth={WIDTH}\nheight={HEIGHT}\nndisp=70\n"
+    )
+    calibration = Middlebury2014(tmp_path)[0].calibration
+    assert calibration.focal_length == 999.421 and calibration.baseline == pytest.approx(0.193001)
+    assert (calibration.cx, calibration.cy, calibration.doffs) == (2.0, 1.5, 32.778)
+
+
+def test_classic_pair_missing_its_right_view_fails_alone(tmp_path):
+    for scene, seed in (("cones", 0), ("teddy", 2)):
+        _rgb(tmp_path / scene / "im2.png", seed)
+        _rgb(tmp_path / scene / "im6.png", seed + 1)
+    (tmp_path / "teddy" / "im6.png").unlink()
+    dataset = MiddleburyClassic(tmp_path, year=2003)
+    assert dataset[0].name == "middlebury2003/cones"
+    with pytest.raises(InputError, match=r"expected a right view .*teddy/im6.png"):
+        dataset[1]

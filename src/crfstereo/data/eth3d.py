@@ -48,7 +48,8 @@ class ETH3D(PairDataset):
         │   └── delivery_area_1l/        one folder per scene
         │       ├── im0.png              left view
         │       ├── im1.png              right view
-        │       ├── calib.txt            ndisp=... -> sample.max_disparity (required)
+        │       ├── calib.txt            ndisp=... -> sample.max_disparity (required);
+        │       │                        cam0, baseline -> sample.calibration
         │       ├── disp0GT.pfm          left GT, inf = unknown (required for training)
         │       └── mask0nocc.png        255 = non-occluded, 128 = occluded, 0 = no GT
         │                                (optional)
@@ -105,18 +106,28 @@ class ETH3D(PairDataset):
         pairs = []
         for scene in scenes:
             right = scene / "im1.png"
-            if not right.is_file():
-                raise InputError(
+            problem = None
+            if not right.is_file():  # reported when the pair is loaded, so a batch goes on
+                problem = (
                     f"expected the right view {right} for ETH3D scene {scene.name}; "
                     f"{describe_folder(scene)}"
                 )
-            ndisp = _ndisp(scene / "calib.txt")
+            calib = scene / "calib.txt"
+            if calib.is_file():
+                ndisp = _ndisp(calib)
+            else:
+                ndisp = None
+                problem = problem or (
+                    f"expected the calibration file {calib} (with a line 'ndisp=<integer>') for "
+                    f"ETH3D scene {scene.name}; {describe_folder(scene)}; it comes with the "
+                    "two_view_<subset> archive"
+                )
             gt = mask = None
             if subset == "training":
                 gt_folder = scene if (scene / "disp0GT.pfm").is_file() else gt_root / scene.name
                 gt = gt_folder / "disp0GT.pfm"
                 if not gt.is_file():
-                    raise InputError(
+                    problem = problem or (
                         f"expected ground truth disp0GT.pfm in {scene} or {gt_root / scene.name} "
                         f"for ETH3D training scene {scene.name}; {describe_folder(scene)}; "
                         "unpack two_view_training_gt there, or read the scenes with "
@@ -132,6 +143,8 @@ class ETH3D(PairDataset):
                     gt,
                     mask,
                     max_disparity if max_disparity is not None else ndisp,
+                    calibration=scene / "calib.txt",
+                    problem=problem,
                 )
             )
         super().__init__(pairs, prefix="eth3d", split=split)

@@ -20,6 +20,7 @@ from crfstereo.data.sample import StereoSample
 from crfstereo.data.splits import select_split
 from crfstereo.errors import InputError
 from crfstereo.io import image_to_tensor, read_disparity, read_image
+from crfstereo.io.calibration import StereoCalibration, read_optional_calibration
 
 __all__ = ["PairFiles", "PairDataset", "StereoFolder", "describe_folder"]
 
@@ -28,7 +29,14 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp", ".tif", ".tif
 
 @dataclass(frozen=True)
 class PairFiles:
-    """The files of one pair; ``name`` is the pair's name inside its dataset (no prefix)."""
+    """The files of one pair; ``name`` is the pair's name inside its dataset (no prefix).
+
+    ``calibration`` is the pair's calibration file (read by
+    :meth:`PairDataset.load_calibration`), ``None`` when the dataset has none. ``problem``
+    says why the pair cannot be read (e.g. a right view missing when the dataset was indexed):
+    loading it raises :class:`InputError` with that message, so a batch reports the pair at the
+    end (:mod:`crfstereo.data.iteration`) instead of refusing the whole dataset.
+    """
 
     name: str
     left: Path
@@ -36,6 +44,8 @@ class PairFiles:
     disparity: Path | None = None
     nonoccluded: Path | None = None
     max_disparity: int | None = None
+    calibration: Path | None = None
+    problem: str | None = None
 
 
 def describe_folder(path: Path, *, limit: int = 12) -> str:
@@ -89,6 +99,8 @@ class PairDataset(Dataset):
     """
 
     dataset_label = "stereo pairs"
+    # Which pair of a KITTI calibration file the views are: "color" or "grey".
+    calibration_camera = "color"
 
     def __init__(
         self,
@@ -101,6 +113,9 @@ class PairDataset(Dataset):
     ) -> None:
         self.prefix = prefix
         self.all_pairs = list(pairs)
+        if self.all_pairs and all(pair.problem is not None for pair in self.all_pairs):
+            # Not one pair readable: a wrong layout rather than a bad pair, so say it now.
+            raise InputError(self.all_pairs[0].problem)
         selected = select_split(
             [pair.name for pair in self.all_pairs],
             split,
@@ -123,6 +138,17 @@ class PairDataset(Dataset):
         any file."""
         return [f"{self.prefix}/{pair.name}" for pair in self.pairs]
 
+    @property
+    def problems(self) -> dict[str, str]:
+        """``{sample name: reason}`` of the selected pairs that cannot be read (a file missing
+        when the dataset was indexed); loading one raises :class:`InputError` with the reason.
+        Empty when every pair's files were found."""
+        return {
+            f"{self.prefix}/{pair.name}": pair.problem
+            for pair in self.pairs
+            if pair.problem is not None
+        }
+
     def __len__(self) -> int:
         return len(self.pairs)
 
@@ -138,10 +164,20 @@ class PairDataset(Dataset):
         disparity, valid = read_disparity(pair.disparity)
         return disparity, valid, None
 
+    def load_calibration(self, pair: PairFiles) -> StereoCalibration | None:
+        """The pair's :class:`StereoCalibration` from ``pair.calibration``, or ``None`` when
+        it has no file or the file gives no geometry (a Middlebury ``calib.txt`` with only
+        ``ndisp``, say)."""
+        if pair.calibration is None:
+            return None
+        return read_optional_calibration(pair.calibration, camera=self.calibration_camera)
+
     def __getitem__(self, index: int) -> StereoSample:
         if not -len(self) <= index < len(self):
             raise IndexError(f"index {index} out of range for {len(self)} pairs")
         pair = self.pairs[index]
+        if pair.problem is not None:
+            raise InputError(pair.problem)
         left = image_to_tensor(read_image(pair.left))
         right = image_to_tensor(read_image(pair.right))
         if left.shape != right.shape:
@@ -172,6 +208,7 @@ class PairDataset(Dataset):
             nonoccluded_mask=nonoccluded_mask,
             name=f"{self.prefix}/{pair.name}",
             max_disparity=pair.max_disparity,
+            calibration=self.load_calibration(pair),
         )
 
 
@@ -244,8 +281,10 @@ class StereoFolder(PairDataset):
         pairs = []
         for left in lefts:
             right = find_with_suffix(right_folder, left.stem, IMAGE_SUFFIXES)
+            problem = None
             if right is None:
-                raise InputError(
+                right = right_folder / f"{left.stem}{left.suffix}"
+                problem = (
                     f"expected a right view {right_folder}/{left.stem}.png|jpg for '{left}', "
                     "found none; fix by adding it or removing the left view"
                 )
@@ -254,7 +293,11 @@ class StereoFolder(PairDataset):
                 if disparity_folder.is_dir()
                 else None
             )
-            pairs.append(PairFiles(left.stem, left, right, disparity, max_disparity=max_disparity))
+            pairs.append(
+                PairFiles(
+                    left.stem, left, right, disparity, max_disparity=max_disparity, problem=problem
+                )
+            )
         super().__init__(pairs, prefix=self.root.name or "folder", split=split)
 
     def load_ground_truth(self, pair: PairFiles):

@@ -15,9 +15,13 @@ from crfstereo.data.splits import kitti_split
 from crfstereo.errors import InputError
 from crfstereo.io import read_kitti_disparity
 
-__all__ = ["KITTI2015", "KITTI2012", "KITTI_MAX_DISPARITY"]
+__all__ = ["KITTI2015", "KITTI2012", "KITTI_MAX_DISPARITY", "CALIBRATION_FOLDERS"]
 
 KITTI_MAX_DISPARITY = 228  # the paper's number of disparity labels on KITTI
+# Where the benchmarks' calibration archives unpack, beside the images: KITTI 2015's
+# data_scene_flow_calib (calib_cam_to_cam/000000.txt, P_rect_02 ...), KITTI 2012's
+# data_stereo_flow_calib (calib/000000.txt, P0 ... P3).
+CALIBRATION_FOLDERS = ("calib_cam_to_cam", "calib")
 
 
 def _subset_folder(root: Path, subset: str, marker: str, dataset: str) -> Path:
@@ -81,11 +85,17 @@ class _KITTI(PairDataset):
                 f"expected {noc} for {self.dataset_label} with occlusion='noc'; "
                 f"{describe_folder(folder)}; fix by passing occlusion='occ'"
             )
+        calibration_folder = next(
+            (folder / name for name in CALIBRATION_FOLDERS if (folder / name).is_dir()), None
+        )
         pairs = []
         for left in lefts:
+            # A missing file is that pair's problem, raised when it is loaded, so a batch
+            # (predict --dataset, evaluate, table) reports it at the end and goes on.
+            problem = None
             right = folder / right_folder / left.name
             if not right.is_file():
-                raise InputError(
+                problem = (
                     f"expected the right view {right} for {self.dataset_label} pair {left.stem}, "
                     "found none"
                 )
@@ -93,13 +103,28 @@ class _KITTI(PairDataset):
             if with_ground_truth:
                 disparity = (occ if occlusion == "occ" else noc) / left.name
                 if not disparity.is_file():
-                    raise InputError(
+                    problem = problem or (
                         f"expected ground truth {disparity} for {self.dataset_label} pair "
                         f"{left.stem}, found none"
                     )
                 if (noc / left.name).is_file():
                     nonoccluded = noc / left.name
-            pairs.append(PairFiles(left.stem, left, right, disparity, nonoccluded, max_disparity))
+            calibration = None
+            if calibration_folder is not None:
+                calibration = calibration_folder / f"{left.stem.rsplit('_', 1)[0]}.txt"
+                calibration = calibration if calibration.is_file() else None
+            pairs.append(
+                PairFiles(
+                    left.stem,
+                    left,
+                    right,
+                    disparity,
+                    nonoccluded,
+                    max_disparity,
+                    calibration=calibration,
+                    problem=problem,
+                )
+            )
         super().__init__(pairs, prefix=prefix, split=split, split_rule=kitti_split, seed=seed)
 
     def load_ground_truth(self, pair: PairFiles):
@@ -122,7 +147,9 @@ class KITTI2015(_KITTI):
             ├── image_2/000000_10.png  left views (000000_11.png etc. are ignored)
             ├── image_3/000000_10.png  right views
             ├── disp_occ_0/000000_10.png   GT, all pixels (16-bit, value / 256, 0 = none)
-            └── disp_noc_0/000000_10.png   GT, non-occluded pixels (optional)
+            ├── disp_noc_0/000000_10.png   GT, non-occluded pixels (optional)
+            └── calib_cam_to_cam/000000.txt   P_rect_02/03 -> sample.calibration (optional,
+                                              data_scene_flow_calib.zip)
 
     Args:
         root: the folder holding ``training`` (or the ``training`` folder itself).
@@ -174,7 +201,9 @@ class KITTI2012(_KITTI):
             ├── colored_0/000000_10.png  left views, colour (or image_0/: grey)
             ├── colored_1/000000_10.png  right views, colour (or image_1/: grey)
             ├── disp_occ/000000_10.png   GT, all pixels (16-bit, value / 256, 0 = none)
-            └── disp_noc/000000_10.png   GT, non-occluded pixels (optional)
+            ├── disp_noc/000000_10.png   GT, non-occluded pixels (optional)
+            └── calib/000000.txt         P2/P3 (colour), P0/P1 (grey) -> sample.calibration
+                                         (optional, data_stereo_flow_calib.zip)
 
     Args:
         root: the folder holding ``training`` (or the ``training`` folder itself).
@@ -209,6 +238,7 @@ class KITTI2012(_KITTI):
             )
         left_folder, right_folder = ("colored_0", "colored_1") if color else ("image_0", "image_1")
         self.color = color
+        self.calibration_camera = "color" if color else "grey"
         self._build(
             root,
             left_folder=left_folder,

@@ -57,7 +57,8 @@ class Middlebury2014(PairDataset):
                 ├── im1.png          right view
                 ├── disp0GT.pfm      left GT, inf = unknown (optional: test scenes have none)
                 ├── mask0nocc.png    255 = non-occluded, 128 = occluded, 0 = unknown (optional)
-                └── calib.txt        ndisp=... -> sample.max_disparity (optional)
+                └── calib.txt        ndisp=... -> sample.max_disparity; cam0, doffs, baseline
+                                     -> sample.calibration (optional)
 
     When ``root`` holds no scene but sub-folders ``{subset}{F,H,Q}``, the one named by
     ``resolution`` is used; without ``resolution`` the first present of Q, H, F (the smallest).
@@ -133,6 +134,7 @@ class Middlebury2014(PairDataset):
                     gt if gt.is_file() else None,
                     mask if mask.is_file() else None,
                     max_disparity if max_disparity is not None else ndisp,
+                    calibration=calib if calib.is_file() else None,
                 )
             )
         super().__init__(pairs, prefix=f"middlebury2014/{scene_root.name}", split=split)
@@ -251,13 +253,17 @@ class MiddleburyClassic(PairDataset):
         for scene in scenes:
             left = first(scene, left_names)
             right = first(scene, right_names)
-            if right is None:
-                raise InputError(
-                    f"expected a right view {scene}/{right_names[0]}.png for Middlebury {year} "
-                    f"scene {scene.name}; {describe_folder(scene)}"
+            problem = None
+            if right is None:  # reported when the pair is loaded, so a batch goes on
+                right = scene / f"{right_names[0]}.png"
+                problem = (
+                    f"expected a right view {right} for Middlebury {year} scene {scene.name}; "
+                    f"{describe_folder(scene)}"
                 )
             gt = first(scene, gt_names)
-            pairs.append(PairFiles(scene.name, left, right, gt, None, max_disparity))
+            pairs.append(
+                PairFiles(scene.name, left, right, gt, None, max_disparity, problem=problem)
+            )
         super().__init__(pairs, prefix=f"middlebury{year}", split=split)
 
     def load_ground_truth(self, pair: PairFiles):

@@ -9,6 +9,8 @@ from dataclasses import dataclass, fields
 
 import torch
 
+from crfstereo.io.calibration import StereoCalibration
+
 __all__ = ["StereoSample", "collate_samples"]
 
 
@@ -27,6 +29,10 @@ class StereoSample:
         name: a stable identifier, e.g. ``"kitti2015/000000_10"``.
         max_disparity: the number of disparity labels the dataset prescribes for this pair
             (Middlebury ``calib.txt`` ``ndisp``), or ``None`` when it prescribes none.
+        calibration: the rectified pair's focal length, baseline, principal point and
+            ``doffs`` (:class:`crfstereo.io.StereoCalibration`, for depth and point clouds),
+            when the dataset ships it (Middlebury 2014, ETH3D, KITTI with its calibration
+            folder); else ``None``.
     """
 
     left: torch.Tensor
@@ -36,6 +42,7 @@ class StereoSample:
     name: str
     nonoccluded_mask: torch.Tensor | None = None
     max_disparity: int | None = None
+    calibration: StereoCalibration | None = None
 
     def __post_init__(self) -> None:
         # Internal invariant: readers build records, users do not; shapes must agree.
@@ -50,16 +57,21 @@ class StereoSample:
         return self.disparity is not None
 
 
+# Fields that are not tensors: batched as one list entry per sample.
+_LIST_FIELDS = ("name", "max_disparity", "calibration")
+
+
 def collate_samples(samples: list[StereoSample]) -> dict[str, object]:
     """Stack samples of one size into a batch dict with the same field names.
 
-    Tensor fields become ``(B, ...)`` tensors (or ``None`` if any sample lacks them); ``name`` and
-    ``max_disparity`` become lists. Use as ``DataLoader(..., collate_fn=collate_samples)``.
+    Tensor fields become ``(B, ...)`` tensors (or ``None`` if any sample lacks them); ``name``,
+    ``max_disparity`` and ``calibration`` become lists. Use as
+    ``DataLoader(..., collate_fn=collate_samples)``.
     """
     batch: dict[str, object] = {}
     for field in fields(StereoSample):
         values = [getattr(sample, field.name) for sample in samples]
-        if field.name in ("name", "max_disparity"):
+        if field.name in _LIST_FIELDS:
             batch[field.name] = values
         elif any(value is None for value in values):
             batch[field.name] = None

@@ -13,6 +13,7 @@ import torch
 
 from crfstereo.data.sample import StereoSample
 from crfstereo.errors import InputError
+from crfstereo.io.calibration import check_calibration
 
 __all__ = ["crop", "random_crop", "center_crop"]
 
@@ -28,7 +29,8 @@ def _check_size(sample: StereoSample, height: int, width: int) -> tuple[int, int
 
 
 def crop(sample: StereoSample, top: int, left: int, height: int, width: int) -> StereoSample:
-    """Cut the window ``[top:top+height, left:left+width]`` from every tensor of ``sample``."""
+    """Cut the window ``[top:top+height, left:left+width]`` from every tensor of ``sample``; a
+    calibration's principal point moves with the window (``cx - left``, ``cy - top``)."""
     image_height, image_width = _check_size(sample, height, width)
     if not (0 <= top <= image_height - height and 0 <= left <= image_width - width):
         raise InputError(
@@ -40,6 +42,20 @@ def crop(sample: StereoSample, top: int, left: int, height: int, width: int) -> 
         value = getattr(sample, field)
         if value is not None:
             changes[field] = value[..., top : top + height, left : left + width].contiguous()
+    if sample.calibration is not None:
+        calibration = check_calibration(
+            sample.calibration,
+            image_height,
+            image_width,
+            source=f"the calibration of '{sample.name}'",
+        )
+        changes["calibration"] = dataclasses.replace(
+            calibration,
+            cx=calibration.cx - left,
+            cy=calibration.cy - top,
+            width=width,
+            height=height,
+        )
     return dataclasses.replace(sample, **changes)
 
 

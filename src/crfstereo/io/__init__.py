@@ -1,8 +1,16 @@
-"""File I/O: PFM, KITTI / Middlebury disparity maps and images, as pure functions.
+"""File I/O: PFM, KITTI / Middlebury disparity maps, images, stereo calibrations, depth maps
+and point clouds, as pure functions.
 
 See ``docs/conventions.md`` for the layouts these functions return.
 """
 
+from crfstereo.io.calibration import (
+    StereoCalibration,
+    check_calibration,
+    read_calibration_file,
+    read_kitti_calibration,
+    read_middlebury_calibration,
+)
 from crfstereo.io.disparity import (
     WRITE_SUFFIXES,
     read_disparity,
@@ -15,11 +23,16 @@ from crfstereo.io.image import image_to_tensor, read_image
 from crfstereo.io.pfm import read_pfm, write_pfm
 
 __all__ = [
+    "StereoCalibration",
     "WRITE_SUFFIXES",
+    "check_calibration",
     "image_to_tensor",
+    "read_calibration_file",
     "read_disparity",
     "read_image",
+    "read_kitti_calibration",
     "read_kitti_disparity",
+    "read_middlebury_calibration",
     "read_middlebury_disparity",
     "read_pfm",
     "write_disparity",
