@@ -531,6 +531,30 @@ def _cmd_train_mccnn(args: argparse.Namespace) -> int:
 # --- parser ----------------------------------------------------------------------------------
 
 
+def _cmd_pseudo_label(args: argparse.Namespace) -> int:
+    from crfstereo.data import build_dataset
+    from crfstereo.devices import resolve_device
+    from crfstereo.training.pseudo_labels import PseudoLabelConfig, pseudo_label_dataset
+
+    config = PseudoLabelConfig(
+        pipeline=args.pipeline,
+        weights=args.weights,
+        preset=args.preset,
+        max_disparity=args.max_disparity,
+        lr_tolerance=args.lr_tolerance,
+        min_margin=args.min_margin,
+        max_median_deviation=args.max_median_deviation,
+        device=args.device,
+    )
+    resolve_device(args.device)  # fail on an unusable --device before reading the dataset
+    options = {"split": args.split} if args.split else {}
+    dataset = build_dataset(args.dataset, args.root, **options)
+    report = pseudo_label_dataset(dataset, args.output_dir, config=config)
+    _print_failures(report.failed, "failed pair")
+    print(report.summary())
+    return 0 if report.ok else 1
+
+
 def _add_training_data_options(
     parser: argparse.ArgumentParser, *, split: str | None, validation: bool
 ) -> None:
@@ -677,6 +701,57 @@ def build_parser() -> argparse.ArgumentParser:
     predict.add_argument("--color", metavar="OUT.png", help="also write a colour-mapped PNG")
     _add_device_option(predict)
     predict.set_defaults(handler=_cmd_predict)
+
+    pseudo_label = commands.add_parser(
+        "pseudo-label",
+        help="confident disparities of pairs without ground truth, as a training set",
+        description="Runs MC-CNN-SGM (or the CRF's -Q through SGM) on both views of every pair "
+        "of a dataset and keeps a left pixel's disparity only where the left-right check, the "
+        "SGM cost margin and the 5x5 median agree (thresholds below; chosen from the "
+        "precision/density curves in docs/training.md). Writes OUT/disparity/NAME.png (KITTI "
+        "16-bit, value / 256, 0 = no label; NAME is the pair's name with '/' as '_') and links "
+        "(or copies) OUT/left/NAME and OUT/right/NAME, so that --dataset folder --root OUT "
+        "reads the result as training data. Pairs already labelled are skipped (a rerun "
+        "continues); unreadable pairs are reported at the end (exit status 1).",
+    )
+    pseudo_label.add_argument("--dataset", required=True, help="dataset name, e.g. folder")
+    pseudo_label.add_argument("--root", required=True, help="dataset root folder")
+    pseudo_label.add_argument("--split", help="split name (train, val, all) or a split file")
+    pseudo_label.add_argument("--output-dir", required=True, help="output folder OUT")
+    pseudo_label.add_argument(
+        "--max-disparity",
+        type=_positive_int,
+        help="number of disparity labels D (default: each pair's own, else 228)",
+    )
+    pseudo_label.add_argument(
+        "--pipeline",
+        choices=("sgm", "crf-sgm"),
+        default="sgm",
+        help="sgm (MC-CNN-SGM, default) or crf-sgm (the dense CRF's -Q through SGM)",
+    )
+    pseudo_label.add_argument("--weights", help="MC-CNN (+ CRF) weights: a name or a path")
+    pseudo_label.add_argument("--preset", help="SGM parameter set (default: the weights')")
+    pseudo_label.add_argument(
+        "--lr-tolerance",
+        type=_positive_float,
+        default=0.2,
+        help="largest left-right disagreement in pixels (default %(default)s)",
+    )
+    pseudo_label.add_argument(
+        "--min-margin",
+        type=float,
+        default=0.75,
+        help="smallest margin of the SGM cost between its best and second-best minimum "
+        "(default %(default)s; 0 turns it off)",
+    )
+    pseudo_label.add_argument(
+        "--max-median-deviation",
+        type=float,
+        default=0.1,
+        help="largest |d - median 5x5 (d)| in pixels (default %(default)s; inf turns it off)",
+    )
+    _add_device_option(pseudo_label)
+    pseudo_label.set_defaults(handler=_cmd_pseudo_label)
 
     demo = commands.add_parser(
         "demo", help="run the best pipeline on the embedded Middlebury Motorcycle pair"

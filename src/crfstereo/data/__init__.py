@@ -9,6 +9,7 @@ from crfstereo.data.flyingthings import FlyingThings3D
 from crfstereo.data.folder import PairDataset, PairFiles, StereoFolder
 from crfstereo.data.kitti import KITTI2012, KITTI2015
 from crfstereo.data.middlebury import Middlebury2014, MiddleburyClassic
+from crfstereo.data.mixture import MixtureDataset
 from crfstereo.data.registry import DATASETS, build_dataset
 from crfstereo.data.sample import StereoSample, collate_samples
 from crfstereo.data.splits import (
@@ -28,6 +29,7 @@ __all__ = [
     "KITTI2015",
     "Middlebury2014",
     "MiddleburyClassic",
+    "MixtureDataset",
     "PairDataset",
     "PairFiles",
     "StereoFolder",
