@@ -339,7 +339,9 @@ def pseudo_label_dataset(
                     sample.left[None].to(device), sample.right[None].to(device), labels
                 )
                 mask = confident_mask(features, config)
-                for view, source in zip(("left", "right"), _pair_files(dataset, index)):
+                for view, source in zip(
+                    ("left", "right"), _pair_files(dataset, index), strict=True
+                ):
                     _place_view(source, output_dir / view, stem, getattr(sample, view))
                 path.parent.mkdir(parents=True, exist_ok=True)
                 _write_kitti_png(path, features.disparity, mask)  # last: marks the pair done
