@@ -5,7 +5,10 @@ and ``num_objects`` textured objects (discs, ellipses, rotated rectangles, polyg
 depths. Every layer's disparity is affine in the left image, ``d(x, y) = a + b x + c y``
 (fronto-parallel when ``b = c = 0``), which is exactly the disparity of a plane in 3-D. Its
 texture is a continuous function of the left-image position of the surface point, so both views
-see the same surface colour.
+see the same surface colour. Two layouts: ``"objects"`` (this module) and ``"road"`` (a ground
+plane with obstacles, skyline and sky: ``crfstereo.data.synthetic_road``); textures are procedural
+patterns or photographs (``crfstereo.data.synthetic_textures``); layers and the renderer live in
+``crfstereo.data.synthetic_scene``. See ``docs/synthetic.md``.
 
 Each view is rendered by point sampling with a z-buffer: a ray of the left view at ``(x, y)`` meets
 layer ``k`` at ``x_left = x``; a ray of the right view at ``(x_r, y)`` meets it at the ``x_left``
@@ -29,14 +32,24 @@ Example:
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+from scipy.ndimage import gaussian_filter
 from torch.utils.data import Dataset
 
 from crfstereo.data.sample import StereoSample
+from crfstereo.data.synthetic_road import make_road_layers
+from crfstereo.data.synthetic_scene import SyntheticLayer, SyntheticScene, bounded_plane
+from crfstereo.data.synthetic_textures import (
+    TEXTURE_SOURCES,
+    TEXTURES,  # noqa: F401  (re-exported)
+    PhotoLibrary,
+    TextureSampler,
+)
 from crfstereo.errors import InputError
 
 __all__ = [
@@ -49,295 +62,7 @@ __all__ = [
 ]
 
 SHAPES = ("disc", "ellipse", "rectangle", "polygon")
-TEXTURES = ("noise", "stripes", "checkers", "marble")
-
-# Value-noise lattices are periodic with this many cells; at the finest cell (2 px) a texture
-# repeats only every 512 px, beyond typical disparity ranges.
-_NOISE_LATTICE = 256
-
-
-# --------------------------------------------------------------------------------------------
-# Textures: continuous functions of the left-image position of a surface point.
-# --------------------------------------------------------------------------------------------
-
-
-def _smooth_value_noise(u: np.ndarray, v: np.ndarray, lattice: np.ndarray) -> np.ndarray:
-    """Periodic value noise in [0, 1]: smoothstep-weighted bilinear lattice interpolation."""
-    n = lattice.shape[0]
-    u_floor = np.floor(u)
-    v_floor = np.floor(v)
-    fu = u - u_floor
-    fv = v - v_floor
-    fu = fu * fu * (3.0 - 2.0 * fu)
-    fv = fv * fv * (3.0 - 2.0 * fv)
-    i0 = u_floor.astype(np.int64) % n
-    j0 = v_floor.astype(np.int64) % n
-    i1 = (i0 + 1) % n
-    j1 = (j0 + 1) % n
-    top = lattice[j0, i0] * (1.0 - fu) + lattice[j0, i1] * fu
-    bottom = lattice[j1, i0] * (1.0 - fu) + lattice[j1, i1] * fu
-    return top * (1.0 - fv) + bottom * fv
-
-
-@dataclass(frozen=True, eq=False)
-class _Texture:
-    kind: str
-    origin: tuple[float, float]
-    rotation: tuple[float, float]  # (cos, sin)
-    palette: np.ndarray  # (3, 3) RGB stops
-    period: float
-    sharpness: float
-    octaves: tuple[tuple[np.ndarray, float, float], ...]  # (lattice, cell px, amplitude)
-    detail: tuple[np.ndarray, ...]  # three lattices at 2 px for per-channel colour detail
-    detail_amplitude: float
-    shading: tuple[float, float]  # multiplicative linear shading gradient (per px)
-
-    def __call__(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Colours ``(N, 3)`` float64 (not yet clipped) at left-image positions ``(N,)``."""
-        cos, sin = self.rotation
-        dx = x - self.origin[0]
-        dy = y - self.origin[1]
-        u = cos * dx - sin * dy
-        v = sin * dx + cos * dy
-        fbm = np.zeros_like(u)
-        total = 0.0
-        for lattice, cell, amplitude in self.octaves:
-            fbm += amplitude * _smooth_value_noise(u / cell, v / cell, lattice)
-            total += amplitude
-        fbm /= total
-        if self.kind == "noise":
-            t = np.clip(0.5 + 2.2 * (fbm - 0.5), 0.0, 1.0)
-        elif self.kind == "stripes":
-            t = 0.5 + 0.5 * np.tanh(self.sharpness * np.sin(2.0 * math.pi * u / self.period))
-        elif self.kind == "checkers":
-            wave = np.sin(2.0 * math.pi * u / self.period) * np.sin(2.0 * math.pi * v / self.period)
-            t = 0.5 + 0.5 * np.tanh(self.sharpness * wave)
-        else:  # marble: stripes bent by the noise
-            t = 0.5 + 0.5 * np.sin(2.0 * math.pi * (u / self.period + 3.0 * fbm))
-        # Three-stop palette: t in [0, 0.5] blends stops 0-1, [0.5, 1] stops 1-2.
-        low = np.clip(2.0 * t, 0.0, 1.0)[:, None]
-        high = np.clip(2.0 * t - 1.0, 0.0, 1.0)[:, None]
-        colour = self.palette[0] * (1.0 - low) + self.palette[1] * low
-        colour = colour * (1.0 - high) + self.palette[2] * high
-        # Fine multi-scale luminance modulation so that no surface is textureless.
-        colour = colour * (0.75 + 0.5 * fbm)[:, None]
-        detail = np.stack([_smooth_value_noise(u / 2.0, v / 2.0, lat) for lat in self.detail], 1)
-        colour = colour + self.detail_amplitude * (detail - 0.5)
-        shading = 1.0 + self.shading[0] * dx + self.shading[1] * dy
-        return colour * np.clip(shading, 0.6, 1.4)[:, None]
-
-
-def _random_colour(rng: np.random.Generator) -> np.ndarray:
-    """A random RGB colour from HSV with a bias towards saturated mid-tones."""
-    hue = rng.uniform(0.0, 6.0)
-    saturation = rng.uniform(0.2, 1.0)
-    value = rng.uniform(0.25, 1.0)
-    chroma = value * saturation
-    second = chroma * (1.0 - abs(hue % 2.0 - 1.0))
-    sector = int(hue) % 6
-    rgb = [
-        (chroma, second, 0.0),
-        (second, chroma, 0.0),
-        (0.0, chroma, second),
-        (0.0, second, chroma),
-        (second, 0.0, chroma),
-        (chroma, 0.0, second),
-    ][sector]
-    return np.asarray(rgb) + (value - chroma)
-
-
-def _random_texture(
-    rng: np.random.Generator, center: tuple[float, float], extent: float
-) -> _Texture:
-    kind = TEXTURES[int(rng.integers(len(TEXTURES)))]
-    angle = rng.uniform(0.0, 2.0 * math.pi)
-    palette = np.stack([_random_colour(rng) for _ in range(3)])
-    if rng.uniform() < 0.5:  # a dark and a bright stop for strong contrast
-        palette[0] *= rng.uniform(0.1, 0.5)
-        palette[2] = 1.0 - (1.0 - palette[2]) * rng.uniform(0.1, 0.5)
-    coarsest = max(4.0, min(64.0, extent / rng.uniform(1.5, 4.0)))
-    octaves = []
-    cell = coarsest
-    amplitude = 1.0
-    persistence = rng.uniform(0.5, 0.8)
-    while cell >= 2.0:
-        lattice = rng.uniform(0.0, 1.0, size=(_NOISE_LATTICE, _NOISE_LATTICE))
-        octaves.append((lattice, cell, amplitude))
-        cell /= 2.0
-        amplitude *= persistence
-    detail = tuple(rng.uniform(0.0, 1.0, size=(_NOISE_LATTICE, _NOISE_LATTICE)) for _ in range(3))
-    shading_strength = rng.uniform(0.0, 0.3) / max(extent, 1.0)
-    shading_angle = rng.uniform(0.0, 2.0 * math.pi)
-    return _Texture(
-        kind=kind,
-        origin=(center[0] + rng.uniform(-1e3, 1e3), center[1] + rng.uniform(-1e3, 1e3)),
-        rotation=(math.cos(angle), math.sin(angle)),
-        palette=palette,
-        period=float(rng.uniform(4.0, max(6.0, min(40.0, extent / 2.0)))),
-        sharpness=float(rng.uniform(1.5, 6.0)),
-        octaves=tuple(octaves),
-        detail=detail,
-        detail_amplitude=float(rng.uniform(0.06, 0.2)),
-        shading=(
-            shading_strength * math.cos(shading_angle),
-            shading_strength * math.sin(shading_angle),
-        ),
-    )
-
-
-# --------------------------------------------------------------------------------------------
-# Layers and scenes
-# --------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True, eq=False)
-class SyntheticLayer:
-    """One planar surface of a synthetic scene.
-
-    Attributes:
-        shape: ``"background"`` (covers everything), ``"disc"``, ``"ellipse"``, ``"rectangle"`` or
-            ``"polygon"``.
-        plane: ``(a, b, c)``: disparity ``a + b x + c y`` in left-image pixel coordinates.
-        center: shape centre ``(x, y)`` in the left image.
-        bounds: ``(x_min, x_max, y_min, y_max)`` of the shape in the left image.
-        vertices: ``(K, 2)`` outline for polygons and rectangles, else ``None``.
-        axes: ``(semi-axis along, semi-axis across, angle)`` for discs and ellipses, else ``None``.
-    """
-
-    shape: str
-    plane: tuple[float, float, float]
-    center: tuple[float, float]
-    bounds: tuple[float, float, float, float]
-    texture: Callable[[np.ndarray, np.ndarray], np.ndarray] = field(repr=False)
-    vertices: np.ndarray | None = field(default=None, repr=False)
-    axes: tuple[float, float, float] | None = None
-
-    def disparity_at(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Disparity of the plane at left-image positions ``x``, ``y``."""
-        a, b, c = self.plane
-        return a + b * np.asarray(x, dtype=np.float64) + c * np.asarray(y, dtype=np.float64)
-
-    def contains(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Boolean mask: left-image positions ``(N,)`` inside the shape."""
-        if self.shape == "background":
-            return np.ones(x.shape, dtype=bool)
-        x_min, x_max, y_min, y_max = self.bounds
-        inside = (x >= x_min) & (x <= x_max) & (y >= y_min) & (y <= y_max)
-        index = np.flatnonzero(inside)
-        px = x[index] - self.center[0]
-        py = y[index] - self.center[1]
-        if self.axes is not None:
-            along, across, angle = self.axes
-            cos, sin = math.cos(angle), math.sin(angle)
-            u = (cos * px + sin * py) / along
-            v = (-sin * px + cos * py) / across
-            hit = u * u + v * v <= 1.0
-        else:
-            assert self.vertices is not None
-            # Even-odd crossing rule over the polygon's edges (vertices relative to the centre).
-            hit = np.zeros(index.shape, dtype=bool)
-            vertices = self.vertices - np.asarray(self.center)
-            previous = vertices[-1]
-            for current in vertices:
-                (x1, y1), (x2, y2) = current, previous
-                crosses = (y1 > py) != (y2 > py)
-                if y2 != y1:
-                    x_cross = x1 + (x2 - x1) * (py - y1) / (y2 - y1)
-                    hit ^= crosses & (px < x_cross)
-                previous = current
-        inside[index] = hit
-        return inside
-
-
-@dataclass(frozen=True, eq=False)
-class SyntheticScene:
-    """A stack of planar layers seen by a rectified stereo rig; ``layers[0]`` is the background.
-
-    Attributes:
-        height, width: image size in pixels.
-        max_disparity: number of disparity labels; every visible disparity is in
-            ``[0, max_disparity - 1]``.
-        layers: the background followed by the objects.
-    """
-
-    height: int
-    width: int
-    max_disparity: int
-    layers: tuple[SyntheticLayer, ...]
-
-    def render(
-        self, x: np.ndarray, y: np.ndarray, *, view: str
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Point-sample one view at real-valued positions by z-buffering the layers.
-
-        Args:
-            x, y: ``(N,)`` positions in the ``view``'s pixel coordinates (pixel centres are the
-                integers).
-            view: ``"left"`` or ``"right"``.
-
-        Returns:
-            ``colour (N, 3)`` float64 in ``[0, 1]`` (no photometric effects or noise),
-            ``disparity (N,)`` float64 of the visible surface (for the right view the
-            right-referenced disparity, ``x_left = x_right + d``) and ``layer (N,)`` int64, the
-            index of the visible layer.
-        """
-        x = np.asarray(x, dtype=np.float64).ravel()
-        y = np.asarray(y, dtype=np.float64).ravel()
-        best_disparity, best_layer, best_x_left = self._visible(x, y, view=view)
-        colour = np.zeros((x.size, 3))
-        for index, layer in enumerate(self.layers):
-            where = np.flatnonzero(best_layer == index)
-            if where.size:
-                colour[where] = layer.texture(best_x_left[where], y[where])
-        return np.clip(colour, 0.0, 1.0), best_disparity, best_layer
-
-    def _visible(
-        self, x: np.ndarray, y: np.ndarray, *, view: str
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Z-buffer: disparity, layer index and left-image x of the visible surface point."""
-        if view not in ("left", "right"):
-            raise InputError(f"expected view 'left' or 'right', got {view!r}")
-        best_disparity = np.full(x.shape, -np.inf)
-        best_layer = np.full(x.shape, -1, dtype=np.int64)
-        best_x_left = np.zeros_like(x)
-        for index, layer in enumerate(self.layers):
-            a, b, c = layer.plane
-            # Right ray: x_r = x_l - (a + b x_l + c y)  =>  x_l = (x_r + a + c y) / (1 - b).
-            x_left = x if view == "left" else (x + a + c * y) / (1.0 - b)
-            disparity = a + b * x_left + c * y
-            nearer = layer.contains(x_left, y) & (disparity > best_disparity)
-            best_disparity[nearer] = disparity[nearer]
-            best_layer[nearer] = index
-            best_x_left[nearer] = x_left[nearer]
-        return best_disparity, best_layer, best_x_left
-
-
-def _bounded_plane(
-    rng: np.random.Generator,
-    *,
-    center: tuple[float, float],
-    box: tuple[float, float, float, float],
-    disparity: float,
-    low: float,
-    high: float,
-    max_slope: float,
-    slanted: bool,
-) -> tuple[float, float, float]:
-    """An affine disparity through ``disparity`` at ``center`` staying in [low, high] on ``box``."""
-    if not slanted:
-        return (disparity, 0.0, 0.0)
-    slope_x, slope_y = rng.uniform(-max_slope, max_slope, size=2)
-    x_min, x_max, y_min, y_max = box
-    reach_x = max(abs(x_min - center[0]), abs(x_max - center[0]))
-    reach_y = max(abs(y_min - center[1]), abs(y_max - center[1]))
-    excursion = abs(slope_x) * reach_x + abs(slope_y) * reach_y
-    allowed = 0.999 * min(disparity - low, high - disparity)
-    if excursion > allowed:
-        scale = allowed / excursion
-        slope_x *= scale
-        slope_y *= scale
-    offset = disparity - slope_x * center[0] - slope_y * center[1]
-    return (float(offset), float(slope_x), float(slope_y))
+LAYOUTS = ("objects", "road")
 
 
 def _random_object(
@@ -348,6 +73,7 @@ def _random_object(
     max_disparity: int,
     slant_probability: float,
     integer_disparity: bool,
+    texture: TextureSampler,
 ) -> SyntheticLayer:
     shape = SHAPES[int(rng.integers(len(SHAPES)))]
     size = min(height, width)
@@ -394,7 +120,7 @@ def _random_object(
     if integer_disparity:
         plane = (float(round(disparity)), 0.0, 0.0)
     else:
-        plane = _bounded_plane(
+        plane = bounded_plane(
             rng,
             center=center,
             box=bounds,
@@ -409,7 +135,7 @@ def _random_object(
         plane=plane,
         center=center,
         bounds=bounds,
-        texture=_random_texture(rng, center, 2.0 * extent),
+        texture=texture(rng, center, 2.0 * extent),
         vertices=vertices,
         axes=axes,
     )
@@ -434,6 +160,37 @@ def _generator(seed: int | np.random.SeedSequence | np.random.Generator) -> np.r
     return np.random.default_rng(seed)
 
 
+def _texture_sampler(
+    *,
+    layout: str,
+    textures: str,
+    photo_roots: Sequence[str | os.PathLike],
+    scikit_image_photos: bool,
+    integer_disparity: bool,
+) -> TextureSampler:
+    """Check the layout and texture options; the texture sampler they select."""
+    if layout not in LAYOUTS:
+        raise InputError(f"unknown layout {layout!r}; expected one of: {', '.join(LAYOUTS)}")
+    if textures not in TEXTURE_SOURCES:
+        raise InputError(
+            f"unknown textures {textures!r}; expected one of: {', '.join(TEXTURE_SOURCES)}"
+        )
+    if layout == "road" and integer_disparity:
+        raise InputError(
+            "integer_disparity=True needs layout='objects': the road layout's ground is slanted"
+        )
+    if textures == "procedural":
+        if photo_roots:
+            raise InputError(
+                "photo_roots is only used by photo textures; pass textures='photo' or 'mixed'"
+            )
+        return TextureSampler("procedural")
+    library = PhotoLibrary.from_options(
+        photo_roots=photo_roots, scikit_image_photos=scikit_image_photos
+    )
+    return TextureSampler(textures, library)
+
+
 def make_synthetic_scene(
     *,
     height: int,
@@ -443,8 +200,14 @@ def make_synthetic_scene(
     seed: int | np.random.SeedSequence | np.random.Generator,
     slant_probability: float = 0.5,
     integer_disparity: bool = False,
+    layout: str = "objects",
+    textures: str = "procedural",
+    photo_roots: Sequence[str | os.PathLike] = (),
+    scikit_image_photos: bool = True,
 ) -> SyntheticScene:
-    """Draw a random scene: a slanted background plane plus ``num_objects`` textured objects.
+    """Draw a random scene: a slanted background plane plus ``num_objects`` textured objects
+    (``layout="objects"``), or a road scene (``layout="road"``, see
+    ``crfstereo.data.synthetic_road``).
 
     Args:
         height, width: image size in pixels (at least 8).
@@ -456,12 +219,40 @@ def make_synthetic_scene(
         slant_probability: probability that an object is a slanted plane (|slope| <= 0.3 px per
             px) rather than fronto-parallel.
         integer_disparity: make every surface fronto-parallel at an integer disparity, so that
-            the right image is an exact pixel shift of the left one wherever both see a surface.
+            the right image is an exact pixel shift of the left one wherever both see a surface
+            (``"objects"`` layout only).
+        layout: ``"objects"`` or ``"road"`` (ground plane, ``num_objects`` obstacles standing
+            on it, skyline and sky; ``slant_probability`` slants obstacle fronts slightly).
+        textures: ``"procedural"`` (patterns), ``"photo"`` (photographs sampled at a random
+            affine map of the surface point) or ``"mixed"`` (each surface either, 1/2 each).
+        photo_roots: folders whose images (directly inside, sorted by name) photo textures use,
+            besides the scikit-image photos; read at run time, cached per process.
+        scikit_image_photos: include the photographs shipped with scikit-image.
     """
     _check_options(height, width, max_disparity, num_objects)
     if not 0.0 <= slant_probability <= 1.0:
         raise InputError(f"expected slant_probability in [0, 1], got {slant_probability}")
+    texture = _texture_sampler(
+        layout=layout,
+        textures=textures,
+        photo_roots=photo_roots,
+        scikit_image_photos=scikit_image_photos,
+        integer_disparity=integer_disparity,
+    )
     rng = _generator(seed)
+    if layout == "road":
+        layers = make_road_layers(
+            rng,
+            height=height,
+            width=width,
+            max_disparity=max_disparity,
+            num_objects=num_objects,
+            slant_probability=slant_probability,
+            texture=texture,
+        )
+        return SyntheticScene(
+            height=height, width=width, max_disparity=max_disparity, layers=layers
+        )
     highest = float(max_disparity - 1)
     background_high = highest / 3.0
     background_center = (width / 2.0, height / 2.0)
@@ -471,7 +262,7 @@ def make_synthetic_scene(
     else:
         # The right view sees the background up to x_left = (W - 1) + (D - 1): bound it there.
         box = (0.0, float(width - 1 + max_disparity), 0.0, float(height - 1))
-        background_plane = _bounded_plane(
+        background_plane = bounded_plane(
             rng,
             center=background_center,
             box=box,
@@ -486,7 +277,7 @@ def make_synthetic_scene(
         plane=background_plane,
         center=background_center,
         bounds=(-math.inf, math.inf, -math.inf, math.inf),
-        texture=_random_texture(rng, background_center, float(max(height, width))),
+        texture=texture(rng, background_center, float(max(height, width))),
     )
     objects = [
         _random_object(
@@ -496,6 +287,7 @@ def make_synthetic_scene(
             max_disparity=max_disparity,
             slant_probability=slant_probability,
             integer_disparity=integer_disparity,
+            texture=texture,
         )
         for _ in range(num_objects)
     ]
@@ -544,6 +336,20 @@ def _photometric(
     return image
 
 
+def _view_differences(
+    left: np.ndarray, right: np.ndarray, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """Two cameras: the right view's own exposure and response, independent sensor noise."""
+    gain = rng.uniform(0.8, 1.2) * rng.uniform(0.97, 1.03, size=3)
+    gamma = rng.uniform(0.8, 1.25)
+    right = np.clip(gain * right**gamma, 0.0, 1.0)
+    noisy = []
+    for image in (left, right):
+        std = rng.uniform(0.002, 0.02)
+        noisy.append(np.clip(image + rng.normal(0.0, std, size=image.shape), 0.0, 1.0))
+    return noisy[0], noisy[1]
+
+
 def make_synthetic_pair(
     *,
     height: int,
@@ -555,23 +361,39 @@ def make_synthetic_pair(
     noise_std: float = 0.0,
     slant_probability: float = 0.5,
     integer_disparity: bool = False,
+    layout: str = "objects",
+    textures: str = "procedural",
+    photo_roots: Sequence[str | os.PathLike] = (),
+    scikit_image_photos: bool = True,
+    view_differences: bool = False,
+    max_blur_sigma: float = 0.0,
 ) -> SyntheticPair:
     """Draw a scene (see :func:`make_synthetic_scene`) and render both views of it.
 
     Args:
-        height, width, max_disparity, num_objects, seed, slant_probability, integer_disparity:
-            as in :func:`make_synthetic_scene`.
+        height, width, max_disparity, num_objects, seed, slant_probability, integer_disparity,
+        layout, textures, photo_roots, scikit_image_photos: as in :func:`make_synthetic_scene`.
         photometric: give each view its own random gain (0.85-1.15, +-5 % per channel), bias
             (+-0.05) and gamma (0.85-1.15), like exposure and response differences between
             two cameras.
         noise_std: standard deviation of i.i.d. Gaussian noise added to each view (in [0, 1]
             intensity units) after the photometric change; images are clipped to [0, 1].
+        view_differences: two different cameras: the right view gets a gain 0.8-1.2 (+-3 % per
+            channel) and a gamma 0.8-1.25, then each view independent Gaussian noise of its own
+            standard deviation (0.002-0.02), after ``photometric`` and ``noise_std``.
+        max_blur_sigma: blur each view with a Gaussian of its own sigma, uniform in
+            ``[0, max_blur_sigma]`` pixels (before the photometric changes; 0 = no blur).
+            Ground truth is unchanged by all of these.
 
     Returns:
         A :class:`SyntheticPair`; the same arguments always give the same arrays.
     """
     if not noise_std >= 0.0:
         raise InputError(f"expected noise_std >= 0, got {noise_std}")
+    if not 0.0 <= max_blur_sigma < math.inf:
+        raise InputError(f"expected a finite max_blur_sigma >= 0 (pixels), got {max_blur_sigma}")
+    if not isinstance(view_differences, bool):
+        raise InputError(f"expected view_differences True or False, got {view_differences!r}")
     rng = _generator(seed)
     scene = make_synthetic_scene(
         height=height,
@@ -581,6 +403,10 @@ def make_synthetic_pair(
         seed=rng,
         slant_probability=slant_probability,
         integer_disparity=integer_disparity,
+        layout=layout,
+        textures=textures,
+        photo_roots=photo_roots,
+        scikit_image_photos=scikit_image_photos,
     )
     y, x = np.mgrid[0:height, 0:width].astype(np.float64)
     x = x.ravel()
@@ -596,8 +422,19 @@ def make_synthetic_pair(
     nonoccluded_right = (x_left <= width - 1) & (seen_from_left == layer_right)
 
     shape = (height, width)
+    if max_blur_sigma > 0:  # each option draws only when set: default seeds keep their pairs
+        left, right = (
+            gaussian_filter(
+                image.reshape(*shape, 3), sigma=(sigma, sigma, 0.0), mode="nearest"
+            ).reshape(-1, 3)
+            for image, sigma in zip(
+                (left, right), rng.uniform(0.0, max_blur_sigma, size=2), strict=True
+            )
+        )
     left = _photometric(left, rng, photometric=photometric, noise_std=noise_std)
     right = _photometric(right, rng, photometric=photometric, noise_std=noise_std)
+    if view_differences:
+        left, right = _view_differences(left, right, rng)
     assert disparity.min() >= 0.0 and disparity.max() <= max_disparity - 1, (
         disparity.min(),
         disparity.max(),
@@ -626,7 +463,9 @@ class SyntheticStereo(Dataset):
         max_disparity: number of disparity labels; reported in each sample's ``max_disparity``.
         seed: dataset seed (non-negative integer).
         **options: further keyword options of :func:`make_synthetic_pair` (``num_objects``,
-            ``photometric``, ``noise_std``, ``slant_probability``, ``integer_disparity``).
+            ``photometric``, ``noise_std``, ``slant_probability``, ``integer_disparity``,
+            ``layout``, ``textures``, ``photo_roots``, ``scikit_image_photos``,
+            ``view_differences``, ``max_blur_sigma``), checked here (photo folders included).
 
     Each item is a :class:`~crfstereo.data.sample.StereoSample`: ``left``/``right`` ``(3, H, W)``
     float32 in ``[0, 1]``, ``disparity`` ``(1, H, W)``, ``valid_mask`` all True (dense ground
@@ -638,7 +477,19 @@ class SyntheticStereo(Dataset):
         ('synthetic/0/000003', (1, 32, 48))
     """
 
-    _OPTIONS = ("num_objects", "photometric", "noise_std", "slant_probability", "integer_disparity")
+    _OPTIONS = (
+        "num_objects",
+        "photometric",
+        "noise_std",
+        "slant_probability",
+        "integer_disparity",
+        "layout",
+        "textures",
+        "photo_roots",
+        "scikit_image_photos",
+        "view_differences",
+        "max_blur_sigma",
+    )
 
     def __init__(
         self,
@@ -660,6 +511,18 @@ class SyntheticStereo(Dataset):
                 f"unknown SyntheticStereo option(s) {unknown}; valid ones: {list(self._OPTIONS)}"
             )
         _check_options(height, width, max_disparity, int(options.get("num_objects", 0)))
+        if "photo_roots" in options:
+            roots = options["photo_roots"]
+            if not isinstance(roots, (str, os.PathLike)):  # a single path: rejected below
+                options["photo_roots"] = tuple(os.fspath(root) for root in roots)
+        # Fail here, not in a DataLoader worker: unknown names, empty photo folders.
+        _texture_sampler(
+            layout=options.get("layout", "objects"),
+            textures=options.get("textures", "procedural"),
+            photo_roots=options.get("photo_roots", ()),
+            scikit_image_photos=options.get("scikit_image_photos", True),
+            integer_disparity=bool(options.get("integer_disparity", False)),
+        )
         self.num_samples = num_samples
         self.height = height
         self.width = width
