@@ -11,6 +11,7 @@ from crfstereo.io.calibration import (
     read_kitti_calibration,
     read_middlebury_calibration,
 )
+from crfstereo.io.depth import DEPTH_SUFFIXES, read_depth, write_depth
 from crfstereo.io.disparity import (
     WRITE_SUFFIXES,
     read_disparity,
@@ -21,13 +22,16 @@ from crfstereo.io.disparity import (
 )
 from crfstereo.io.image import image_to_tensor, read_image
 from crfstereo.io.pfm import read_pfm, write_pfm
+from crfstereo.io.point_cloud import read_ply, write_ply
 
 __all__ = [
+    "DEPTH_SUFFIXES",
     "StereoCalibration",
     "WRITE_SUFFIXES",
     "check_calibration",
     "image_to_tensor",
     "read_calibration_file",
+    "read_depth",
     "read_disparity",
     "read_image",
     "read_kitti_calibration",
@@ -35,7 +39,10 @@ __all__ = [
     "read_middlebury_calibration",
     "read_middlebury_disparity",
     "read_pfm",
+    "read_ply",
+    "write_depth",
     "write_disparity",
     "write_kitti_disparity",
     "write_pfm",
+    "write_ply",
 ]
