@@ -17,13 +17,13 @@ masks are unchanged):
 - **obstacles** (``"obstacle"``, ``num_objects`` of them): upright rectangles standing on the
   ground, at a base disparity ``d_b`` log-uniform in ``[1.5 d_far, d_bottom]`` or, one in six,
   in ``[d_bottom, D - 1]`` (nearer than the bottom row, cut by the border like the cars beside
-  KITTI's rig). An upright plane's disparity
-  does not change along a column, so a fronto-parallel obstacle has ``d = d_b`` and its base row
-  is where the ground has the same disparity, ``y_b = y_h + d_b / c``. Its height and width are
-  ``ratio (y_b - y_h)`` pixels, ``ratio = size / h_cam`` (height 0.4-2.5, width 0.15-2.5 camera
-  heights, at most 60 % of the image width), which is the perspective size of an object of that size. With probability
-  ``slant_probability`` it is slightly slanted (``d = d_b + b (x - x_c)``, ``|b| <= 0.08``; each
-  column's base still lies on the ground, so its outline is a trapezoid). Two in five are
+  KITTI's rig). An upright plane's disparity does not change along a column, so a
+  fronto-parallel obstacle has ``d = d_b`` and its base row is where the ground has the same
+  disparity, ``y_b = y_h + d_b / c``. Its height and width are ``ratio (y_b - y_h)`` pixels,
+  ``ratio = size / h_cam`` (height 0.4-2.5, width 0.15-2.5 camera heights, at most 60 % of the
+  image width), the perspective size of an object of that size. With probability
+  ``slant_probability`` it is slightly slanted (``d = d_b + b (x - x_c)``, ``|b| <= 0.08``;
+  each column's base still lies on the ground, so its outline is a trapezoid). Two in five are
   **boxes**: the front face plus the side face turned to the optical axis, a plane through the
   viewing direction whose disparity ``d_b (x - c_x) / (x_edge - c_x)`` falls towards the
   principal column ``c_x`` (kept when its slope is at most 0.6 px per px).

@@ -54,22 +54,42 @@ TEXTURE_SOURCES = ("procedural", "photo", "mixed")
 _NOISE_LATTICE = 256
 
 
-def _smooth_value_noise(u: np.ndarray, v: np.ndarray, lattice: np.ndarray) -> np.ndarray:
-    """Periodic value noise in [0, 1]: smoothstep-weighted bilinear lattice interpolation."""
-    n = lattice.shape[0]
+def _smooth_value_noise_many(
+    u: np.ndarray, v: np.ndarray, lattices: Sequence[np.ndarray]
+) -> list[np.ndarray]:
+    """Periodic value noise in [0, 1] of each ``(n, n)`` lattice at the same positions:
+    smoothstep-weighted bilinear lattice interpolation (weights and indices computed once)."""
+    n = lattices[0].shape[0]
     u_floor = np.floor(u)
     v_floor = np.floor(v)
     fu = u - u_floor
     fv = v - v_floor
     fu = fu * fu * (3.0 - 2.0 * fu)
     fv = fv * fv * (3.0 - 2.0 * fv)
-    i0 = u_floor.astype(np.int64) % n
-    j0 = v_floor.astype(np.int64) % n
-    i1 = (i0 + 1) % n
-    j1 = (j0 + 1) % n
-    top = lattice[j0, i0] * (1.0 - fu) + lattice[j0, i1] * fu
-    bottom = lattice[j1, i0] * (1.0 - fu) + lattice[j1, i1] * fu
-    return top * (1.0 - fv) + bottom * fv
+    assert n & (n - 1) == 0, "lattice size must be a power of two"
+    wrap = n - 1  # x & (n - 1) == x % n for a power of two n, negative x included; faster
+    i0 = u_floor.astype(np.int64) & wrap
+    j0 = v_floor.astype(np.int64) & wrap
+    i1 = (i0 + 1) & wrap
+    j1 = (j0 + 1) & wrap
+    # Flat indices into the lattice: same values as lattice[j, i], gathered faster.
+    row0, row1 = j0 * n, j1 * n
+    corners = (row0 + i0, row0 + i1, row1 + i0, row1 + i1)
+    one_minus_fu = 1.0 - fu
+    one_minus_fv = 1.0 - fv
+    values = []
+    for lattice in lattices:
+        flat = lattice.ravel()
+        c00, c01, c10, c11 = (flat.take(corner) for corner in corners)
+        top = c00 * one_minus_fu + c01 * fu
+        bottom = c10 * one_minus_fu + c11 * fu
+        values.append(top * one_minus_fv + bottom * fv)
+    return values
+
+
+def _smooth_value_noise(u: np.ndarray, v: np.ndarray, lattice: np.ndarray) -> np.ndarray:
+    """Periodic value noise in [0, 1]: smoothstep-weighted bilinear lattice interpolation."""
+    return _smooth_value_noise_many(u, v, (lattice,))[0]
 
 
 @dataclass(frozen=True, eq=False)
@@ -114,7 +134,7 @@ class _Texture:
         colour = colour * (1.0 - high) + self.palette[2] * high
         # Fine multi-scale luminance modulation so that no surface is textureless.
         colour = colour * (0.75 + 0.5 * fbm)[:, None]
-        detail = np.stack([_smooth_value_noise(u / 2.0, v / 2.0, lat) for lat in self.detail], 1)
+        detail = np.stack(_smooth_value_noise_many(u / 2.0, v / 2.0, self.detail), 1)
         colour = colour + self.detail_amplitude * (detail - 0.5)
         shading = 1.0 + self.shading[0] * dx + self.shading[1] * dy
         return colour * np.clip(shading, 0.6, 1.4)[:, None]
