@@ -170,15 +170,69 @@ def _cmd_predict(args: argparse.Namespace) -> int:
         )
     from crfstereo.predict import DEFAULT_MAX_DISPARITY, predict_files
 
+    for option, value, expected in (
+        ("--depth", args.depth, "DEPTH.pfm|png"),
+        ("--point-cloud", args.point_cloud, "CLOUD.ply"),
+    ):
+        if value is not None and "." not in value:
+            raise InputError(
+                f"{option} for one pair needs a file name, {expected}, got {value!r} (a bare "
+                f"{option} or a format belongs to --dataset)"
+            )
     disparity = predict_files(
-        args.left, args.right, args.output, config=config, color_path=args.color
+        args.left,
+        args.right,
+        args.output,
+        config=config,
+        color_path=args.color,
+        calibration=_calibration_option(args),
+        depth_path=args.depth,
+        point_cloud_path=args.point_cloud,
     )
     print(
         f"wrote {args.output} ({disparity.shape[1]}x{disparity.shape[0]}, pipeline "
         f"{args.pipeline}, disparity {disparity.min():.2f}..{disparity.max():.2f} px, "
         f"{args.max_disparity or DEFAULT_MAX_DISPARITY} labels)"
     )
+    for path in (args.depth, args.point_cloud):
+        if path is not None:
+            print(f"wrote {path}")
     return 0
+
+
+def _calibration_option(args: argparse.Namespace):
+    """``--calib FILE`` (a path, read by predict_files), ``--focal/--baseline[/--cx/--cy/
+    --doffs]`` (a StereoCalibration) or None."""
+    plain = _given(
+        ("--focal", args.focal),
+        ("--baseline", args.baseline),
+        ("--cx", args.cx),
+        ("--cy", args.cy),
+        ("--doffs", args.doffs),
+    )
+    if args.calib is not None:
+        if plain:
+            raise InputError(
+                f"give either --calib FILE or {', '.join(plain)}, not both; the file holds "
+                "every value"
+            )
+        return args.calib
+    if not plain:
+        return None
+    if args.focal is None or args.baseline is None:
+        raise InputError(
+            f"plain calibration values need --focal PX and --baseline M, got only "
+            f"{', '.join(plain)}"
+        )
+    from crfstereo.io import StereoCalibration
+
+    return StereoCalibration(
+        focal_length=args.focal,
+        baseline=args.baseline,
+        cx=args.cx,
+        cy=args.cy,
+        doffs=args.doffs or 0.0,
+    )
 
 
 def _given(*options: tuple[str, object]) -> list[str]:
@@ -204,6 +258,28 @@ def _predict_dataset(args: argparse.Namespace, config) -> int:
             f"{', '.join(single)} belong(s) to one-pair prediction; with --dataset the maps go to "
             "--output-dir OUT (drop the others)"
         )
+    calibration = _given(
+        ("--calib", args.calib),
+        ("--focal", args.focal),
+        ("--baseline", args.baseline),
+        ("--cx", args.cx),
+        ("--cy", args.cy),
+        ("--doffs", args.doffs),
+    )
+    if calibration:
+        raise InputError(
+            f"{', '.join(calibration)} belong(s) to one-pair prediction; with --dataset each "
+            "pair's calibration comes from the dataset (Middlebury 2014 / ETH3D calib.txt, "
+            "KITTI calib_cam_to_cam/ or calib/)"
+        )
+    depth_format = args.depth
+    if depth_format is not None:
+        depth_format = depth_format.rsplit(".", 1)[-1].lower()  # "depth.png" -> "png"
+    if args.point_cloud is not None and args.point_cloud.rsplit(".", 1)[-1].lower() != "ply":
+        raise InputError(
+            f"with --dataset, --point-cloud takes no file name (the clouds go to "
+            f"--output-dir/cloud*/NAME.ply), got {args.point_cloud!r}"
+        )
     if args.output_dir is None:
         raise InputError("--dataset needs --output-dir OUT, the folder the maps go to")
     shard = parse_shard(args.shard) if args.shard is not None else None
@@ -222,6 +298,8 @@ def _predict_dataset(args: argparse.Namespace, config) -> int:
             config=config,
             output_format=args.format or "auto",
             shard=shard,
+            depth_format=depth_format,
+            point_cloud=args.point_cloud is not None,
         )
     finally:
         signal.signal(signal.SIGTERM, previous)
@@ -656,7 +734,10 @@ def build_parser() -> argparse.ArgumentParser:
         "'_'), skips maps already there (a rerun continues), writes each map under a temporary "
         "name first, reports unreadable pairs at the end (exit status 1) and shares the pairs "
         "between processes with --shard I/N or under torchrun (RANK/WORLD_SIZE; --device "
-        "cuda then uses cuda:LOCAL_RANK).",
+        "cuda then uses cuda:LOCAL_RANK). --depth and --point-cloud add depth in metres and a "
+        "coloured PLY point cloud of the left camera, from --calib or --focal/--baseline (one "
+        "pair) or the dataset's calibration (Middlebury 2014, ETH3D, KITTI with its calib "
+        "folder).",
     )
     predict.add_argument("left", nargs="?", help="left image (one pair)")
     predict.add_argument("right", nargs="?", help="right image (one pair)")
@@ -699,6 +780,56 @@ def build_parser() -> argparse.ArgumentParser:
         help="MC-CNN post-processing (default on; ignored by pipelines without it)",
     )
     predict.add_argument("--color", metavar="OUT.png", help="also write a colour-mapped PNG")
+    predict.add_argument(
+        "--depth",
+        nargs="?",
+        const="pfm",
+        metavar="DEPTH.pfm|png",
+        help="also write depth Z = f * B / (d + doffs) in metres: .pfm float (inf = no depth) "
+        "or .png 16-bit millimetres (0 = none, also beyond 65.535 m); needs a calibration. With "
+        "--dataset give pfm or png (bare --depth: pfm): OUT/depth_0/NAME.EXT for KITTI, "
+        "OUT/depth/NAME.EXT otherwise",
+    )
+    predict.add_argument(
+        "--point-cloud",
+        nargs="?",
+        const="ply",
+        metavar="CLOUD.ply",
+        help="also write the left camera's point cloud (binary PLY, x right, y down, z forward, "
+        "metres, colours of the left image); needs a calibration. With --dataset a bare "
+        "--point-cloud: OUT/cloud_0/NAME.ply for KITTI, OUT/cloud/NAME.ply otherwise",
+    )
+    predict.add_argument(
+        "--calib",
+        metavar="FILE",
+        help="one pair: calibration file, Middlebury / ETH3D calib.txt (cam0, doffs, baseline "
+        "in mm) or KITTI calib_cam_to_cam.txt / calib/NNNNNN.txt (colour pair P_rect_02/03, "
+        "P2/P3); with --dataset the calibration comes from the dataset",
+    )
+    predict.add_argument(
+        "--focal", type=_positive_float, metavar="PX", help="one pair: focal length in pixels"
+    )
+    predict.add_argument(
+        "--baseline", type=_positive_float, metavar="M", help="one pair: baseline in metres"
+    )
+    predict.add_argument(
+        "--cx",
+        type=float,
+        metavar="PX",
+        help="with --focal: principal point column (default the image centre, (W - 1) / 2)",
+    )
+    predict.add_argument(
+        "--cy",
+        type=float,
+        metavar="PX",
+        help="with --focal: principal point row (default (H - 1) / 2)",
+    )
+    predict.add_argument(
+        "--doffs",
+        type=float,
+        metavar="PX",
+        help="with --focal: right minus left principal point column (default 0)",
+    )
     _add_device_option(predict)
     predict.set_defaults(handler=_cmd_predict)
 

@@ -19,13 +19,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from crfstereo.depth import write_depth_and_points
 from crfstereo.devices import resolve_device
 from crfstereo.errors import InputError
+from crfstereo.io.calibration import StereoCalibration, check_calibration
 from crfstereo.pipeline import StereoPipeline, build_pipeline, check_pair, minimum_image_size
 from crfstereo.sharding import Shard, parse_shard, resolve_shard, shard_from_environment
 
 __all__ = [
     "BatchReport",
+    "DEPTH_FORMATS",
     "OUTPUT_FORMATS",
     "PredictConfig",
     "Shard",
@@ -35,6 +38,7 @@ __all__ = [
     "predict_dataset",
     "predict_disparity",
     "predict_files",
+    "product_path",
     "resolve_shard",
     "shard_from_environment",
     "write_atomically",
@@ -122,6 +126,33 @@ def predict_disparity(
     return disparity
 
 
+def _read_calibration_option(calibration: StereoCalibration | str | Path | None):
+    """``(calibration, how to name it in errors)`` of a calibration object or file."""
+    if calibration is None or isinstance(calibration, StereoCalibration):
+        return calibration, "the calibration"
+    from crfstereo.io import read_calibration_file
+
+    return read_calibration_file(calibration), f"calibration '{calibration}'"
+
+
+def _check_product_paths(depth_path, point_cloud_path, calibration) -> None:
+    from crfstereo.io import DEPTH_SUFFIXES
+
+    if depth_path is not None and Path(depth_path).suffix.lower() not in DEPTH_SUFFIXES:
+        raise InputError(
+            f"expected a depth path ending in .pfm (float metres, inf = none) or .png (16-bit "
+            f"millimetres, 0 = none), got '{depth_path}'"
+        )
+    if point_cloud_path is not None and Path(point_cloud_path).suffix.lower() != ".ply":
+        raise InputError(f"expected a point cloud path ending in .ply, got '{point_cloud_path}'")
+    if (depth_path is not None or point_cloud_path is not None) and calibration is None:
+        raise InputError(
+            "depth and point clouds need the pair's calibration; fix by --calib calib.txt "
+            "(Middlebury / ETH3D calib.txt, KITTI calib_cam_to_cam.txt or calib/NNNNNN.txt) or "
+            "--focal PX --baseline M"
+        )
+
+
 def predict_files(
     left_path: str | Path,
     right_path: str | Path,
@@ -129,11 +160,31 @@ def predict_files(
     *,
     config: PredictConfig,
     color_path: str | Path | None = None,
+    calibration: StereoCalibration | str | Path | None = None,
+    depth_path: str | Path | None = None,
+    point_cloud_path: str | Path | None = None,
 ) -> np.ndarray:
-    """Read a pair, run the configured pipeline, write the disparity (and a colour PNG).
+    """Read a pair, run the configured pipeline, write the disparity (and a colour PNG, the
+    depth map and the point cloud).
+
+    Args:
+        left_path, right_path: the rectified pair.
+        output_path: the disparity map, ``.pfm`` (float32) or ``.png`` (KITTI 16-bit).
+        config: what to run.
+        color_path: a colour-mapped PNG of the disparity, if given.
+        calibration: a :class:`crfstereo.io.StereoCalibration` or a calibration file
+            (:func:`crfstereo.io.read_calibration_file`); needed for the next two.
+        depth_path: depth in metres, ``.pfm`` (float, ``inf`` = none) or ``.png`` (16-bit
+            millimetres, 0 = none): :func:`crfstereo.depth.disparity_to_depth` of the map.
+        point_cloud_path: a ``.ply`` point cloud of the left camera, coloured by the left
+            image (:func:`crfstereo.depth.disparity_to_points`).
 
     Returns:
         The ``(H, W)`` float32 disparity that was written.
+
+    Raises:
+        InputError: bad paths or options, unreadable images or calibration, a calibration of
+            another image size, depth or a point cloud without a calibration.
     """
     from crfstereo.io import read_image, write_disparity
 
@@ -148,17 +199,24 @@ def predict_files(
         raise InputError(f"expected an output path ending in .pfm or .png, got '{output_path}'")
     if color_path is not None and Path(color_path).suffix.lower() != ".png":
         raise InputError(f"expected a colour map path ending in .png, got '{color_path}'")
+    _check_product_paths(depth_path, point_cloud_path, calibration)
+    calibration, calibration_name = _read_calibration_option(calibration)
     _device(config.device)  # an unusable --device fails before the network is loaded
     # Build first: an unknown pipeline or weights name fails before any file is read.
     pipeline = build_pipeline(
         config.pipeline, weights=config.weights, preset=config.preset, post=config.post
     )
-    left = array_to_batch(read_image(left_path))
+    left_image = read_image(left_path)
+    left = array_to_batch(left_image)
     right = array_to_batch(read_image(right_path))
     if left.shape != right.shape:
         raise InputError(
             f"left '{left_path}' is {tuple(left.shape[-2:])} (H, W) but right '{right_path}' is "
             f"{tuple(right.shape[-2:])}; a rectified pair has one size"
+        )
+    if calibration is not None:
+        calibration = check_calibration(
+            calibration, left.shape[-2], left.shape[-1], source=calibration_name
         )
     labels = config.max_disparity or DEFAULT_MAX_DISPARITY
     if config.max_disparity is None and left.shape[-1] <= labels:
@@ -174,6 +232,14 @@ def predict_files(
         from crfstereo.visualize import colorize_disparity, save_png
 
         save_png(color_path, colorize_disparity(disparity, max_disparity=labels))
+    if calibration is not None:
+        write_depth_and_points(
+            disparity,
+            calibration,
+            image=left_image,
+            depth_path=depth_path,
+            point_cloud_path=point_cloud_path,
+        )
     return disparity
 
 
@@ -203,6 +269,26 @@ def output_path(output_dir: str | Path, name: str, output_format: str) -> Path:
     if output_format == "pfm":
         return Path(output_dir) / f"{name.replace('/', '_')}.pfm"
     raise InputError(f"expected an output format 'kitti' or 'pfm', got {output_format!r}")
+
+
+DEPTH_FORMATS = ("pfm", "png")
+# The folders of the depth maps and point clouds of a batch, by output format.
+PRODUCT_FOLDERS = {"kitti": {"depth": "depth_0", "point_cloud": "cloud_0"}}
+PRODUCT_FOLDERS["pfm"] = {"depth": "depth", "point_cloud": "cloud"}
+
+
+def product_path(output_dir: str | Path, name: str, output_format: str, product: str) -> Path:
+    """Where the depth map or point cloud of sample ``name`` goes, beside its disparity map.
+
+    ``product``: ``"depth.pfm"``, ``"depth.png"`` or ``"point_cloud.ply"``. KITTI's layout:
+    ``OUT/depth_0/000000_10.png``, ``OUT/cloud_0/000000_10.ply``; PFM: ``OUT/depth/NAME.pfm``,
+    ``OUT/cloud/NAME.ply`` (``/`` in the name as ``_``), so the folder of maps holds maps only.
+    """
+    kind, suffix = product.split(".")
+    disparity_path = output_path(output_dir, name, output_format)
+    return (
+        Path(output_dir) / PRODUCT_FOLDERS[output_format][kind] / f"{disparity_path.stem}.{suffix}"
+    )
 
 
 def _temporary_prefix(path: Path) -> str:
@@ -297,6 +383,8 @@ def predict_dataset(
     shard: Shard | None = None,
     progress: bool = True,
     environ: Mapping[str, str] | None = None,
+    depth_format: str | None = None,
+    point_cloud: bool = False,
 ) -> BatchReport:
     """Write one disparity map per pair of ``dataset`` (this process's shard of it).
 
@@ -317,6 +405,14 @@ def predict_dataset(
             ``RANK``/``WORLD_SIZE`` from ``environ``, else all.
         progress: show a progress bar (stderr).
         environ: the environment to read torchrun's variables from (default ``os.environ``).
+        depth_format: also write each pair's depth map, ``"pfm"`` (float metres) or
+            ``"png"`` (16-bit millimetres), at :func:`product_path`; ``None``: none.
+        point_cloud: also write each pair's PLY point cloud at :func:`product_path`.
+            Both need the samples' calibration (Middlebury 2014, ETH3D, KITTI with its
+            calibration folder); a pair without one, or whose calibration is for another image
+            size, is a failed pair. The depth and cloud are written before the map, so a pair
+            counts as done when all its files are there; a rerun that adds them to maps already
+            written computes them from those maps (KITTI PNGs: to 1/256 px).
 
     Returns:
         :class:`BatchReport`.
@@ -343,6 +439,14 @@ def predict_dataset(
             "renaming or removing one"
         )
     output_format = _resolve_format(output_format, names)
+    if depth_format is not None and depth_format not in DEPTH_FORMATS:
+        raise InputError(
+            f"expected a depth format {' or '.join(DEPTH_FORMATS)} (float metres or 16-bit "
+            f"millimetres), got {depth_format!r}"
+        )
+    products = ([f"depth.{depth_format}"] if depth_format else []) + (
+        ["point_cloud.ply"] if point_cloud else []
+    )
     if (
         output_format == "kitti"
         and config.max_disparity is not None
@@ -373,20 +477,45 @@ def predict_dataset(
     for name in bar:
         bar.set_postfix_str(name, refresh=False)
         path = output_path(output_dir, name, output_format)
-        if path.is_file():
+        extras = {
+            product: product_path(output_dir, name, output_format, product) for product in products
+        }
+        missing = {product: extra for product, extra in extras.items() if not extra.is_file()}
+        if path.is_file() and not missing:
             report.skipped.append(name)
             continue
         pair_started = time.perf_counter()
         sample, failure = load_sample(dataset, index_of[name], name)
         if failure is None:
             try:
-                labels = config.max_disparity or sample.max_disparity or DEFAULT_MAX_DISPARITY
-                disparity = predict_disparity(
-                    pipeline, sample.left[None], sample.right[None], labels, device=device
-                )[0, 0].numpy()
-                path.parent.mkdir(parents=True, exist_ok=True)
-                _remove_stale_temporaries(path)
-                write_atomically(path, disparity)
+                calibration = _sample_calibration(sample) if missing else None
+                if path.is_file():  # the map is there, a depth map or cloud is not
+                    from crfstereo.io import read_disparity
+
+                    disparity = read_disparity(path)[0]
+                else:
+                    labels = config.max_disparity or sample.max_disparity or DEFAULT_MAX_DISPARITY
+                    disparity = predict_disparity(
+                        pipeline, sample.left[None], sample.right[None], labels, device=device
+                    )[0, 0].numpy()
+                for extra in missing.values():
+                    extra.parent.mkdir(parents=True, exist_ok=True)
+                    _remove_stale_temporaries(extra)
+                if missing:
+                    write_depth_and_points(
+                        disparity,
+                        calibration,
+                        image=sample.left.permute(1, 2, 0).numpy(),  # (3, H, W) -> (H, W, 3)
+                        depth_path=next(
+                            (extra for key, extra in missing.items() if key.startswith("depth")),
+                            None,
+                        ),
+                        point_cloud_path=missing.get("point_cloud.ply"),
+                    )
+                if not path.is_file():
+                    path.parent.mkdir(parents=True, exist_ok=True)
+                    _remove_stale_temporaries(path)
+                    write_atomically(path, disparity)
             except PAIR_ERRORS as error:
                 failure = PairFailure(name, describe_error(error))
             except _OUT_OF_MEMORY as error:
@@ -401,6 +530,20 @@ def predict_dataset(
     bar.close()
     report.elapsed = time.perf_counter() - started
     return report
+
+
+def _sample_calibration(sample) -> StereoCalibration:
+    """The sample's calibration checked against its size; a pair without one fails."""
+    if sample.calibration is None:
+        raise InputError(
+            f"no calibration for {sample.name}, needed for depth and point clouds; the "
+            "Middlebury 2014 and ETH3D readers take it from calib.txt, KITTI from "
+            "calib_cam_to_cam/ (2015) or calib/ (2012) beside the images"
+        )
+    _, height, width = sample.left.shape
+    return check_calibration(
+        sample.calibration, height, width, source=f"the calibration of {sample.name}"
+    )
 
 
 def _output_folder(path: str | Path) -> Path:
