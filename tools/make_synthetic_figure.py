@@ -3,6 +3,11 @@
 Usage (from the repository root):
 
     .venv/bin/python tools/make_synthetic_figure.py --output docs/images/synthetic_samples.png
+    .venv/bin/python tools/make_synthetic_figure.py --road --output docs/images/synthetic_road.png
+
+``--road`` draws road scenes with photo textures (the scikit-image photos, plus the images of
+``--photo-roots`` folders if given; keep data-set photos out of figures that are committed), the
+last one with ``view_differences=True, max_blur_sigma=0.8``.
 """
 
 from __future__ import annotations
@@ -26,6 +31,8 @@ def main() -> None:
     parser.add_argument("--width", type=int, default=384)
     parser.add_argument("--max-disparity", type=int, default=80)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--road", action="store_true", help="road layout, photo textures")
+    parser.add_argument("--photo-roots", nargs="*", default=[], help="extra photo folders")
     arguments = parser.parse_args()
 
     size = {
@@ -34,10 +41,20 @@ def main() -> None:
         "max_disparity": arguments.max_disparity,
         "seed": arguments.seed,
     }
-    clean = SyntheticStereo(num_samples=3, **size)
-    degraded = SyntheticStereo(num_samples=4, photometric=True, noise_std=0.02, **size)
-    rows = [(clean[index], "clean") for index in range(3)]
-    rows.append((degraded[3], "photometric + noise 0.02"))
+    if arguments.road:
+        road = {"layout": "road", "textures": "photo", "photo_roots": arguments.photo_roots}
+        clean = SyntheticStereo(num_samples=3, **size, **road)
+        degraded = SyntheticStereo(
+            num_samples=4, view_differences=True, max_blur_sigma=0.8, **size, **road
+        )
+        label = "road, photo textures"
+        rows = [(clean[index], label) for index in range(3)]
+        rows.append((degraded[3], f"{label}\nview differences, blur <= 0.8"))
+    else:
+        clean = SyntheticStereo(num_samples=3, **size)
+        degraded = SyntheticStereo(num_samples=4, photometric=True, noise_std=0.02, **size)
+        rows = [(clean[index], "clean") for index in range(3)]
+        rows.append((degraded[3], "photometric + noise 0.02"))
 
     figure, axes = plt.subplots(len(rows), 4, figsize=(16, 2.35 * len(rows) + 0.4), dpi=80)
     titles = [

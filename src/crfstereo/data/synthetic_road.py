@@ -20,8 +20,8 @@ masks are unchanged):
   KITTI's rig). An upright plane's disparity does not change along a column, so a
   fronto-parallel obstacle has ``d = d_b`` and its base row is where the ground has the same
   disparity, ``y_b = y_h + d_b / c``. Its height and width are ``ratio (y_b - y_h)`` pixels,
-  ``ratio = size / h_cam`` (height 0.4-2.5, width 0.15-2.5 camera heights, at most 60 % of the
-  image width), the perspective size of an object of that size. With probability
+  ``ratio = size / h_cam`` (log-uniform: height 0.5-2.5, width 0.1-1.5 camera heights, at most
+  40 % of the image width), the perspective size of an object of that size. With probability
   ``slant_probability`` it is slightly slanted (``d = d_b + b (x - x_c)``, ``|b| <= 0.08``;
   each column's base still lies on the ground, so its outline is a trapezoid). Two in five are
   **boxes**: the front face plus the side face turned to the optical axis, a plane through the
@@ -216,9 +216,9 @@ def make_road_layers(
         base_disparity = float(math.exp(rng.uniform(math.log(start), math.log(stop))))
         base_disparity = min(max(base_disparity, low), highest)
         rows = base_disparity / ground_slope  # base row - horizon
-        width_ratio = float(math.exp(rng.uniform(math.log(0.15), math.log(2.5))))
-        half_width = 0.5 * min(width_ratio * rows, 0.6 * width)
-        height_ratio = float(rng.uniform(0.4, 2.5))
+        width_ratio = float(math.exp(rng.uniform(math.log(0.1), math.log(1.5))))
+        half_width = 0.5 * min(width_ratio * rows, 0.4 * width)
+        height_ratio = float(math.exp(rng.uniform(math.log(0.5), math.log(2.5))))
         x_center = float(rng.uniform(-0.1, 1.1) * width)
         x_start, x_end = x_center - half_width, x_center + half_width
         is_box = rng.uniform() < 0.4
