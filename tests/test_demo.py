@@ -3,8 +3,15 @@
 import numpy as np
 
 from crfstereo.cli import build_parser, main
-from crfstereo.demo import DEMO_MAX_DISPARITY, DemoConfig, default_pipeline, embedded_pair
-from crfstereo.io import read_pfm
+from crfstereo.demo import (
+    DEMO_CALIBRATION,
+    DEMO_MAX_DISPARITY,
+    DemoConfig,
+    default_pipeline,
+    embedded_pair,
+)
+from crfstereo.depth import disparity_to_depth
+from crfstereo.io import read_pfm, read_ply
 
 
 def test_embedded_pair_has_ground_truth():
@@ -34,3 +41,16 @@ def test_demo_writes_maps_and_prints_a_table(tmp_path, capsys):
     assert disparity.shape == embedded_pair()[2].shape and np.isfinite(disparity).all()
     for name in ("disparity.png", "error.png", "disparity-wta.png"):
         assert (output / name).is_file(), name
+    assert "warm-up s" in printed and float(rows[0][5]) >= 0  # first call timed apart
+    points, colors = read_ply(output / "cloud.ply")
+    depth = disparity_to_depth(disparity, DEMO_CALIBRATION)
+    assert len(points) == np.isfinite(depth).sum() and colors.dtype == np.uint8
+
+
+def test_demo_calibration_is_for_the_embedded_images():
+    left = embedded_pair()[0]
+    assert (DEMO_CALIBRATION.height, DEMO_CALIBRATION.width) == left.shape[:2] == (500, 741)
+    # The motorcycle stands a few metres from the rig: the ground truth's median depth.
+    _, _, disparity, valid = embedded_pair()
+    depth = disparity_to_depth(disparity, DEMO_CALIBRATION, valid_mask=valid)
+    assert 1.5 < float(np.median(depth[valid])) < 4.0

@@ -322,14 +322,21 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         "Middlebury 2014 Motorcycle (skimage.data.stereo_motorcycle), 70 labels, "
         f"weights {config.weights}:"
     )
-    print(f"{'pipeline':<10} {'bad1 %':>8} {'bad3 %':>8} {'EPE px':>8} {'seconds':>8}")
+    print(
+        f"{'pipeline':<10} {'bad1 %':>8} {'bad3 %':>8} {'EPE px':>8} {'seconds':>8} "
+        f"{'warm-up s':>10}"
+    )
     for row in rows:
         print(
             f"{row['pipeline']:<10} {row['bad1']:>8.2f} {row['bad3']:>8.2f} "
-            f"{row['epe']:>8.3f} {row['seconds']:>8.1f}"
+            f"{row['epe']:>8.3f} {row['seconds']:>8.1f} {row['warm_up_seconds']:>10.1f}"
         )
     print(
-        f"wrote disparity.pfm, disparity.png, error.png ({rows[0]['pipeline']}) and "
+        "seconds: the full pair after a first call on a 32x160 crop (warm-up s: building the "
+        "pipeline and that call, compilation included)"
+    )
+    print(
+        f"wrote disparity.pfm, disparity.png, error.png, cloud.ply ({rows[0]['pipeline']}) and "
         f"disparity-NAME.png of the others to {args.output}/"
     )
     return 0
@@ -1172,6 +1179,10 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+# Commands that run no compiled kernel: they need not import Numba for the compilation notice.
+_COMMANDS_WITHOUT_KERNELS = ("score", "evaluate", "plot")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -1179,6 +1190,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     set_num_threads(args.threads)
     set_lattice_buffers(args.lattice_buffers)
+    if args.command not in _COMMANDS_WITHOUT_KERNELS:
+        from crfstereo.runtime import announce_first_compilation
+
+        announce_first_compilation()  # one line before a cold cache's compilation wait
     if args.reuse_memory:
         from crfstereo.runtime import reuse_freed_memory
 

@@ -2,8 +2,11 @@
 
 The pair ships inside scikit-image's wheel (``skimage.data.stereo_motorcycle()``), so the demo
 needs no download. It writes ``disparity.pfm`` (float32, left-referenced), ``disparity.png``
-(colour-mapped), ``error.png`` (KITTI-devkit-style error map) and prints the scores of the main
-pipeline beside the comparison pipelines.
+(colour-mapped), ``error.png`` (KITTI-devkit-style error map), ``cloud.ply`` (the main
+pipeline's coloured point cloud, from :data:`DEMO_CALIBRATION`) and prints the scores of the
+main pipeline beside the comparison pipelines. Each pipeline's seconds exclude its first call:
+it is built and run once on a small crop first (loading weights, compiling Numba kernels on a
+first run), and that time is reported apart.
 """
 
 from __future__ import annotations
@@ -14,13 +17,37 @@ from pathlib import Path
 
 import numpy as np
 
-from crfstereo.pipeline import available_pipelines, build_pipeline
+from crfstereo.io.calibration import StereoCalibration
+from crfstereo.pipeline import available_pipelines, build_pipeline, minimum_image_size
 from crfstereo.predict import array_to_batch, predict_disparity
 
-__all__ = ["DemoConfig", "run_demo", "embedded_pair", "DEMO_MAX_DISPARITY"]
+__all__ = [
+    "DEMO_CALIBRATION",
+    "DEMO_MAX_DISPARITY",
+    "DemoConfig",
+    "embedded_pair",
+    "run_demo",
+]
 
 # ndisp of Middlebury 2014 Motorcycle at quarter resolution (calib.txt of trainingQ).
 DEMO_MAX_DISPARITY = 70
+# The calibration of skimage's pair, as its docstring states it for the 741 x 500 images
+# (scikit-image 0.26 ``skimage.data.stereo_motorcycle``: focal length 994.978 px, principal
+# point 311.193 / 254.877 px, dx 31.086 px, baseline 193.001 mm): Middlebury 2014's
+# Motorcycle-perfect full-size calib.txt divided by 4. It is not MiddEval3's trainingQ calib.txt
+# (741 x 497, f 999.421), which belongs to other images.
+DEMO_CALIBRATION = StereoCalibration(
+    focal_length=994.978,
+    baseline=0.193001,
+    cx=311.193,
+    cy=254.877,
+    doffs=31.086,
+    width=741,
+    height=500,
+)
+# The warm-up crop (rows, columns; larger where a pipeline needs it), run once, untimed,
+# before each timed run.
+_WARM_UP_SIZE = (32, 160)
 
 
 @dataclass(frozen=True)
@@ -59,7 +86,8 @@ def embedded_pair() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
 
 
 def run_demo(config: DemoConfig) -> list[dict[str, object]]:
-    """Run the demo; returns one row per pipeline with its scores and seconds."""
+    """Run the demo; returns one row per pipeline with its scores, ``seconds`` (the timed run)
+    and ``warm_up_seconds`` (building it and its first call on a crop, compilation included)."""
     from crfstereo.io import write_pfm
     from crfstereo.metrics import disparity_metrics
     from crfstereo.visualize import colorize_disparity, error_map, save_png
@@ -76,6 +104,18 @@ def run_demo(config: DemoConfig) -> list[dict[str, object]]:
     for name in names:
         start = time.perf_counter()
         pipeline = build_pipeline(name, weights=config.weights)
+        limit = minimum_image_size(pipeline, DEMO_MAX_DISPARITY)
+        crop_height = max(_WARM_UP_SIZE[0], limit.height)
+        crop_width = max(_WARM_UP_SIZE[1], limit.width)
+        # First call on a crop: loads weights and compiles kernels (a first run), untimed.
+        predict_disparity(
+            pipeline,
+            left[..., :crop_height, :crop_width],
+            right[..., :crop_height, :crop_width],
+            DEMO_MAX_DISPARITY,
+        )
+        warm_up_seconds = time.perf_counter() - start
+        start = time.perf_counter()
         disparity = predict_disparity(pipeline, left, right, DEMO_MAX_DISPARITY)[0, 0].numpy()
         seconds = time.perf_counter() - start
         metrics = disparity_metrics(disparity, truth, valid, max_disparity=DEMO_MAX_DISPARITY)
@@ -86,10 +126,19 @@ def run_demo(config: DemoConfig) -> list[dict[str, object]]:
                 "bad3": metrics.bad3,
                 "epe": metrics.epe,
                 "seconds": seconds,
+                "warm_up_seconds": warm_up_seconds,
             }
         )
         if name == main:
+            from crfstereo.depth import write_depth_and_points
+
             write_pfm(output / "disparity.pfm", disparity)
+            write_depth_and_points(
+                disparity,
+                DEMO_CALIBRATION,
+                image=left_array,
+                point_cloud_path=output / "cloud.ply",
+            )
             save_png(
                 output / "disparity.png",
                 colorize_disparity(disparity, max_disparity=DEMO_MAX_DISPARITY),

@@ -37,8 +37,11 @@ import ctypes
 import os
 import platform
 import sys
+from typing import TextIO
 
 __all__ = [
+    "FIRST_COMPILATION_NOTICE",
+    "announce_first_compilation",
     "available_cores",
     "huge_pages_status",
     "lattice_buffers",
@@ -234,3 +237,52 @@ def huge_pages_status() -> str:
         f"off (PyTorch ignored {HUGE_PAGES_VARIABLE}=1: it allocated CPU memory before "
         "crfstereo was imported, or this PyTorch version does not read it)"
     )
+
+
+# --- the first run's compilation notice ----------------------------------------------------
+
+FIRST_COMPILATION_NOTICE = (
+    "crfstereo: compiling CPU kernels once (about a minute); later runs load them from the cache"
+)
+_compilation_listener: object | None = None
+
+
+def announce_first_compilation(
+    stream: TextIO | None = None, *, modules: tuple[str, ...] = ("crfstereo",)
+) -> bool:
+    """Print :data:`FIRST_COMPILATION_NOTICE` to ``stream`` (default stderr) when a Numba
+    kernel of ``modules`` is about to be compiled, at most once per process.
+
+    Numba fires its ``"numba:compile"`` event only on a cache miss, after looking in the
+    on-disk cache (``cache=True``), so the line appears before the first real compilation
+    (a cold cache, or kernels whose source changed) and never on a warm run, at no cost to
+    the calls that load their kernels from the cache. ``crfstereo``'s command line calls this
+    before running a command.
+
+    Returns:
+        True when the listener was installed now, False when it already was or Numba is
+        missing.
+    """
+    global _compilation_listener
+    if _compilation_listener is not None or not numba_available():
+        return False
+    from numba.core import event
+
+    class _FirstCompilation(event.Listener):
+        announced = False
+
+        def on_start(self, record) -> None:
+            if self.announced:
+                return
+            dispatcher = (record.data or {}).get("dispatcher")
+            module = getattr(getattr(dispatcher, "py_func", None), "__module__", "") or ""
+            if any(module == name or module.startswith(f"{name}.") for name in modules):
+                self.announced = True
+                print(FIRST_COMPILATION_NOTICE, file=stream or sys.stderr, flush=True)
+
+        def on_end(self, record) -> None:
+            pass
+
+    _compilation_listener = _FirstCompilation()
+    event.register("numba:compile", _compilation_listener)
+    return True
