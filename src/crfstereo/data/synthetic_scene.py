@@ -28,7 +28,8 @@ class SyntheticLayer:
 
     Attributes:
         shape: ``"background"`` (covers everything), ``"disc"``, ``"ellipse"``, ``"rectangle"`` or
-            ``"polygon"``.
+            ``"polygon"``; the road layout's ``"skyline"``, ``"ground"`` and ``"obstacle"`` are
+            polygons too.
         plane: ``(a, b, c)``: disparity ``a + b x + c y`` in left-image pixel coordinates.
         center: shape centre ``(x, y)`` in the left image.
         bounds: ``(x_min, x_max, y_min, y_max)`` of the shape in the left image.
