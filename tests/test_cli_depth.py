@@ -192,3 +192,35 @@ def test_dataset_refuses_one_pair_calibration_options(tmp_path, capsys):
     )
     assert status == 2
     assert "--calib belong(s) to one-pair prediction" in capsys.readouterr().err
+
+
+@pytest.mark.shared_data
+def test_real_middlebury_motorcycle_depth_and_cloud(shared_data, tmp_path, capsys):
+    """The real trainingQ pair with its calib.txt, the cheap sgm pipeline at full size."""
+    scene = shared_data / "middlebury2014" / "trainingQ" / "Motorcycle"
+    from crfstereo.io import read_middlebury_calibration
+
+    calibration = read_middlebury_calibration(scene / "calib.txt")
+    status = main(
+        ["--threads", "1", "predict", str(scene / "im0.png"), str(scene / "im1.png")]
+        + ["--output", str(tmp_path / "disparity.pfm"), "--pipeline", "sgm"]
+        + ["--max-disparity", "70", "--device", "cpu", "--calib", str(scene / "calib.txt")]
+        + ["--depth", str(tmp_path / "depth.pfm"), "--point-cloud", str(tmp_path / "cloud.ply")]
+    )
+    assert status == 0, capsys.readouterr().err
+    disparity = read_pfm(tmp_path / "disparity.pfm")
+    depth = read_depth(tmp_path / "depth.pfm")
+    expected = (
+        calibration.focal_length
+        * calibration.baseline
+        / (disparity.astype(np.float64) + calibration.doffs)
+    )
+    assert depth.shape == (497, 741) and np.isfinite(depth).all()
+    assert np.max(np.abs(depth - expected) / expected) < 0.005
+    points, _ = read_ply(tmp_path / "cloud.ply")
+    x, y, z = points.T.astype(np.float64)
+    columns = calibration.focal_length * x / z + calibration.cx
+    rows = calibration.focal_length * y / z + calibration.cy
+    pixel_rows, pixel_columns = np.round(rows).astype(int), np.round(columns).astype(int)
+    assert np.abs(columns - pixel_columns).max() < 1e-2 and np.abs(rows - pixel_rows).max() < 1e-2
+    np.testing.assert_allclose(z, depth[pixel_rows, pixel_columns], rtol=1e-6)
