@@ -154,19 +154,22 @@ def train_stereo_crf(
     resume: bool = False,
     progress: bool = True,
     max_val_pairs: int | None = None,
+    evaluate_fn=None,
 ) -> tuple[StereoCRFNet, list[TrainResult]]:
     """Run stage 1 (CRF only) then stage 2 (joint); returns the model and each stage's result.
 
     A resumed call (``resume=True``) continues the stage that was interrupted; a finished stage
-    is not trained again (its checkpoint is loaded).
+    is not trained again (its checkpoint is loaded). ``evaluate_fn(model, val_dataset) ->
+    {metric: value}`` replaces the default validation (:func:`evaluate_stereo_crf`: mean
+    ``bad1``/``bad3`` over ``val_dataset``), e.g. to log each validation set apart.
     """
     from crfstereo.cost import load_mccnn
 
     model = StereoCRFNet(load_mccnn(config.weights), config.crf, config.num_labels)
     output = Path(config.loop.output_dir)
     loss_fn = _loss_fn(config)
-    evaluate = None
-    if val_dataset is not None:
+    evaluate = evaluate_fn
+    if val_dataset is not None and evaluate is None:
 
         def evaluate(network, data):
             return evaluate_stereo_crf(network, data, max_pairs=max_val_pairs)
