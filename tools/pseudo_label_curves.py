@@ -104,8 +104,27 @@ def main() -> None:
                 "within3": within3 / max(kept, 1),
             }
         rows.append(row)
+    per_pair = {}
+    for label, config in (
+        ("default", PseudoLabelConfig()),
+        (
+            "lr_only_0.5",
+            PseudoLabelConfig(lr_tolerance=0.5, min_margin=0.0, max_median_deviation=float("inf")),
+        ),
+    ):
+        per_pair[label] = {}
+        for pairs in pooled.values():
+            for name, features, valid, truth in pairs:
+                mask = confident_mask(features, config) & valid
+                error = np.abs(features.disparity[mask] - truth[mask])
+                per_pair[label][name] = {
+                    "density": float(mask.sum() / valid.sum()),
+                    "within1": float((error <= 1).mean()),
+                    "within3": float((error <= 3).mean()),
+                }
     payload = {
         "pipeline": args.pipeline,
+        "per_pair": per_pair,
         "weights": args.weights,
         "pairs": {name: [pair[0] for pair in pairs] for name, pairs in pooled.items()},
         "seconds": time.perf_counter() - started,

@@ -613,9 +613,6 @@ def _cmd_train_mccnn(args: argparse.Namespace) -> int:
     return 0
 
 
-# --- parser ----------------------------------------------------------------------------------
-
-
 def _cmd_pseudo_label(args: argparse.Namespace) -> int:
     from crfstereo.data import build_dataset
     from crfstereo.devices import resolve_device
@@ -638,6 +635,9 @@ def _cmd_pseudo_label(args: argparse.Namespace) -> int:
     _print_failures(report.failed, "failed pair")
     print(report.summary())
     return 0 if report.ok else 1
+
+
+# --- parser ----------------------------------------------------------------------------------
 
 
 def _add_training_data_options(
