@@ -92,7 +92,7 @@ class OpenCVSGBM(nn.Module):
     def minimum_size(self, max_disparity: int):
         """Width above ``numDisparities`` (``max_disparity`` rounded up to a multiple of 16):
         found by trying, narrower images make OpenCV fail or crash."""
-        from crfstereo.pipeline import SizeLimit
+        from crfstereo.checks import SizeLimit
 
         count = _num_disparities(max_disparity)
         return SizeLimit(
@@ -104,7 +104,7 @@ class OpenCVSGBM(nn.Module):
         )
 
     def forward(self, left: torch.Tensor, right: torch.Tensor, max_disparity: int) -> torch.Tensor:
-        from crfstereo.pipeline import check_pair
+        from crfstereo.checks import check_pair
 
         check_pair(
             left, right, max_disparity, minimum=self.minimum_size(max_disparity), pipeline=self.name

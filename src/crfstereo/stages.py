@@ -97,7 +97,7 @@ class MCCNNCostStage(nn.Module):
     def minimum_size(self, max_disparity: int):
         """The smallest image: with the border fix, ``W > n`` (``n`` = half the patch, the
         columns the fix rewrites from column ``W-1-n``); without it any size."""
-        from crfstereo.pipeline import SizeLimit
+        from crfstereo.checks import SizeLimit
 
         config = getattr(self.matching_cost.network, "config", None)
         if not getattr(self.matching_cost, "border_fix", False) or config is None:

@@ -33,6 +33,8 @@ from crfstereo.errors import InputError
 
 __all__ = [
     "FORMAT",
+    "STEREO_CRF_FORMAT",
+    "is_stereo_crf_file",
     "convert_cnes_state_dict",
     "convert_torch7_network",
     "list_weights",
@@ -45,6 +47,11 @@ __all__ = [
 ]
 
 FORMAT = "crfstereo.mccnn/1"
+#: The metadata ``format`` of a trained MC-CNN + dense CRF file
+#: (:func:`crfstereo.training.crf.save_stereo_crf`): tensors ``network.*`` and ``crf.*``, metadata
+#: ``mccnn_config``, ``crf_config``, ``num_labels``, ``origin``. Owned here, below both the
+#: trainer that writes it and the pipelines and loaders that read it.
+STEREO_CRF_FORMAT = "crfstereo.mccnn-crf/1"
 WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
 REGISTRY_FILE = WEIGHTS_DIR / "registry.json"
 
@@ -190,11 +197,14 @@ def load_mccnn(name_or_path: str | Path, *, map_location: str | torch.device = "
             (naming expected and actual shape per tensor).
     """
     path = resolve_weights(name_or_path)
-    from crfstereo.training.crf import is_stereo_crf_file, load_stereo_crf
-
-    if is_stereo_crf_file(path):  # a trained MC-CNN + CRF: its MC-CNN
-        return load_stereo_crf(path).network.to(map_location).eval()
     tensors, metadata = _read_safetensors(path)
+    if metadata.get("format") == STEREO_CRF_FORMAT:  # a trained MC-CNN + CRF: its MC-CNN
+        tensors = {
+            key[len("network.") :]: value
+            for key, value in tensors.items()
+            if key.startswith("network.")
+        }
+        metadata = {"format": FORMAT, "config": metadata.get("mccnn_config", "")}
     if metadata.get("format") != FORMAT or "config" not in metadata:
         raise InputError(
             f"expected a crfstereo MC-CNN weights file (metadata format {FORMAT!r} with a "
@@ -208,6 +218,20 @@ def load_mccnn(name_or_path: str | Path, *, map_location: str | torch.device = "
     network = MCCNNFast(config)
     _load_checked(network, tensors, path)
     return network.to(map_location).eval()
+
+
+def is_stereo_crf_file(path: str | Path) -> bool:
+    """True when ``path`` is a safetensors file of format :data:`STEREO_CRF_FORMAT`."""
+    from safetensors import safe_open
+
+    path = Path(path)
+    if path.suffix != ".safetensors" or not path.is_file():
+        return False
+    try:
+        with safe_open(str(path), framework="pt") as handle:
+            return (handle.metadata() or {}).get("format") == STEREO_CRF_FORMAT
+    except Exception:  # not a readable safetensors file: not ours
+        return False
 
 
 def _load_checked(network: MCCNNFast, tensors: dict[str, torch.Tensor], path: Path | str) -> None:

@@ -20,6 +20,8 @@ import torch
 from safetensors.torch import load_file, save_file
 from torch import nn
 
+from crfstereo.cost.weights import STEREO_CRF_FORMAT as FORMAT
+from crfstereo.cost.weights import is_stereo_crf_file
 from crfstereo.crf.mean_field import MeanFieldConfig, MeanFieldCRF
 from crfstereo.errors import InputError
 from crfstereo.losses import disparity_distribution_loss_from_logits
@@ -34,8 +36,6 @@ __all__ = [
     "load_stereo_crf",
     "is_stereo_crf_file",
 ]
-
-FORMAT = "crfstereo.mccnn-crf/1"
 
 
 class StereoCRFNet(nn.Module):
@@ -247,20 +247,6 @@ def save_stereo_crf(path: str | Path, model: StereoCRFNet, *, origin: str = "") 
     save_file(tensors, str(temporary), metadata=metadata)
     temporary.replace(path)
     return path
-
-
-def is_stereo_crf_file(path: str | Path) -> bool:
-    """True when ``path`` is a safetensors file written by :func:`save_stereo_crf`."""
-    from safetensors import safe_open
-
-    path = Path(path)
-    if path.suffix != ".safetensors" or not path.is_file():
-        return False
-    try:
-        with safe_open(str(path), framework="pt") as handle:
-            return (handle.metadata() or {}).get("format") == FORMAT
-    except Exception:  # not a readable safetensors file: not ours
-        return False
 
 
 def load_stereo_crf(path: str | Path) -> StereoCRFNet:

@@ -175,8 +175,8 @@ class PseudoLabeler(nn.Module):
         """``(1, 3, H, W)`` pair in ``[0, 1]`` -> the features of its left view."""
         from scipy.ndimage import median_filter
 
+        from crfstereo.checks import check_pair, minimum_image_size
         from crfstereo.cost.mccnn import normalize_grey
-        from crfstereo.pipeline import check_pair, minimum_image_size
         from crfstereo.postprocess.subpixel import subpixel_enhancement
         from crfstereo.readout import winner_take_all
         from crfstereo.sgm import semi_global_matching
