@@ -31,7 +31,7 @@ def _banded_logits_reference():
     import numpy as np
     from numba import njit, prange
 
-    from crfstereo.crf._mean_field_numba import _BLOCK, _energy_rows, _logits_row
+    from crfstereo.crf._softmax_numba import _BLOCK, _energy_rows, _logits_row
 
     @njit(parallel=True)
     def banded_logits(message, energy, diagonals, invalid, masked, fill):

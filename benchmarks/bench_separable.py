@@ -4,7 +4,7 @@
         [--height 375 --width 1242 --labels 228 --theta 2.13] [--repeats 7] [--threads N] \\
         [--strip 0] [--overwrite] [--output benchmarks/results/separable_375x1242x228.json]
 
-Times ``separable_message`` (``crf/_mean_field_numba.py``: both passes fused per column strip)
+Times ``separable_message`` (``crf/_separable_numba.py``: both passes fused per column strip)
 and ``_separable_message_reference`` below (a verbatim copy of the previous kernel: a horizontal
 pass into a full ``(M, D)`` scratch volume, then a vertical pass over it) on the same float32
 inputs: ``q`` ``(H * W, D)`` with rows summing to 1, ``scale`` in [0.5, 1.5), ``self_coefficient``
@@ -103,7 +103,7 @@ def _worker(args: argparse.Namespace) -> dict:
     import torch
 
     from crfstereo import runtime
-    from crfstereo.crf._mean_field_numba import separable_message
+    from crfstereo.crf._separable_numba import separable_message
     from crfstereo.crf.separable import SeparableGaussian
 
     if args.threads is not None:

@@ -1,4 +1,4 @@
-"""Benchmark: the fused compatibility + softmax (``_mean_field_numba.banded_softmax``) with a
+"""Benchmark: the fused compatibility + softmax (``_softmax_numba.banded_softmax``) with a
 Toeplitz ``mu`` applied by one coefficient per diagonal (``toeplitz_band``) against the same band
 as rows of coefficients (``band_of``), alternating in one process.
 

@@ -19,7 +19,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from crfstereo.crf._mean_field_numba import _exp, _softmax_row
+from crfstereo.crf._softmax_numba import _exp, _softmax_row
 
 __all__ = ["distribution_loss_forward", "distribution_loss_backward"]
 

@@ -455,7 +455,7 @@ def test_float16_engine_needs_hardware_conversions(crop, monkeypatch):
 
 
 def test_toeplitz_band_keeps_one_coefficient_per_constant_diagonal():
-    from crfstereo.crf._mean_field_numba import band_of, toeplitz_band
+    from crfstereo.crf._softmax_numba import band_of, toeplitz_band
 
     prior = ToeplitzCompatibility(3)
     with torch.no_grad():
@@ -474,7 +474,7 @@ def test_toeplitz_band_keeps_one_coefficient_per_constant_diagonal():
 @pytest.mark.parametrize("half", [0, 1, 2, 3, 4, 8])
 def test_banded_softmax_by_toeplitz_coefficients_is_bit_for_bit_the_rows(dtype, half):
     # every count of diagonal pairs (two pairs per pass, a pair left over, the odd diagonal)
-    from crfstereo.crf._mean_field_numba import band_of, banded_softmax, toeplitz_band
+    from crfstereo.crf._softmax_numba import band_of, banded_softmax, toeplitz_band
 
     rng = np.random.default_rng(half)
     rows, labels = 300, 37
@@ -499,7 +499,7 @@ def test_banded_softmax_by_toeplitz_coefficients_is_bit_for_bit_the_rows(dtype, 
 @pytest.mark.parametrize("dtype, tolerance", [(np.float32, 1e-6), (np.float64, 1e-13)])
 @pytest.mark.parametrize("labels", [1, 17, 228])
 def test_banded_softmax_equals_torch_logits_and_softmax(dtype, tolerance, labels):
-    from crfstereo.crf._mean_field_numba import band_of, banded_softmax
+    from crfstereo.crf._softmax_numba import band_of, banded_softmax
     from crfstereo.crf.mean_field import _masked_logit
 
     rng = np.random.default_rng(labels)

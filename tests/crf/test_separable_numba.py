@@ -12,7 +12,7 @@ from crfstereo.crf.separable import SeparableGaussian
 
 pytest.importorskip("numba")
 
-from crfstereo.crf._mean_field_numba import separable_message  # noqa: E402
+from crfstereo.crf._separable_numba import separable_message  # noqa: E402
 
 
 def _inputs(batch, height, width, labels, dtype, seed=0):

@@ -19,7 +19,7 @@ import math
 import os
 import random
 import warnings
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -40,6 +40,7 @@ from crfstereo.training.checkpoint import (
     save_checkpoint,
     unwrap_model,
 )
+from crfstereo.training.config import _RESUMABLE_CHANGES, OPTIMIZERS, TrainConfig, build_optimizer
 from crfstereo.training.distributed import (
     DistributedContext,
     ResumableDistributedSampler,
@@ -54,117 +55,6 @@ from crfstereo.training.distributed import (
 from crfstereo.training.logging import TrainingLogger
 
 __all__ = ["OPTIMIZERS", "StepInfo", "TrainConfig", "TrainResult", "build_optimizer", "train"]
-
-OPTIMIZERS = ("adagrad", "sgd", "adam")
-
-# Fields that may change between a run and its resumption; all others must match the checkpoint.
-_RESUMABLE_CHANGES = frozenset(
-    {
-        "epochs",
-        "max_steps",
-        "checkpoint_every",
-        "validate_every",
-        "log_every",
-        "output_dir",
-        "num_workers",
-        "device",
-        "tensorboard",
-    }
-)
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """Everything the loop needs; saved inside every checkpoint.
-
-    Attributes:
-        epochs: number of passes over the training set.
-        batch_size: samples per optimiser step **per process** (the effective batch under DDP is
-            ``batch_size * world_size``).
-        crop: ``(height, width)`` of the random training crops, or ``None`` for whole samples.
-        learning_rate: base learning rate (parameter groups may set their own ``lr``).
-        optimizer: ``"adagrad"``, ``"sgd"`` or ``"adam"``.
-        momentum: SGD momentum (ignored by the others).
-        weight_decay: L2 penalty passed to the optimiser.
-        betas: Adam's ``(beta1, beta2)``.
-        lr_milestones: global steps at which the learning rate is multiplied by ``lr_gamma``.
-        lr_gamma: factor applied at each milestone.
-        gradient_clip: clip the global gradient norm to this value, or ``None``.
-        seed: seeds the model-side RNGs at the start, the data order and the crops.
-        checkpoint_every: write ``checkpoint.pt`` every this many optimiser steps (and always at
-            the end of an epoch).
-        validate_every: run ``evaluate_fn`` every this many epochs (and after the last).
-        log_every: log a training row every this many steps.
-        output_dir: folder of ``checkpoint.pt``, ``last.pt``, ``best.pt`` and ``log.csv``.
-        num_workers: DataLoader worker processes.
-        device: ``"cpu"``, ``"cuda"`` or ``None`` (CUDA when available).
-        max_steps: stop (with a checkpoint) after this many optimiser steps in total; ``None``
-            trains all epochs.
-        monitor: validation metric that selects ``best.pt`` (lower is better); ``None`` takes the
-            first metric ``evaluate_fn`` returns.
-        tensorboard: also write TensorBoard events when ``tensorboard`` is installed.
-    """
-
-    epochs: int = 10
-    batch_size: int = 4
-    crop: tuple[int, int] | None = (256, 512)
-    learning_rate: float = 1e-3
-    optimizer: str = "adam"
-    momentum: float = 0.9
-    weight_decay: float = 0.0
-    betas: tuple[float, float] = (0.9, 0.999)
-    lr_milestones: tuple[int, ...] = ()
-    lr_gamma: float = 0.5
-    gradient_clip: float | None = None
-    seed: int = 0
-    checkpoint_every: int = 1000
-    validate_every: int = 1
-    log_every: int = 10
-    output_dir: str = "runs/train"
-    num_workers: int = 0
-    device: str | None = None
-    max_steps: int | None = None
-    monitor: str | None = None
-    tensorboard: bool = True
-
-    def __post_init__(self) -> None:
-        if self.optimizer not in OPTIMIZERS:
-            raise InputError(
-                f"expected optimizer one of {', '.join(OPTIMIZERS)}, got {self.optimizer!r}; fix "
-                "by choosing one of those"
-            )
-        for name in ("epochs", "batch_size", "checkpoint_every", "validate_every", "log_every"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or value < 1:
-                raise InputError(f"expected {name} to be a positive integer, got {value!r}")
-        if self.crop is not None and (
-            len(self.crop) != 2 or any(not isinstance(size, int) or size < 1 for size in self.crop)
-        ):
-            raise InputError(
-                f"expected crop as (height, width) positive integers or None, got {self.crop!r}"
-            )
-        if not self.learning_rate > 0:
-            raise InputError(f"expected a positive learning_rate, got {self.learning_rate!r}")
-        if self.max_steps is not None and self.max_steps < 1:
-            raise InputError(f"expected max_steps >= 1 or None, got {self.max_steps!r}")
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, values: dict[str, Any]) -> TrainConfig:
-        """Inverse of :meth:`to_dict` (lists become tuples); unknown keys are an error."""
-        known = {item.name for item in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise InputError(
-                f"expected TrainConfig fields, got unknown {unknown}; fix by removing them "
-                f"(valid: {', '.join(sorted(known))})"
-            )
-        converted = {
-            key: tuple(value) if isinstance(value, list) else value for key, value in values.items()
-        }
-        return cls(**converted)
 
 
 @dataclass(frozen=True)
@@ -195,24 +85,6 @@ class TrainResult:
 
 LossFunction = Callable[[nn.Module, dict[str, Any]], "torch.Tensor | tuple[torch.Tensor, dict]"]
 EvaluateFunction = Callable[[nn.Module, Any], dict[str, float]]
-
-
-def build_optimizer(parameters: Iterable[Any], config: TrainConfig) -> torch.optim.Optimizer:
-    """The optimiser named by ``config.optimizer`` over ``parameters`` (tensors or groups)."""
-    if config.optimizer == "adagrad":
-        return torch.optim.Adagrad(
-            parameters, lr=config.learning_rate, weight_decay=config.weight_decay
-        )
-    if config.optimizer == "sgd":
-        return torch.optim.SGD(
-            parameters,
-            lr=config.learning_rate,
-            momentum=config.momentum,
-            weight_decay=config.weight_decay,
-        )
-    return torch.optim.Adam(
-        parameters, lr=config.learning_rate, betas=config.betas, weight_decay=config.weight_decay
-    )
 
 
 def train(
@@ -299,6 +171,58 @@ def _train(
 ) -> TrainResult:
     model = unwrap_model(model).to(context.device)
     model.train()
+    optimizer = _optimizer(model, config, parameter_groups)
+    state = _initial_state(config, context, resume, checkpoint_path)
+    if state["checkpoint"] is not None:
+        model.load_state_dict(state["checkpoint"]["model"])
+        optimizer.load_state_dict(state["checkpoint"]["optimizer"])
+    else:
+        _seed_everything(config.seed + context.rank)
+    run = _Run(
+        model=model,
+        wrapped=wrap_model(model, context),
+        optimizer=optimizer,
+        config=config,
+        context=context,
+        output_dir=output_dir,
+        metadata=metadata,
+        logger=TrainingLogger(
+            output_dir, rows=state["log"], tensorboard=config.tensorboard, enabled=context.is_main
+        ),
+        position=_Position.from_state(state),
+    )
+    cropped, sampler, loader, steps_per_epoch = _training_data(train_dataset, config, context)
+    position = run.position
+    try:
+        while position.epoch < config.epochs and not position.stopped_early:
+            sampler.set_epoch(position.epoch)
+            cropped.set_epoch(position.epoch)
+            sampler.set_start(position.step_in_epoch * config.batch_size)
+            run.train_epoch(loader, loss_fn, steps_per_epoch, progress, callback)
+            if position.stopped_early and position.step_in_epoch < steps_per_epoch:
+                run.write(["checkpoint.pt"])
+                break
+            run.end_epoch(evaluate_fn, val_dataset)
+    finally:
+        run.logger.close()
+    return TrainResult(
+        model=model,
+        log=list(run.logger.rows),
+        global_step=position.global_step,
+        epochs_completed=position.epoch,
+        best_metric=position.best_metric,
+        best_epoch=position.best_epoch,
+        output_dir=output_dir,
+        stopped_early=position.stopped_early,
+        validation=position.validation,
+    )
+
+
+def _optimizer(
+    model: nn.Module, config: TrainConfig, parameter_groups: Sequence[dict[str, Any]] | None
+) -> torch.optim.Optimizer:
+    """The optimiser over ``parameter_groups``, else the model's trainable parameters; every
+    group remembers its ``initial_lr`` for the step schedule."""
     if parameter_groups is None:
         parameters: Any = [parameter for parameter in model.parameters() if parameter.requires_grad]
         if not parameters:
@@ -311,16 +235,11 @@ def _train(
     optimizer = build_optimizer(parameters, config)
     for group in optimizer.param_groups:
         group.setdefault("initial_lr", group["lr"])
+    return optimizer
 
-    state = _initial_state(config, context, resume, checkpoint_path)
-    if state["checkpoint"] is not None:
-        checkpoint = state["checkpoint"]
-        model.load_state_dict(checkpoint["model"])
-        optimizer.load_state_dict(checkpoint["optimizer"])
-    else:
-        _seed_everything(config.seed + context.rank)
 
-    wrapped = wrap_model(model, context)
+def _training_data(train_dataset: Dataset, config: TrainConfig, context: DistributedContext):
+    """``(cropped dataset, sampler, loader, steps per epoch)`` of this rank."""
     cropped = _CroppedDataset(train_dataset, crop=config.crop, seed=config.seed)
     sampler = ResumableDistributedSampler(
         cropped, num_replicas=context.world_size, rank=context.rank, seed=config.seed
@@ -344,144 +263,208 @@ def _train(
         generator=torch.Generator().manual_seed(config.seed),
         pin_memory=context.device.type == "cuda",
     )
-    logger = TrainingLogger(
-        output_dir, rows=state["log"], tensorboard=config.tensorboard, enabled=context.is_main
-    )
+    return cropped, sampler, loader, steps_per_epoch
 
-    epoch, step_in_epoch, global_step = state["epoch"], state["step_in_epoch"], state["global_step"]
-    loss_sum, loss_count = state["loss_sum"], state["loss_count"]
-    best_metric, best_epoch = state["best_metric"], state["best_epoch"]
-    validation: dict[str, float] = {}
-    stopped_early = False
 
-    def snapshot() -> dict[str, Any]:
+@dataclass
+class _Position:
+    """Where a run is, and what it has seen: what a checkpoint restores."""
+
+    epoch: int
+    step_in_epoch: int
+    global_step: int
+    loss_sum: float
+    loss_count: int
+    best_metric: float | None
+    best_epoch: int | None
+    validation: dict[str, float] = field(default_factory=dict)
+    stopped_early: bool = False
+
+    @classmethod
+    def from_state(cls, state: dict[str, Any]) -> _Position:
+        names = ("epoch", "step_in_epoch", "global_step", "loss_sum", "loss_count")
+        return cls(**{name: state[name] for name in (*names, "best_metric", "best_epoch")})
+
+
+@dataclass
+class _Run:
+    """The parts of one training run and its named steps: an epoch of optimiser steps, the
+    epoch's end (loss row, validation, checkpoints), and checkpoint writing."""
+
+    model: nn.Module
+    wrapped: nn.Module
+    optimizer: torch.optim.Optimizer
+    config: TrainConfig
+    context: DistributedContext
+    output_dir: Path
+    metadata: dict[str, Any]
+    logger: TrainingLogger
+    position: _Position
+
+    def snapshot(self) -> dict[str, Any]:
         # Every rank contributes its RNG state and loss accumulator; rank 0 writes them all.
+        position = self.position
         per_rank = all_gather_objects(
-            {"rng": capture_rng_state(), "loss_sum": loss_sum, "loss_count": loss_count}, context
+            {
+                "rng": capture_rng_state(),
+                "loss_sum": position.loss_sum,
+                "loss_count": position.loss_count,
+            },
+            self.context,
         )
         return {
-            **metadata,
-            "model": model.state_dict(),
-            "optimizer": optimizer.state_dict(),
-            "config": config.to_dict(),
-            "epoch": epoch,
-            "step_in_epoch": step_in_epoch,
-            "global_step": global_step,
-            "world_size": context.world_size,
+            **self.metadata,
+            "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "config": self.config.to_dict(),
+            "epoch": position.epoch,
+            "step_in_epoch": position.step_in_epoch,
+            "global_step": position.global_step,
+            "world_size": self.context.world_size,
             "ranks": per_rank,
-            "log": logger.rows,
-            "best_metric": best_metric,
-            "best_epoch": best_epoch,
+            "log": self.logger.rows,
+            "best_metric": position.best_metric,
+            "best_epoch": position.best_epoch,
         }
 
-    def write(names: Sequence[str]) -> None:
-        checkpoint = snapshot()
-        if context.is_main:
-            save_checkpoint(output_dir / names[0], checkpoint)
+    def write(self, names: Sequence[str]) -> None:
+        checkpoint = self.snapshot()
+        if self.context.is_main:
+            save_checkpoint(self.output_dir / names[0], checkpoint)
             for name in names[1:]:  # last.pt, best.pt: the same bytes, linked
-                copy_checkpoint(output_dir / names[0], output_dir / name)
-        barrier(context)
+                copy_checkpoint(self.output_dir / names[0], self.output_dir / name)
+        barrier(self.context)
 
-    try:
-        while epoch < config.epochs and not stopped_early:
-            sampler.set_epoch(epoch)
-            cropped.set_epoch(epoch)
-            sampler.set_start(step_in_epoch * config.batch_size)
-            bar = tqdm(
-                total=steps_per_epoch,
-                initial=step_in_epoch,
-                desc=f"epoch {epoch + 1}/{config.epochs}",
-                disable=not (progress and context.is_main),
-                leave=False,
-            )
-            for batch in loader:
-                if step_in_epoch >= steps_per_epoch:
-                    break
-                if config.max_steps is not None and global_step >= config.max_steps:
-                    stopped_early = True  # resumed a run that had already reached max_steps
-                    break
-                batch = _to_device(batch, context.device)
-                factor = config.lr_gamma ** sum(m <= global_step for m in config.lr_milestones)
-                for group in optimizer.param_groups:
-                    group["lr"] = group["initial_lr"] * factor
-                optimizer.zero_grad(set_to_none=True)
-                loss, values = _split_loss(loss_fn(wrapped, batch))
-                # The mean over ranks: every rank sees the same value, so all stop together.
-                mean_loss = float(all_reduce_mean(loss.to(torch.float64), context))
-                if not math.isfinite(mean_loss):
-                    raise FloatingPointError(
-                        f"loss is {mean_loss} at epoch {epoch}, step {step_in_epoch}; lower "
-                        "learning_rate or set gradient_clip"
-                    )
-                loss.backward()
-                if config.gradient_clip is not None:
-                    torch.nn.utils.clip_grad_norm_(model.parameters(), config.gradient_clip)
-                optimizer.step()
-                step_in_epoch += 1
-                global_step += 1
-                loss_sum += mean_loss
-                loss_count += 1
-                bar.update(1)
-                if global_step % config.log_every == 0:
-                    # Loss and logged values are averaged over ranks, so every rank logs the same.
-                    value_names = list(values)
-                    logged = torch.tensor(
-                        [_as_float(values[name]) for name in value_names], dtype=torch.float64
-                    )
-                    if value_names:
-                        logged = all_reduce_mean(logged.to(context.device), context)
-                    logged = logged.tolist()
-                    row = {"epoch": epoch, "step": global_step, "split": "train", "loss": mean_loss}
-                    row["learning_rate"] = optimizer.param_groups[0]["lr"]
-                    row.update(dict(zip(value_names, logged, strict=True)))
-                    logger.log(row)
-                    bar.set_postfix(loss=f"{mean_loss:.4g}")
-                if global_step % config.checkpoint_every == 0:
-                    write(["checkpoint.pt"])
-                if callback is not None:
-                    callback(StepInfo(epoch, step_in_epoch, global_step, loss.detach(), values))
-                if config.max_steps is not None and global_step >= config.max_steps:
-                    stopped_early = True
-                    break
-            bar.close()
-            if stopped_early and step_in_epoch < steps_per_epoch:
-                write(["checkpoint.pt"])
+    def train_epoch(
+        self,
+        loader: DataLoader,
+        loss_fn: LossFunction,
+        steps_per_epoch: int,
+        progress: bool,
+        callback: Callable[[StepInfo], None] | None,
+    ) -> None:
+        """Optimiser steps until the epoch ends or ``max_steps`` is reached."""
+        config, position = self.config, self.position
+        bar = tqdm(
+            total=steps_per_epoch,
+            initial=position.step_in_epoch,
+            desc=f"epoch {position.epoch + 1}/{config.epochs}",
+            disable=not (progress and self.context.is_main),
+            leave=False,
+        )
+        for batch in loader:
+            if position.step_in_epoch >= steps_per_epoch:
                 break
-
-            epoch_loss = loss_sum / max(loss_count, 1)  # already a mean over ranks
-            row = {"epoch": epoch, "step": global_step, "split": "train", "epoch_loss": epoch_loss}
-            logger.log(row)
-            names = ["checkpoint.pt", "last.pt"]
-            if evaluate_fn is not None and (
-                (epoch + 1) % config.validate_every == 0 or epoch + 1 == config.epochs
-            ):
-                validation = broadcast_object(
-                    _evaluate(model, evaluate_fn, val_dataset) if context.is_main else None,
-                    context,
+            if config.max_steps is not None and position.global_step >= config.max_steps:
+                position.stopped_early = True  # resumed a run that had already reached max_steps
+                break
+            loss, mean_loss, values = self.step(loss_fn, _to_device(batch, self.context.device))
+            bar.update(1)
+            if position.global_step % config.log_every == 0:
+                self.log_step(mean_loss, values)
+                bar.set_postfix(loss=f"{mean_loss:.4g}")
+            if position.global_step % config.checkpoint_every == 0:
+                self.write(["checkpoint.pt"])
+            if callback is not None:
+                callback(
+                    StepInfo(
+                        position.epoch,
+                        position.step_in_epoch,
+                        position.global_step,
+                        loss.detach(),
+                        values,
+                    )
                 )
-                logger.log({"epoch": epoch, "step": global_step, "split": "val", **validation})
-                monitored = _monitored(validation, config.monitor)
-                if monitored is not None and (best_metric is None or monitored < best_metric):
-                    best_metric, best_epoch = monitored, epoch
-                    names.append("best.pt")
-            epoch += 1
-            step_in_epoch = 0
-            loss_sum, loss_count = 0.0, 0
-            write(names)
-    finally:
-        logger.close()
+            if config.max_steps is not None and position.global_step >= config.max_steps:
+                position.stopped_early = True
+                break
+        bar.close()
 
-    return TrainResult(
-        model=model,
-        log=list(logger.rows),
-        global_step=global_step,
-        epochs_completed=epoch,
-        best_metric=best_metric,
-        best_epoch=best_epoch,
-        output_dir=output_dir,
-        stopped_early=stopped_early,
-        validation=validation,
-    )
+    def step(self, loss_fn: LossFunction, batch: dict[str, Any]):
+        """One optimiser step at the scheduled learning rate: ``(loss, its mean over ranks,
+        logged values)``."""
+        config, position, optimizer = self.config, self.position, self.optimizer
+        factor = config.lr_gamma ** sum(m <= position.global_step for m in config.lr_milestones)
+        for group in optimizer.param_groups:
+            group["lr"] = group["initial_lr"] * factor
+        optimizer.zero_grad(set_to_none=True)
+        loss, values = _split_loss(loss_fn(self.wrapped, batch))
+        # The mean over ranks: every rank sees the same value, so all stop together.
+        mean_loss = float(all_reduce_mean(loss.to(torch.float64), self.context))
+        if not math.isfinite(mean_loss):
+            raise FloatingPointError(
+                f"loss is {mean_loss} at epoch {position.epoch}, step {position.step_in_epoch}; "
+                "lower learning_rate or set gradient_clip"
+            )
+        loss.backward()
+        if config.gradient_clip is not None:
+            torch.nn.utils.clip_grad_norm_(self.model.parameters(), config.gradient_clip)
+        optimizer.step()
+        position.step_in_epoch += 1
+        position.global_step += 1
+        position.loss_sum += mean_loss
+        position.loss_count += 1
+        return loss, mean_loss, values
+
+    def log_step(self, mean_loss: float, values: dict[str, Any]) -> None:
+        # Loss and logged values are averaged over ranks, so every rank logs the same.
+        position = self.position
+        value_names = list(values)
+        logged = torch.tensor(
+            [_as_float(values[name]) for name in value_names], dtype=torch.float64
+        )
+        if value_names:
+            logged = all_reduce_mean(logged.to(self.context.device), self.context)
+        row = {
+            "epoch": position.epoch,
+            "step": position.global_step,
+            "split": "train",
+            "loss": mean_loss,
+        }
+        row["learning_rate"] = self.optimizer.param_groups[0]["lr"]
+        row.update(dict(zip(value_names, logged.tolist(), strict=True)))
+        self.logger.log(row)
+
+    def end_epoch(self, evaluate_fn: EvaluateFunction | None, val_dataset: Any) -> None:
+        """The epoch's mean loss, its validation when due (``best.pt`` when it is the best so
+        far), and the epoch-end checkpoints."""
+        config, position, context = self.config, self.position, self.context
+        epoch_loss = position.loss_sum / max(position.loss_count, 1)  # already a mean over ranks
+        self.logger.log(
+            {
+                "epoch": position.epoch,
+                "step": position.global_step,
+                "split": "train",
+                "epoch_loss": epoch_loss,
+            }
+        )
+        names = ["checkpoint.pt", "last.pt"]
+        if evaluate_fn is not None and (
+            (position.epoch + 1) % config.validate_every == 0 or position.epoch + 1 == config.epochs
+        ):
+            validation = broadcast_object(
+                _evaluate(self.model, evaluate_fn, val_dataset) if context.is_main else None,
+                context,
+            )
+            position.validation = validation
+            self.logger.log(
+                {
+                    "epoch": position.epoch,
+                    "step": position.global_step,
+                    "split": "val",
+                    **validation,
+                }
+            )
+            monitored = _monitored(validation, config.monitor)
+            if monitored is not None and (
+                position.best_metric is None or monitored < position.best_metric
+            ):
+                position.best_metric, position.best_epoch = monitored, position.epoch
+                names.append("best.pt")
+        position.epoch += 1
+        position.step_in_epoch = 0
+        position.loss_sum, position.loss_count = 0.0, 0
+        self.write(names)
 
 
 def _initial_state(
