@@ -24,6 +24,7 @@ from torch import nn
 
 from crfstereo.checks import SizeLimit, check_pair, minimum_image_size
 from crfstereo.errors import InputError
+from crfstereo.runtime.timing import stage
 from crfstereo.stages import (
     CensusCostStage,
     CostVolume,
@@ -34,7 +35,6 @@ from crfstereo.stages import (
     needs_crf_marginals,
     needs_crf_volumes,
 )
-from crfstereo.timing import stage
 
 __all__ = [
     "CostVolume",
@@ -95,7 +95,7 @@ class StereoPipeline(nn.Module):
     def forward(self, left: torch.Tensor, right: torch.Tensor, max_disparity: int) -> torch.Tensor:
         """``(B, 3, H, W)`` pair in ``[0, 1]`` -> ``(B, 1, H, W)`` left-referenced disparity.
 
-        Each part runs as a :func:`crfstereo.timing.stage` (``"cost"``, the regularizer's
+        Each part runs as a :func:`crfstereo.runtime.timing.stage` (``"cost"``, the regularizer's
         ``stage_name`` or ``"regularizer"``, ``"readout"``): ``crfstereo bench pipeline``
         reads the times.
         """

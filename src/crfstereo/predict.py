@@ -20,11 +20,11 @@ import numpy as np
 import torch
 
 from crfstereo.depth import write_depth_and_points
-from crfstereo.devices import resolve_device
 from crfstereo.errors import InputError
 from crfstereo.io.calibration import StereoCalibration, check_calibration
 from crfstereo.pipeline import StereoPipeline, build_pipeline, check_pair, minimum_image_size
-from crfstereo.sharding import Shard, parse_shard, resolve_shard, shard_from_environment
+from crfstereo.runtime.devices import resolve_device
+from crfstereo.runtime.sharding import Shard, parse_shard, resolve_shard, shard_from_environment
 
 __all__ = [
     "BatchReport",
@@ -60,7 +60,7 @@ class PredictConfig:
         preset: SGM / post-processing parameter set; ``None`` = the pipeline's default.
         post: MC-CNN post-processing on (default) or off.
         device: ``"auto"`` (CUDA when available, else CPU; also ``None``), ``"cpu"``,
-            ``"cuda"``, ``"cuda:N"``, ``"mps"`` (:func:`crfstereo.devices.resolve_device`).
+            ``"cuda"``, ``"cuda:N"``, ``"mps"`` (:func:`crfstereo.runtime.devices.resolve_device`).
     """
 
     pipeline: str = "sgm"

@@ -19,7 +19,7 @@ from crfstereo.cost.classical import census_cost
 from crfstereo.crf.mean_field import cost_from_logits
 from crfstereo.postprocess.subpixel import subpixel_enhancement
 from crfstereo.readout import SUBPIXEL_METHODS, refine_subpixel, winner_take_all
-from crfstereo.timing import stage
+from crfstereo.runtime.timing import stage
 
 # The preset whose SGM penalties WinnerTakeAll's "sgm-window" read-out uses by default.
 DEFAULT_SGM_PRESET = "kitti2015-fast"

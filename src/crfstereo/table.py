@@ -120,7 +120,7 @@ def run_table(
     """
     from tqdm.auto import tqdm
 
-    from crfstereo.devices import resolve_device
+    from crfstereo.runtime.devices import resolve_device
 
     device = resolve_device(device)  # an unusable --device fails before any network loads
     rows = _select_rows(pipelines)

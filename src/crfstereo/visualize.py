@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from crfstereo._arrays import as_image_array
 from crfstereo.errors import InputError
+from crfstereo.metrics import as_image_array
 
 __all__ = [
     "ERROR_BUCKET_EDGES",

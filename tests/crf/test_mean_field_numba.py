@@ -278,7 +278,7 @@ def test_cost_from_logits_fused_equals_the_composite(monkeypatch, dtype, output)
 
 def test_fused_inference_marks_its_stages(crop):
     # crfstereo bench pipeline's breakdown of the CRF stage
-    from crfstereo.timing import record_stages, stage
+    from crfstereo.runtime.timing import record_stages, stage
 
     unary, image, _, _ = _inputs(crop, labels=9, batch=1, dtype=torch.float32)
     with torch.inference_mode(), record_stages() as times, stage("crf"):

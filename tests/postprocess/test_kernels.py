@@ -43,7 +43,7 @@ def test_winner_take_all_numba_equals_torch(layout, masked):
 
 
 def test_winner_take_all_kernels_agree_on_ties_nan_and_unmatched_first_labels():
-    from crfstereo._readout_numba import winner_take_all_kernel, winner_take_all_rows
+    from crfstereo.readout._numba import winner_take_all_kernel, winner_take_all_rows
 
     cost, _, mask, _ = _views(B=1, D=9, H=5, W=37, seed=3)
     cost[:, 4] = cost[:, 1]  # ties

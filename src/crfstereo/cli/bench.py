@@ -50,7 +50,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             engine=args.engine,
         )
     else:
-        from crfstereo.benchmarking import benchmark_pipeline
+        from crfstereo.runtime.benchmarking import benchmark_pipeline
 
         result = benchmark_pipeline(
             args.pipeline,

@@ -72,7 +72,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 def _cmd_table(args: argparse.Namespace) -> int:
     from crfstereo.data import build_dataset
-    from crfstereo.devices import resolve_device
+    from crfstereo.runtime.devices import resolve_device
     from crfstereo.table import run_table
 
     resolve_device(args.device)  # fail on an unusable --device before reading the dataset

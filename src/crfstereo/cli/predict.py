@@ -118,8 +118,8 @@ def _predict_dataset(args: argparse.Namespace, config) -> int:
     import signal
 
     from crfstereo.data import build_dataset
-    from crfstereo.devices import resolve_device
     from crfstereo.predict import parse_shard, predict_dataset
+    from crfstereo.runtime.devices import resolve_device
 
     single = given(
         ("LEFT", args.left),

@@ -146,7 +146,7 @@ def _cmd_train_dispnet(args: argparse.Namespace) -> int:
 def _cmd_train_mccnn(args: argparse.Namespace) -> int:
     from crfstereo.cost.mccnn import MCCNNConfig
     from crfstereo.cost.patch_training import PatchTrainingConfig, train_mccnn
-    from crfstereo.devices import resolve_device
+    from crfstereo.runtime.devices import resolve_device
 
     config = PatchTrainingConfig(
         network=MCCNNConfig(num_layers=args.layers),
@@ -172,7 +172,7 @@ def _cmd_train_mccnn(args: argparse.Namespace) -> int:
 
 def _cmd_pseudo_label(args: argparse.Namespace) -> int:
     from crfstereo.data import build_dataset
-    from crfstereo.devices import resolve_device
+    from crfstereo.runtime.devices import resolve_device
     from crfstereo.training.pseudo_labels import PseudoLabelConfig, pseudo_label_dataset
 
     config = PseudoLabelConfig(

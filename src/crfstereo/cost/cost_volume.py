@@ -418,7 +418,7 @@ class MCCNNCost(nn.Module):
         label-major unary costs the fused softmax a gather per pass; ``.contiguous()`` gives
         NCHW memory where that is needed).
         """
-        from crfstereo._engine import resolve_engine
+        from crfstereo.runtime._engine import resolve_engine
 
         left_features, right_features = self.network(left), self.network(right)
         if resolve_engine(engine, left_features, right_features, what="MCCNNCost") == "torch":

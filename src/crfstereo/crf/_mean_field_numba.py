@@ -51,7 +51,7 @@ from crfstereo.crf._softmax_numba import (
     marginal_volumes,
     toeplitz_band,
 )
-from crfstereo.timing import stage
+from crfstereo.runtime.timing import stage
 
 __all__ = [
     "MAX_BAND",

@@ -60,7 +60,7 @@ from crfstereo.crf.messages import (
 from crfstereo.crf.permutohedral import resolve_lattice_engine
 from crfstereo.errors import InputError
 from crfstereo.runtime import LATTICE_BUFFER_CHOICES
-from crfstereo.timing import stage
+from crfstereo.runtime.timing import stage
 
 __all__ = [
     "NORMALIZATIONS",

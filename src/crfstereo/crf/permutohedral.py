@@ -41,9 +41,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from crfstereo._engine import ENGINES
 from crfstereo.crf._checks import check_filter_values
 from crfstereo.errors import InputError
+from crfstereo.runtime._engine import ENGINES
 
 __all__ = [
     "ENGINES",
@@ -60,7 +60,7 @@ _warned_no_numba = False
 def resolve_lattice_engine(engine: str, device: torch.device, value_dtype: torch.dtype) -> str:
     """The engine that runs a lattice: ``"numba"`` (compiled CPU kernels) or ``"torch"``.
 
-    Unlike the other operators' :func:`crfstereo._engine.resolve_engine`, gradients do not
+    Unlike the other operators' :func:`crfstereo.runtime._engine.resolve_engine`, gradients do not
     matter: the Numba lattice has its exact adjoint behind a ``torch.autograd.Function``.
 
     ``"auto"`` takes Numba on the CPU when it imports and the buffers are float32, float64,

@@ -20,8 +20,8 @@ from crfstereo.postprocess.presets import PostProcessingPreset, get_preset
 from crfstereo.postprocess.smoothing import median_filter, thresholded_gaussian_filter
 from crfstereo.postprocess.subpixel import subpixel_enhancement
 from crfstereo.readout import winner_take_all
+from crfstereo.runtime.timing import stage
 from crfstereo.sgm import semi_global_matching
-from crfstereo.timing import stage
 
 __all__ = ["MCCNNStereoResult", "mccnn_stereo_method"]
 

@@ -6,9 +6,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from crfstereo._engine import resolve_engine
 from crfstereo.errors import InputError
 from crfstereo.postprocess.lr_check import MATCH, MISMATCH, OCCLUSION
+from crfstereo.runtime._engine import resolve_engine
 
 __all__ = ["fill_occlusions", "fill_mismatches", "MISMATCH_DIRECTIONS"]
 

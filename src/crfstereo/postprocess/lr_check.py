@@ -10,8 +10,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from crfstereo._engine import resolve_engine
 from crfstereo.errors import InputError
+from crfstereo.runtime._engine import resolve_engine
 
 __all__ = ["MATCH", "OCCLUSION", "MISMATCH", "left_right_check"]
 

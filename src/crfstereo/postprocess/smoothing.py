@@ -8,8 +8,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from crfstereo._engine import resolve_engine
 from crfstereo.errors import InputError
+from crfstereo.runtime._engine import resolve_engine
 
 __all__ = ["median_filter", "thresholded_gaussian_filter", "gaussian_window"]
 

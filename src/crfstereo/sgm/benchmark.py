@@ -141,7 +141,7 @@ def benchmark_sgm(
         engine: our scan's engine (``"auto"``: numba on CPU). With the numba engine the torch
             scan's result is compared too (untimed).
         competing_processes: CPU-bound busy-loop processes running beside the timed runs
-            (:func:`crfstereo.benchmarking.competing_load`).
+            (:func:`crfstereo.runtime.benchmarking.competing_load`).
         seed: volume seed.
 
     Returns:
@@ -149,8 +149,8 @@ def benchmark_sgm(
         ``versions``, ``libsgm`` (``seconds``, ``max_abs_diff``, ``wta_agreement``),
         ``ratio_to_libsgm`` (ours / libsgm), ...
     """
-    from crfstereo.benchmarking import competing_load, environment
     from crfstereo.runtime import num_threads as runtime_threads
+    from crfstereo.runtime.benchmarking import competing_load, environment
 
     cost = _volume(height, width, num_disparities, seed)
     grey = (torch.randn(1, 1, height, width), torch.randn(1, 1, height, width))

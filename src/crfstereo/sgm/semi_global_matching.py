@@ -34,8 +34,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from crfstereo._engine import resolve_engine
 from crfstereo.errors import InputError
+from crfstereo.runtime._engine import resolve_engine
 
 __all__ = [
     "ConstantPenalties",

@@ -312,8 +312,8 @@ def pseudo_label_dataset(
 
     from crfstereo.data.iteration import PAIR_ERRORS, PairFailure, describe_error, load_sample
     from crfstereo.data.iteration import sample_names as names_of
-    from crfstereo.devices import resolve_device
     from crfstereo.predict import _output_folder
+    from crfstereo.runtime.devices import resolve_device
 
     started = time.perf_counter()
     names = names_of(dataset)

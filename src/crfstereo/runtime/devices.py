@@ -5,7 +5,7 @@ machine, or raises :class:`~crfstereo.errors.InputError` naming the devices that
 without CUDA would otherwise fail deep inside with an assertion).
 
 Example:
-    >>> from crfstereo.devices import resolve_device
+    >>> from crfstereo.runtime.devices import resolve_device
     >>> resolve_device("cpu")
     device(type='cpu')
 """

@@ -1,122 +1,16 @@
-"""Disparity read-out from a cost volume or label scores, honouring the match mask.
-
-Integer read-out: :func:`winner_take_all` (lowest cost) and :func:`argmax_disparity` (highest
-score). Sub-pixel refinement of an integer map, :func:`refine_subpixel`, by one of
-:data:`SUBPIXEL_METHODS`:
-
-- ``"parabola"``: MC-CNN's rule, :func:`crfstereo.postprocess.subpixel_enhancement`, on the volume
-  the read-out sees (``-log Q`` after the dense CRF, SGM's aggregated ``-Q`` in MC-CNN–CRF–SGM);
-- ``"cost-parabola"``: the same parabola on the *matching cost before regularisation* (MC-CNN's
-  ``-dot``) at the integer the regulariser chose: the prior picks the label, the data refine it;
-- ``"expectation"``: the mean of the CRF marginals ``Q`` over the labels ``d - k .. d + k``
-  around the integer ``d`` (a soft-argmax restricted to a window, :func:`local_expectation`);
-- ``"q-parabola"``: the parabola on ``-Q`` itself;
-- ``"sgm-window"``: the lowest label of MC-CNN's SGM-aggregated matching cost within
-  ``d - k .. d + k`` (:func:`window_argmin`), then the parabola on that aggregated cost: the CRF
-  picks the neighbourhood, SGM's aggregation of the data picks the label and its fraction (one
-  more SGM pass, left view only);
-- ``"none"``: the integer map.
-
-A parabola on the CRF's logits equals the parabola on ``-log Q`` (``log Q`` is the logits minus a
-per-pixel constant, and the fit ignores constants), so it is not a separate method.
-
-See ``docs/conventions.md``: volumes are ``(B, D, H, W)``, label ``d`` is disparity ``d`` pixels,
-``match_mask`` (bool, broadcastable, True = a match exists) marks the entries that may be chosen.
-"""
+"""Sub-pixel refinement of an integer disparity map by one of :data:`SUBPIXEL_METHODS`
+(:func:`refine_subpixel`; the methods are described in :mod:`crfstereo.readout`)."""
 
 from __future__ import annotations
 
-import numpy as np
 import torch
 
-from crfstereo._engine import resolve_engine
 from crfstereo.errors import InputError
+from crfstereo.readout.winner_take_all import check_volume
 
-__all__ = [
-    "SUBPIXEL_METHODS",
-    "argmax_disparity",
-    "check_volume",
-    "local_expectation",
-    "refine_subpixel",
-    "window_argmin",
-    "winner_take_all",
-]
+__all__ = ["SUBPIXEL_METHODS", "local_expectation", "refine_subpixel", "window_argmin"]
 
 SUBPIXEL_METHODS = ("parabola", "cost-parabola", "expectation", "q-parabola", "sgm-window", "none")
-
-
-def check_volume(volume: torch.Tensor, match_mask: torch.Tensor | None, *, what: str) -> None:
-    """Raise :class:`InputError` unless ``volume`` is ``(B, D, H, W)`` and the mask broadcasts."""
-    if volume.dim() != 4:
-        raise InputError(f"expected {what} of shape (B, D, H, W), got {tuple(volume.shape)}")
-    if match_mask is not None:
-        if match_mask.dtype != torch.bool:
-            raise InputError(f"expected a bool match_mask, got {match_mask.dtype}")
-        try:
-            torch.broadcast_shapes(match_mask.shape, volume.shape)
-        except RuntimeError as error:
-            raise InputError(
-                f"match_mask of shape {tuple(match_mask.shape)} does not broadcast to {what} of "
-                f"shape {tuple(volume.shape)}"
-            ) from error
-
-
-def _masked(volume: torch.Tensor, match_mask: torch.Tensor | None, fill: float) -> torch.Tensor:
-    if match_mask is None:
-        return volume
-    return volume.masked_fill(~match_mask, fill)
-
-
-def winner_take_all(
-    cost: torch.Tensor, match_mask: torch.Tensor | None = None, *, engine: str = "auto"
-) -> torch.Tensor:
-    """Integer disparity of the lowest **cost** over the labels that have a match.
-
-    Args:
-        cost: ``(B, D, H, W)`` cost volume (lower is better).
-        match_mask: bool, broadcastable to ``cost``; entries without a match are never chosen.
-            Label 0 always has a match, so every pixel gets a disparity.
-        engine: ``"numba"`` (compiled, CPU, reads any layout in place), ``"torch"`` (the
-            reference: ``argmin`` of the masked volume, any device) or ``"auto"`` (numba on CPU
-            without gradients when it imports). Ties go to the first label in both.
-
-    Returns:
-        ``(B, 1, H, W)`` float disparity in pixels (integer values).
-
-    Example:
-        >>> cost = torch.rand(1, 8, 4, 5)
-        >>> winner_take_all(cost).shape
-        torch.Size([1, 1, 4, 5])
-    """
-    check_volume(cost, match_mask, what="cost")
-    if resolve_engine(engine, cost, what="winner_take_all") == "numba":
-        from crfstereo._readout_numba import winner_take_all_kernel, winner_take_all_rows
-        from crfstereo.runtime import numba_threads
-
-        B, D, H, W = cost.shape
-        out = torch.empty((B, 1, H, W), dtype=cost.dtype)
-        mask = (
-            match_mask.expand(B, D, H, W).numpy()
-            if match_mask is not None
-            else np.ones((1, 1, 1, 1), np.bool_)
-        )
-        numba_threads()
-        # rows of x contiguous (label-major): a pass per label along each row; else (SGM's
-        # disparity-last buffer) each pixel's labels in one pass
-        rows = cost.stride(3) == 1 < cost.stride(1)
-        kernel = winner_take_all_rows if rows else winner_take_all_kernel
-        kernel(cost.detach().numpy(), mask, match_mask is not None, out[:, 0].numpy())
-        return out
-    masked = _masked(cost, match_mask, float("inf"))
-    return masked.argmin(dim=1, keepdim=True).to(cost.dtype)
-
-
-def argmax_disparity(score: torch.Tensor, match_mask: torch.Tensor | None = None) -> torch.Tensor:
-    """Integer disparity of the highest **score** (e.g. CRF marginals ``Q``); see
-    :func:`winner_take_all` for shapes."""
-    check_volume(score, match_mask, what="score")
-    masked = _masked(score, match_mask, float("-inf"))
-    return masked.argmax(dim=1, keepdim=True).to(score.dtype)
 
 
 def local_expectation(

@@ -3,7 +3,7 @@
 import pytest
 
 from crfstereo.errors import InputError
-from crfstereo.sharding import Shard, parse_shard, resolve_shard, shard_from_environment
+from crfstereo.runtime.sharding import Shard, parse_shard, resolve_shard, shard_from_environment
 
 
 @pytest.mark.parametrize(

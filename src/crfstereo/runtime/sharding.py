@@ -6,7 +6,7 @@ Shard ``I`` of ``N`` takes the pairs at positions ``I, I + N, ...`` of the name-
 group is needed, since the shards never exchange anything.
 
 Example:
-    >>> from crfstereo.sharding import Shard
+    >>> from crfstereo.runtime.sharding import Shard
     >>> Shard(1, 3).select(["c", "a", "e", "b", "d"])
     ['b', 'e']
 """

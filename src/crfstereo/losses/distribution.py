@@ -217,11 +217,11 @@ def disparity_distribution_loss(
 class _FusedDistributionLoss(torch.autograd.Function):
     """``(rows (M, D) logits, pixels, lower, upper, fraction, alpha) -> loss``: CE / PL plus
     ``alpha * H(Q)``, averaged over the ``pixels`` rows, by the Numba kernels of
-    :mod:`crfstereo._losses_numba` (one pass forward, one backward)."""
+    :mod:`crfstereo.losses._numba` (one pass forward, one backward)."""
 
     @staticmethod
     def forward(ctx, rows, pixels, lower, upper, fraction, entropy_weight):  # type: ignore[override]
-        from crfstereo import _losses_numba as kernels
+        from crfstereo.losses import _numba as kernels
         from crfstereo.runtime import numba_threads
 
         numba_threads()
@@ -239,7 +239,7 @@ class _FusedDistributionLoss(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad_loss):  # type: ignore[override]
-        from crfstereo import _losses_numba as kernels
+        from crfstereo.losses import _numba as kernels
         from crfstereo.runtime import numba_threads
 
         numba_threads()

@@ -4,8 +4,8 @@ import pytest
 import torch
 
 from crfstereo.cli import main
-from crfstereo.devices import available_devices, resolve_device
 from crfstereo.errors import InputError
+from crfstereo.runtime.devices import available_devices, resolve_device
 
 
 def test_auto_and_none_pick_cuda_when_available_else_cpu():

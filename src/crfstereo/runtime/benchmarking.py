@@ -109,7 +109,7 @@ def environment(competing_processes: int = 0) -> dict[str, Any]:
 
 def summarize_stages(stages: dict[str, float], total: float) -> dict[str, float]:
     """``cost``, ``crf``, ``sgm``, ``postprocessing``, ``other`` and ``total`` seconds from the
-    stage paths of :mod:`crfstereo.timing`.
+    stage paths of :mod:`crfstereo.runtime.timing`.
 
     ``crf`` and ``sgm`` add up every stage of that name wherever it ran; ``postprocessing`` is
     the read-out stage without the SGM and CRF inside it; ``other`` is what no part claimed
@@ -189,7 +189,7 @@ def benchmark_pipeline(
     from crfstereo.io import read_image
     from crfstereo.pipeline import build_pipeline
     from crfstereo.predict import array_to_batch, predict_disparity
-    from crfstereo.timing import record_stages
+    from crfstereo.runtime.timing import record_stages
 
     if repeats < 1:
         raise ValueError(f"expected repeats >= 1, got {repeats}")

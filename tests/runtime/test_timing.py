@@ -8,10 +8,10 @@ import time
 import pytest
 import torch
 
-from crfstereo.benchmarking import competing_load, summarize_stages
 from crfstereo.pipeline import StereoPipeline
+from crfstereo.runtime.benchmarking import competing_load, summarize_stages
+from crfstereo.runtime.timing import record_stages, stage
 from crfstereo.stages import CensusCostStage, WinnerTakeAll
-from crfstereo.timing import record_stages, stage
 
 
 def test_stages_nest_and_add_up():
