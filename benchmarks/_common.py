@@ -14,8 +14,8 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-from crfstereo.benchmarking import status_kib  # noqa: F401  (used by the scripts)
 from crfstereo.runtime import huge_pages_status
+from crfstereo.runtime.benchmarking import status_kib  # noqa: F401  (used by the scripts)
 
 
 def memory_record(rss_before_kib: int | None, peak_kib: int | None) -> dict:

@@ -26,8 +26,8 @@ def _worker(args: argparse.Namespace) -> dict:
     import torch
 
     from crfstereo import runtime
-    from crfstereo._readout_numba import winner_take_all_kernel, winner_take_all_rows
     from crfstereo.readout import winner_take_all
+    from crfstereo.readout._numba import winner_take_all_kernel, winner_take_all_rows
 
     runtime.set_num_threads(None)
     runtime.numba_threads()
