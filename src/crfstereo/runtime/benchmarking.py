@@ -77,8 +77,30 @@ def _reset_peak_rss() -> bool:
     return True
 
 
+def cpu_description() -> dict[str, Any]:
+    """The CPU's model name and instruction-set flags (``/proc/cpuinfo``; ``None`` elsewhere):
+    the same step took 2.5 s on a machine with AVX-512 and 6.1 s on one without, so every
+    benchmark JSON records them."""
+    model = flags = None
+    try:
+        with open("/proc/cpuinfo") as info:
+            for line in info:
+                key, _, value = line.partition(":")
+                key = key.strip()
+                if key == "model name" and model is None:
+                    model = value.strip()
+                elif key in ("flags", "Features") and flags is None:
+                    flags = value.split()
+                if model is not None and flags is not None:
+                    break
+    except OSError:
+        pass
+    return {"cpu_model": model, "cpu_flags": flags}
+
+
 def environment(competing_processes: int = 0) -> dict[str, Any]:
-    """Threads, versions, machine and load average, for every benchmark JSON."""
+    """Threads, versions, machine (CPU model and flags) and load average, for every benchmark
+    JSON."""
     import numpy as np
     import torch
 
@@ -98,6 +120,7 @@ def environment(competing_processes: int = 0) -> dict[str, Any]:
         "processor": platform.processor() or platform.machine(),
         "huge_pages": runtime.huge_pages_status(),
         "lattice_buffers": runtime.lattice_buffers(),
+        **cpu_description(),
     }
     if runtime.numba_available():
         import numba
