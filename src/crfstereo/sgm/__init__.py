@@ -5,20 +5,5 @@ See ``docs/sgm.md`` for the recursion, the penalty rules and the measured agreem
 original MC-CNN program and CNES libsgm; ``docs/conventions.md`` for layouts and masks.
 """
 
-from crfstereo.sgm.semi_global_matching import (
-    EIGHT_DIRECTIONS,
-    MCCNN_DIRECTIONS,
-    ConstantPenalties,
-    MCCNNPenalties,
-    SemiGlobalMatching,
-    semi_global_matching,
-)
-
-__all__ = [
-    "ConstantPenalties",
-    "MCCNNPenalties",
-    "MCCNN_DIRECTIONS",
-    "EIGHT_DIRECTIONS",
-    "semi_global_matching",
-    "SemiGlobalMatching",
-]
+from crfstereo.sgm.semi_global_matching import *  # noqa: F403
+from crfstereo.sgm.semi_global_matching import __all__ as __all__

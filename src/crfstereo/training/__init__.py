@@ -3,14 +3,8 @@
 See ``docs/training.md``.
 """
 
-from crfstereo.training.checkpoint import (
-    capture_rng_state,
-    copy_checkpoint,
-    load_checkpoint,
-    restore_rng_state,
-    save_checkpoint,
-    unwrap_model,
-)
+from crfstereo.training import checkpoint as _checkpoint
+from crfstereo.training.checkpoint import *  # noqa: F403
 from crfstereo.training.distributed import (
     DistributedContext,
     ResumableDistributedSampler,
@@ -37,14 +31,9 @@ __all__ = [
     "TrainResult",
     "TrainingLogger",
     "build_optimizer",
-    "capture_rng_state",
     "cleanup_distributed",
-    "copy_checkpoint",
     "init_distributed",
-    "load_checkpoint",
-    "restore_rng_state",
-    "save_checkpoint",
     "train",
-    "unwrap_model",
     "wrap_model",
 ]
+__all__ += _checkpoint.__all__
