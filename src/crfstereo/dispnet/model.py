@@ -21,14 +21,13 @@ that fed ``(image - mean) / 255`` from 8-bit inputs).
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
-from typing import Any
 
 import torch
 from torch import nn
 from torch.nn import functional
 
+from crfstereo._config import JSONConfig
 from crfstereo.dispnet.correlation import correlation_1d
 from crfstereo.errors import InputError
 
@@ -39,7 +38,7 @@ PREDICTION_SCALES = (2, 4, 8, 16, 32, 64)
 
 
 @dataclass(frozen=True)
-class DispNetConfig:
+class DispNetConfig(JSONConfig):
     """Hyper-parameters of :class:`DispNetCorr1D` (saved with its checkpoints).
 
     Attributes:
@@ -67,20 +66,6 @@ class DispNetConfig:
             raise InputError(f"expected width_multiplier > 0, got {self.width_multiplier!r}")
         if len(self.input_mean) != 3:
             raise InputError(f"expected 3 RGB input_mean values, got {self.input_mean!r}")
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, values: dict[str, Any]) -> DispNetConfig:
-        known = {item.name for item in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise InputError(
-                f"expected DispNetConfig fields, got unknown {unknown}; fix by removing them "
-                f"(valid: {', '.join(sorted(known))})"
-            )
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
 
 
 @dataclass

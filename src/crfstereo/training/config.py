@@ -3,13 +3,13 @@ optimiser they name (:func:`build_optimizer`); :mod:`crfstereo.training.loop` ru
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
 import torch
 
+from crfstereo._config import JSONConfig
 from crfstereo.errors import InputError
 
 __all__ = ["OPTIMIZERS", "TrainConfig", "build_optimizer"]
@@ -33,7 +33,7 @@ _RESUMABLE_CHANGES = frozenset(
 
 
 @dataclass(frozen=True)
-class TrainConfig:
+class TrainConfig(JSONConfig):
     """Everything the loop needs; saved inside every checkpoint.
 
     Attributes:
@@ -106,24 +106,6 @@ class TrainConfig:
             raise InputError(f"expected a positive learning_rate, got {self.learning_rate!r}")
         if self.max_steps is not None and self.max_steps < 1:
             raise InputError(f"expected max_steps >= 1 or None, got {self.max_steps!r}")
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, values: dict[str, Any]) -> TrainConfig:
-        """Inverse of :meth:`to_dict` (lists become tuples); unknown keys are an error."""
-        known = {item.name for item in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise InputError(
-                f"expected TrainConfig fields, got unknown {unknown}; fix by removing them "
-                f"(valid: {', '.join(sorted(known))})"
-            )
-        converted = {
-            key: tuple(value) if isinstance(value, list) else value for key, value in values.items()
-        }
-        return cls(**converted)
 
 
 def build_optimizer(parameters: Iterable[Any], config: TrainConfig) -> torch.optim.Optimizer:
