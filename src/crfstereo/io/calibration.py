@@ -172,15 +172,18 @@ def _number(entries: dict[str, str], key: str, path: Path, unit: str) -> float:
 _MATRIX = re.compile(r"^\[(.*)\]$")
 
 
+def _numbers(text: str) -> list[float]:
+    """The white-space separated numbers of ``text``; none when one of them is not a number."""
+    try:
+        return [float(token) for token in text.split()]
+    except ValueError:
+        return []
+
+
 def _camera_matrix(entries: dict[str, str], key: str, path: Path) -> np.ndarray:
     text = entries.get(key)
     match = _MATRIX.match(text) if text is not None else None
-    values: list[float] = []
-    if match is not None:
-        try:
-            values = [float(token) for token in match.group(1).replace(";", " ").split()]
-        except ValueError:
-            values = []
+    values = _numbers(match.group(1).replace(";", " ")) if match is not None else []
     if len(values) != 9:
         raise InputError(
             f"expected a line '{key}=[f 0 cx; 0 f cy; 0 0 1]' (nine numbers) in the calibration "
@@ -250,10 +253,7 @@ _KITTI_KEYS = {
 
 
 def _projection(entries: dict[str, str], key: str, path: Path) -> np.ndarray:
-    try:
-        values = [float(token) for token in entries[key].split()]
-    except ValueError:
-        values = []
+    values = _numbers(entries[key])
     if len(values) != 12:
         raise InputError(
             f"expected twelve numbers (a 3 x 4 projection matrix) after '{key}:' in the KITTI "

@@ -20,9 +20,10 @@ import os
 from pathlib import Path
 
 import numpy as np
-from PIL import Image, UnidentifiedImageError
+from PIL import Image
 
 from crfstereo.errors import InputError
+from crfstereo.io.image import decode_image
 from crfstereo.io.pfm import read_pfm, write_pfm
 
 __all__ = [
@@ -57,12 +58,7 @@ def _as_map(disparity: object, path: str | os.PathLike) -> np.ndarray:
 def _open_png(path: Path) -> Image.Image:
     if not path.is_file():
         raise InputError(f"cannot read disparity file '{path}': no such file")
-    try:
-        image = Image.open(path)
-        image.load()
-    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as error:
-        raise InputError(f"cannot read disparity file '{path}' as an image: {error}") from error
-    return image
+    return decode_image(path, f"disparity file '{path}'")
 
 
 def _sixteen_bit_values(image: Image.Image, path: Path) -> np.ndarray:

@@ -27,11 +27,21 @@ def _open(path: Path) -> Image.Image:
     if not path.is_file():
         reason = "it is a directory" if path.is_dir() else "no such file"
         raise InputError(f"cannot read '{path}' as an image: {reason}")
+    return decode_image(path, f"'{path}'")
+
+
+def decode_image(path: Path, described: str) -> Image.Image:
+    """The file ``path`` opened and decoded by Pillow.
+
+    Raises:
+        InputError: ``cannot read <described> as an image: <why>`` for a file Pillow cannot
+            decode (``described`` names the file, e.g. ``disparity file 'x.png'``).
+    """
     try:
         image = Image.open(path)
         image.load()
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as error:
-        raise InputError(f"cannot read '{path}' as an image: {error}") from error
+        raise InputError(f"cannot read {described} as an image: {error}") from error
     return image
 
 
