@@ -5,12 +5,10 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import numpy as np
-
-from crfstereo.data.folder import PairDataset, PairFiles, describe_folder
-from crfstereo.data.middlebury import read_calibration
+from crfstereo.data.folder import PairDataset, PairFiles, describe_folder, read_ground_truth
+from crfstereo.data.middlebury import calibrated_ndisp, read_nonoccluded_mask
 from crfstereo.errors import InputError
-from crfstereo.io import read_image, read_middlebury_disparity
+from crfstereo.io import read_middlebury_disparity
 
 __all__ = ["ETH3D", "ETH3D_SUBSETS"]
 
@@ -28,14 +26,7 @@ def _ndisp(calib: Path) -> int:
             f"scene {calib.parent.name}; {describe_folder(calib.parent)}; it comes with the "
             "two_view_<subset> archive"
         )
-    entries = read_calibration(calib)
-    try:
-        return int(entries["ndisp"])
-    except (KeyError, ValueError) as error:
-        raise InputError(
-            f"expected a line 'ndisp=<integer>' in ETH3D calibration '{calib}', got "
-            f"{entries.get('ndisp', 'none')!r}"
-        ) from error
+    return calibrated_ndisp(calib, "ETH3D")
 
 
 class ETH3D(PairDataset):
@@ -153,11 +144,5 @@ class ETH3D(PairDataset):
         return f"ETH3D({len(self)} {self.subset} scenes from '{self.scene_root}')"
 
     def load_ground_truth(self, pair: PairFiles):
-        if pair.disparity is None:
-            return None
-        disparity, valid = read_middlebury_disparity(pair.disparity)  # inf -> not valid
-        nonoccluded = None
-        if pair.nonoccluded is not None:
-            mask = read_image(pair.nonoccluded)[:, :, 0]
-            nonoccluded = np.round(mask * 255.0) == 255
-        return disparity, valid, nonoccluded
+        # read_middlebury_disparity: inf -> not valid
+        return read_ground_truth(pair, read_middlebury_disparity, read_nonoccluded_mask)

@@ -8,7 +8,7 @@ find their files and, where the format needs it, override :meth:`PairDataset.loa
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -79,6 +79,20 @@ def find_with_suffix(folder: Path, stem: str, suffixes: Sequence[str]) -> Path |
             if candidate.is_file():
                 return candidate
     return None
+
+
+def read_ground_truth(
+    pair: PairFiles,
+    disparity_reader: Callable[[Path], tuple[np.ndarray, np.ndarray]],
+    mask_reader: Callable[[Path], np.ndarray],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None] | None:
+    """``(disparity, valid, nonoccluded or None)`` of ``pair`` (None without ground truth):
+    ``disparity_reader(path) -> (disparity, valid)``, ``mask_reader(path) -> nonoccluded``."""
+    if pair.disparity is None:
+        return None
+    disparity, valid = disparity_reader(pair.disparity)
+    nonoccluded = None if pair.nonoccluded is None else mask_reader(pair.nonoccluded)
+    return disparity, valid, nonoccluded
 
 
 def _mask_tensor(mask: np.ndarray) -> torch.Tensor:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from crfstereo.data.folder import PairDataset, PairFiles, describe_folder
+from crfstereo.data.folder import PairDataset, PairFiles, describe_folder, read_ground_truth
 from crfstereo.data.splits import kitti_split
 from crfstereo.errors import InputError
 from crfstereo.io import read_kitti_disparity
@@ -36,6 +36,10 @@ def _subset_folder(root: Path, subset: str, marker: str, dataset: str) -> Path:
         f"expected {root}/{subset}/{marker} with *_10.png for {dataset}; "
         f"{describe_folder(root)}; fix by pointing --root at the folder that holds '{subset}'"
     )
+
+
+def _valid_pixels(path: Path):
+    return read_kitti_disparity(path)[1]
 
 
 class _KITTI(PairDataset):
@@ -128,13 +132,8 @@ class _KITTI(PairDataset):
         super().__init__(pairs, prefix=prefix, split=split, split_rule=kitti_split, seed=seed)
 
     def load_ground_truth(self, pair: PairFiles):
-        if pair.disparity is None:
-            return None
-        disparity, valid = read_kitti_disparity(pair.disparity)
-        nonoccluded = None
-        if pair.nonoccluded is not None:
-            nonoccluded = read_kitti_disparity(pair.nonoccluded)[1]
-        return disparity, valid, nonoccluded
+        # the non-occluded pixels: those with a disparity in disp_noc
+        return read_ground_truth(pair, read_kitti_disparity, _valid_pixels)
 
 
 class KITTI2015(_KITTI):

@@ -8,7 +8,13 @@ from pathlib import Path
 
 import numpy as np
 
-from crfstereo.data.folder import IMAGE_SUFFIXES, PairDataset, PairFiles, describe_folder
+from crfstereo.data.folder import (
+    IMAGE_SUFFIXES,
+    PairDataset,
+    PairFiles,
+    describe_folder,
+    read_ground_truth,
+)
 from crfstereo.errors import InputError
 from crfstereo.io import read_image, read_middlebury_disparity
 
@@ -30,15 +36,21 @@ def read_calibration(path: str | os.PathLike) -> dict[str, str]:
     return entries
 
 
-def _calibrated_ndisp(path: Path) -> int:
+def calibrated_ndisp(path: Path, dataset: str = "Middlebury") -> int:
+    """The ``ndisp`` line of a Middlebury / ETH3D ``calib.txt`` (``dataset`` names it in errors)."""
     entries = read_calibration(path)
     try:
         return int(entries["ndisp"])
     except (KeyError, ValueError) as error:
         raise InputError(
-            f"expected a line 'ndisp=<integer>' in Middlebury calibration '{path}', got "
+            f"expected a line 'ndisp=<integer>' in {dataset} calibration '{path}', got "
             f"{entries.get('ndisp', 'none')!r}"
         ) from error
+
+
+def read_nonoccluded_mask(path: Path) -> np.ndarray:
+    """The non-occluded pixels of a Middlebury 2014 / ETH3D ``mask0nocc.png``: the white ones."""
+    return np.round(read_image(path)[:, :, 0] * 255.0) == 255
 
 
 def _is_2014_scene(folder: Path) -> bool:
@@ -123,7 +135,7 @@ class Middlebury2014(PairDataset):
         pairs = []
         for scene in scenes:
             calib = scene / "calib.txt"
-            ndisp = _calibrated_ndisp(calib) if calib.is_file() else None
+            ndisp = calibrated_ndisp(calib) if calib.is_file() else None
             gt = scene / "disp0GT.pfm"
             mask = scene / "mask0nocc.png"
             pairs.append(
@@ -143,14 +155,7 @@ class Middlebury2014(PairDataset):
         return f"Middlebury2014({len(self)} scenes from '{self.scene_root}')"
 
     def load_ground_truth(self, pair: PairFiles):
-        if pair.disparity is None:
-            return None
-        disparity, valid = read_middlebury_disparity(pair.disparity)
-        nonoccluded = None
-        if pair.nonoccluded is not None:
-            mask = read_image(pair.nonoccluded)[:, :, 0]
-            nonoccluded = np.round(mask * 255.0) == 255
-        return disparity, valid, nonoccluded
+        return read_ground_truth(pair, read_middlebury_disparity, read_nonoccluded_mask)
 
 
 # year -> (left names, right names, GT names, scale at the distributed size, max disparity there)
