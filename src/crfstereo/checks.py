@@ -15,7 +15,7 @@ from torch import nn
 
 from crfstereo.errors import InputError
 
-__all__ = ["SizeLimit", "check_pair", "minimum_image_size"]
+__all__ = ["SizeLimit", "check_broadcastable", "check_pair", "minimum_image_size"]
 
 
 @dataclass(frozen=True)
@@ -81,3 +81,12 @@ def check_pair(
             f"expected 0 < max-disparity < image width {width}, got {max_disparity}; pass the "
             "number of disparity labels to search (e.g. --max-disparity 128)"
         )
+
+
+def check_broadcastable(mask: torch.Tensor, shape: torch.Size, expected: str) -> None:
+    """Raise ``InputError("expected <expected> <shape>, got <mask's shape>")`` unless ``mask``
+    broadcasts to ``shape`` (e.g. ``expected="a match mask broadcastable to the cost"``)."""
+    try:
+        torch.broadcast_shapes(mask.shape, shape)
+    except RuntimeError:
+        raise InputError(f"expected {expected} {tuple(shape)}, got {tuple(mask.shape)}") from None

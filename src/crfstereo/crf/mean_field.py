@@ -36,6 +36,7 @@ import torch
 import torch.utils.checkpoint
 from torch import Tensor, nn
 
+from crfstereo.checks import check_broadcastable
 from crfstereo.crf.compatibility import (
     FullCompatibility,
     ToeplitzCompatibility,
@@ -112,13 +113,7 @@ def _check_inputs(unary: Tensor, image: Tensor, match_mask: Tensor | None) -> No
                 "expected a boolean match_mask (True = a match exists), got "
                 f"{getattr(match_mask, 'dtype', type(match_mask).__name__)}"
             )
-        try:
-            torch.broadcast_shapes(match_mask.shape, unary.shape)
-        except RuntimeError:
-            raise InputError(
-                f"expected a match_mask broadcastable to {tuple(unary.shape)}, got "
-                f"{tuple(match_mask.shape)}"
-            ) from None
+        check_broadcastable(match_mask, unary.shape, "a match_mask broadcastable to")
 
 
 def mean_field(

@@ -34,6 +34,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from crfstereo.checks import check_broadcastable
 from crfstereo.errors import InputError
 from crfstereo.runtime._engine import resolve_engine
 
@@ -162,13 +163,7 @@ def _check_inputs(
                 f"expected a bool match mask (True = a match exists), got {match_mask.dtype}; "
                 "fix by passing mask.bool()"
             )
-        try:
-            torch.broadcast_shapes(match_mask.shape, cost.shape)
-        except RuntimeError:
-            raise InputError(
-                f"expected a match mask broadcastable to the cost {tuple(cost.shape)}, got "
-                f"{tuple(match_mask.shape)}"
-            ) from None
+        check_broadcastable(match_mask, cost.shape, "a match mask broadcastable to the cost")
     if reference not in ("left", "right"):
         raise InputError(f"expected reference 'left' or 'right', got {reference!r}")
     if reduction not in ("sum", "mean"):
