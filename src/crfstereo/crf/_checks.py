@@ -21,3 +21,16 @@ def check_filter_values(values: Tensor, batch_size: int, height: int, width: int
             f"filter's features), got {(B, H, W)}; fix by building the filter from features of "
             "the same image"
         )
+
+
+def check_filter_pixels(
+    values: Tensor, batch_size: int, height: int, width: int, *, fix: str = ""
+) -> None:
+    """Raise :class:`InputError` unless ``values`` ``(B, N, C)`` holds ``batch_size`` images of
+    ``height * width`` pixels (``fix``, e.g. ``"; fix by ..."``, ends the message)."""
+    B, N, _ = values.shape
+    if (B, N) != (batch_size, height * width):
+        raise InputError(
+            f"expected values for {batch_size} image(s) of {height}x{width} pixels, got batch "
+            f"{B} with {N} pixels{fix}"
+        )

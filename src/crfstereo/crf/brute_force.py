@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from crfstereo.crf._checks import check_filter_values
+from crfstereo.crf._checks import check_filter_pixels, check_filter_values
 from crfstereo.errors import InputError
 
 __all__ = ["BruteForceGaussian", "brute_force_gaussian_filter"]
@@ -43,12 +43,8 @@ class BruteForceGaussian:
 
     def filter_pixels(self, values: Tensor) -> Tensor:
         """``(B, N, C)`` -> ``(B, N, C)``; differentiable through autograd."""
+        check_filter_pixels(values, self.batch_size, self.height, self.width)
         B, N, C = values.shape
-        if (B, N) != (self.batch_size, self.height * self.width):
-            raise InputError(
-                f"expected values for {self.batch_size} image(s) of "
-                f"{self.height * self.width} pixels, got batch {B} with {N} pixels"
-            )
         outputs = []
         for start in range(0, N, self.chunk_size):
             rows = self._points[:, start : start + self.chunk_size]  # (B, n, F)

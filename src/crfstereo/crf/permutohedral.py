@@ -41,7 +41,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from crfstereo.crf._checks import check_filter_values
+from crfstereo.crf._checks import check_filter_pixels, check_filter_values
 from crfstereo.errors import InputError
 from crfstereo.runtime._engine import ENGINES
 
@@ -618,8 +618,8 @@ class PermutohedralLattice:
 
         This is the layout mean field uses internally (labels contiguous); self included.
         """
+        self._check(values)
         B, N, C = values.shape
-        self._check(B, N, values)
         flat = values.reshape(B * N, C)  # (B, N, C) -> (B*N, C)
         if values.requires_grad:
             out = _LatticeFilterFunction.apply(flat, self)
@@ -635,13 +635,14 @@ class PermutohedralLattice:
         out = self.filter_pixels(pixels)
         return out.reshape(B, H, W, C).permute(0, 3, 1, 2).contiguous()
 
-    def _check(self, B: int, N: int, values: Tensor) -> None:
-        if (B, N) != (self.batch_size, self.height * self.width):
-            raise InputError(
-                f"expected values for {self.batch_size} image(s) of {self.height}x{self.width} "
-                f"pixels, got batch {B} with {N} pixels; fix by building the lattice from "
-                "features of the same image"
-            )
+    def _check(self, values: Tensor) -> None:
+        check_filter_pixels(
+            values,
+            self.batch_size,
+            self.height,
+            self.width,
+            fix="; fix by building the lattice from features of the same image",
+        )
         if values.device != self.device or values.dtype != self.dtype:
             raise InputError(
                 f"expected values on {self.device} with dtype {self.dtype} (those of the "

@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from crfstereo.crf._checks import check_filter_values
+from crfstereo.crf._checks import check_filter_pixels, check_filter_values
 from crfstereo.errors import InputError
 
 __all__ = ["SeparableGaussian", "separable_gaussian_filter"]
@@ -103,12 +103,8 @@ class SeparableGaussian:
 
     def filter_pixels(self, values: Tensor) -> Tensor:
         """``(B, N, C)`` -> ``(B, N, C)`` (``N = H * W``, labels contiguous)."""
+        check_filter_pixels(values, self.batch_size, self.height, self.width)
         B, N, C = values.shape
-        if (B, N) != (self.batch_size, self.height * self.width):
-            raise InputError(
-                f"expected values for {self.batch_size} image(s) of {self.height}x{self.width} "
-                f"pixels, got batch {B} with {N} pixels"
-            )
         # (B, N, C) -> (B, H, W, C) -> (B, C, H, W) in channels-last memory (no copy)
         image = values.reshape(B, self.height, self.width, C).permute(0, 3, 1, 2)
         out = self._convolve(image)
