@@ -14,6 +14,7 @@ pipelines of the CLI; :data:`PIPELINES` lists them. Layouts: ``docs/conventions.
 
 from __future__ import annotations
 
+import functools
 import json
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -256,29 +257,6 @@ DEFAULT_CRF_SUBPIXEL: dict[str, str | None] = {"crf": "sgm-window", "crf-sgm": "
 DEFAULT_SUBPIXEL_RADIUS = 1
 
 
-def _build_crf_sgm(
-    *,
-    weights: str | None = None,
-    preset: str | None = None,
-    post: bool = True,
-    subpixel: str | None = None,
-    subpixel_radius: int = DEFAULT_SUBPIXEL_RADIUS,
-):
-    weights = _crf_weights(weights)
-    subpixel = subpixel or DEFAULT_CRF_SUBPIXEL["crf-sgm"]
-    readout = MCCNNPostProcessing(
-        preset or default_preset(weights), post=post, subpixel=subpixel, radius=subpixel_radius
-    )
-    # -Q lies in MC-CNN's cost range, so the preset's SGM penalties keep their scale.
-    cost, regularizer = _crf_parts(
-        weights,
-        both_views=readout.needs_right_view,
-        output="negative_q",
-        subpixel=subpixel,
-    )
-    return StereoPipeline(cost=cost, regularizer=regularizer, readout=readout, name="crf-sgm")
-
-
 def _crf_parts(
     weights: str | None,
     *,
@@ -315,28 +293,35 @@ def _build_crf(
     post: bool = True,
     subpixel: str | None = None,
     subpixel_radius: int = DEFAULT_SUBPIXEL_RADIUS,
+    sgm: bool = False,
 ):
+    """The ``crf`` pipeline, or with ``sgm`` the ``crf-sgm`` one."""
     weights = _crf_weights(weights)
-    subpixel = subpixel or DEFAULT_CRF_SUBPIXEL["crf"]
-    if not post:
-        cost, regularizer = _crf_parts(weights, subpixel=subpixel)
-        readout = WinnerTakeAll(
-            subpixel=subpixel, radius=subpixel_radius, preset=preset or default_preset(weights)
+    subpixel = subpixel or DEFAULT_CRF_SUBPIXEL["crf-sgm" if sgm else "crf"]
+    preset = preset or default_preset(weights)
+    if sgm:
+        readout = MCCNNPostProcessing(preset, post=post, subpixel=subpixel, radius=subpixel_radius)
+        # -Q lies in MC-CNN's cost range, so the preset's SGM penalties keep their scale.
+        cost, regularizer = _crf_parts(
+            weights,
+            both_views=readout.needs_right_view,
+            output="negative_q",
+            subpixel=subpixel,
         )
+    elif not post:
+        cost, regularizer = _crf_parts(weights, subpixel=subpixel)
+        readout = WinnerTakeAll(subpixel=subpixel, radius=subpixel_radius, preset=preset)
     else:
         # MC-CNN's post-processing without SGM, on -log Q: left-right check and fills (KITTI
         # presets), the sub-pixel read-out, median, bilateral.
         readout = MCCNNPostProcessing(
-            preset or default_preset(weights),
-            post=True,
-            sgm=False,
-            subpixel=subpixel,
-            radius=subpixel_radius,
+            preset, post=True, sgm=False, subpixel=subpixel, radius=subpixel_radius
         )
         cost, regularizer = _crf_parts(
             weights, both_views=readout.needs_right_view, subpixel=subpixel
         )
-    return StereoPipeline(cost=cost, regularizer=regularizer, readout=readout, name="crf")
+    name = "crf-sgm" if sgm else "crf"
+    return StereoPipeline(cost=cost, regularizer=regularizer, readout=readout, name=name)
 
 
 def _build_opencv_sgbm(*, weights: str | None = None, preset: str | None = None, post: bool = True):
@@ -410,7 +395,7 @@ PIPELINES: dict[str, PipelineSpec] = {
         _build_sgm, "MC-CNN cost + SGM + MC-CNN post-processing (--no-post: SGM + WTA only)"
     ),
     "crf-sgm": PipelineSpec(
-        _build_crf_sgm,
+        functools.partial(_build_crf, sgm=True),
         "MC-CNN cost + dense CRF + SGM on -Q + MC-CNN post-processing, refined on MC-CNN's "
         "SGM-aggregated cost within +-1 label",
     ),
