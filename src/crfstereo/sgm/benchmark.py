@@ -231,35 +231,25 @@ def benchmark_sgm(
         x = torch.arange(width).view(1, 1, 1, width)
         d = torch.arange(num_disparities).view(1, -1, 1, 1)
         mask_left, mask_right = x - d >= 0, x + d <= width - 1
+        seconds = {}
         with torch.inference_mode():
-            start = time.perf_counter()
-            mccnn_stereo_method(
-                cost,
-                cost,
-                mask_left,
-                mask_right,
-                *grey,
-                preset="kitti2012-fast",
-                post=True,
-                num_threads=num_threads,
-            )
-            whole = time.perf_counter() - start
-            start = time.perf_counter()
-            mccnn_stereo_method(
-                cost,
-                cost,
-                mask_left,
-                mask_right,
-                *grey,
-                preset="kitti2012-fast",
-                post=False,
-                num_threads=num_threads,
-            )
-            sgm_only = time.perf_counter() - start
+            for post in (True, False):  # the whole chain, then SGM + WTA of the left view only
+                start = time.perf_counter()
+                mccnn_stereo_method(
+                    cost,
+                    cost,
+                    mask_left,
+                    mask_right,
+                    *grey,
+                    preset="kitti2012-fast",
+                    post=post,
+                    num_threads=num_threads,
+                )
+                seconds[post] = time.perf_counter() - start
         result["postprocess"] = {
             "preset": "kitti2012-fast",
-            "seconds_whole_chain": whole,
-            "seconds_sgm_wta_left_only": sgm_only,
+            "seconds_whole_chain": seconds[True],
+            "seconds_sgm_wta_left_only": seconds[False],
             "note": "whole chain = SGM (4 dirs) in both views + WTA + check + fills + subpixel "
             "+ median + thresholded Gaussian, one run",
         }
