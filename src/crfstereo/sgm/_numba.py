@@ -153,6 +153,12 @@ def scan_direction(
                 _store(scratch[n, 1 - slot], accumulator[b, y, x], mode, divisor)
 
 
+@njit(cache=True, inline="always")
+def _lesser(best, candidate):
+    """``candidate`` where it is below ``best``, else ``best`` (one compare and select)."""
+    return candidate if candidate < best else best
+
+
 @njit(cache=True, inline="always", fastmath={"nnan", "ninf", "nsz"})
 def _step(previous, current, cost, below, above, jump):
     """One step of the recursion: ``current`` from ``previous`` (each ``(D,)``), as
@@ -160,29 +166,19 @@ def _step(previous, current, cost, below, above, jump):
     D = previous.shape[0]
     minimum = _minimum(previous)
     # d = 0 and d = D - 1 have one neighbour less; the loop between has no branches.
-    best = previous[0]
-    candidate = minimum + jump[0]
-    best = candidate if candidate < best else best
+    best = _lesser(previous[0], minimum + jump[0])
     if D > 1:
-        candidate = previous[1] + above[0]
-        best = candidate if candidate < best else best
+        best = _lesser(best, previous[1] + above[0])
     current[0] = (cost[0] + best) - minimum
     for e in range(D - 2):  # d = e + 1: offsets >= 0 keep the indexing free of wraparound
-        best = previous[e + 1]
-        candidate = minimum + jump[e + 1]
-        best = candidate if candidate < best else best
-        candidate = previous[e] + below[e + 1]
-        best = candidate if candidate < best else best
-        candidate = previous[e + 2] + above[e + 1]
-        best = candidate if candidate < best else best
+        best = _lesser(previous[e + 1], minimum + jump[e + 1])
+        best = _lesser(best, previous[e] + below[e + 1])
+        best = _lesser(best, previous[e + 2] + above[e + 1])
         current[e + 1] = (cost[e + 1] + best) - minimum
     if D > 1:
         last = D - 1
-        best = previous[last]
-        candidate = minimum + jump[last]
-        best = candidate if candidate < best else best
-        candidate = previous[last - 1] + below[last]
-        best = candidate if candidate < best else best
+        best = _lesser(previous[last], minimum + jump[last])
+        best = _lesser(best, previous[last - 1] + below[last])
         current[last] = (cost[last] + best) - minimum
 
 
@@ -194,32 +190,23 @@ def _minimum(values):
     m0 = m1 = m2 = m3 = m4 = m5 = m6 = m7 = values[0]
     blocks = n // 8 * 8
     for start in range(0, blocks, 8):
-        v = values[start]
-        m0 = v if v < m0 else m0
-        v = values[start + 1]
-        m1 = v if v < m1 else m1
-        v = values[start + 2]
-        m2 = v if v < m2 else m2
-        v = values[start + 3]
-        m3 = v if v < m3 else m3
-        v = values[start + 4]
-        m4 = v if v < m4 else m4
-        v = values[start + 5]
-        m5 = v if v < m5 else m5
-        v = values[start + 6]
-        m6 = v if v < m6 else m6
-        v = values[start + 7]
-        m7 = v if v < m7 else m7
+        m0 = _lesser(m0, values[start])
+        m1 = _lesser(m1, values[start + 1])
+        m2 = _lesser(m2, values[start + 2])
+        m3 = _lesser(m3, values[start + 3])
+        m4 = _lesser(m4, values[start + 4])
+        m5 = _lesser(m5, values[start + 5])
+        m6 = _lesser(m6, values[start + 6])
+        m7 = _lesser(m7, values[start + 7])
     for index in range(blocks, n):
-        v = values[index]
-        m0 = v if v < m0 else m0
-    m0 = m1 if m1 < m0 else m0
-    m2 = m3 if m3 < m2 else m2
-    m4 = m5 if m5 < m4 else m4
-    m6 = m7 if m7 < m6 else m6
-    m0 = m2 if m2 < m0 else m0
-    m4 = m6 if m6 < m4 else m4
-    return m4 if m4 < m0 else m0
+        m0 = _lesser(m0, values[index])
+    m0 = _lesser(m0, m1)
+    m2 = _lesser(m2, m3)
+    m4 = _lesser(m4, m5)
+    m6 = _lesser(m6, m7)
+    m0 = _lesser(m0, m2)
+    m4 = _lesser(m4, m6)
+    return _lesser(m0, m4)
 
 
 @njit(cache=True, inline="always", fastmath={"nnan", "ninf", "nsz"})
