@@ -1,18 +1,23 @@
-"""What several commands share, defined once: argument types, the device and training-data
-options, the training datasets they name, and the printing of JSON and failed pairs."""
+"""What several commands share, defined once: the subparser of a command (its help text the
+handler's docstring), argument types, the device and training-data options, the training
+datasets they name, the options passed on under their own names, and the printing of JSON and
+failed pairs."""
 
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import sys
 
 from crfstereo.errors import InputError
 
 __all__ = [
+    "add_command",
     "add_device_option",
     "add_training_data_options",
     "given",
+    "passed",
     "non_negative_int",
     "positive_float",
     "positive_int",
@@ -90,9 +95,21 @@ def print_failures(failures, what: str) -> None:
         print(f"crfstereo: {what} {failure.name}: {failure.reason}", file=sys.stderr)
 
 
-def given(*options: tuple[str, object]) -> list[str]:
-    """The names of the ``(name, value)`` options that were given (value not None)."""
-    return [name for name, value in options if value is not None]
+def _destination(option: str) -> str:
+    """The ``args`` attribute of an option or positional: ``--output-dir`` -> ``output_dir``,
+    ``LEFT`` -> ``left``."""
+    return option.lstrip("-").replace("-", "_").lower()
+
+
+def given(args: argparse.Namespace, *options: str) -> list[str]:
+    """Those of ``options`` (``--name``, or a positional's ``NAME``) that were given (not None)."""
+    return [option for option in options if getattr(args, _destination(option)) is not None]
+
+
+def passed(args: argparse.Namespace, names: str) -> dict[str, object]:
+    """``{name: args.name}`` for the space-separated ``names``: the options a library call takes
+    under their own names (``**passed(args, "weights preset device")``)."""
+    return {name: getattr(args, name) for name in names.split()}
 
 
 def add_training_data_options(
@@ -120,3 +137,16 @@ def add_device_option(parser: argparse.ArgumentParser) -> None:
         default="auto",
         help="torch device: auto (default: cuda when available, else cpu), cpu, cuda, cuda:N, mps",
     )
+
+
+def add_command(commands, name: str, handler) -> argparse.ArgumentParser:
+    """The subparser of command ``name``, run by ``handler(args) -> int``.
+
+    The handler's docstring is the command's text: its first paragraph the one-line help of
+    ``crfstereo --help``, the rest the description of ``crfstereo NAME --help`` (argparse
+    refills both, so their line breaks are free; under ``python -OO`` both are empty).
+    """
+    summary, _, description = inspect.cleandoc(handler.__doc__ or "").partition("\n\n")
+    parser = commands.add_parser(name, help=summary, description=description or None)
+    parser.set_defaults(handler=handler)
+    return parser

@@ -5,49 +5,37 @@ from __future__ import annotations
 
 import argparse
 
-from crfstereo.cli._options import (
-    non_negative_int,
-    positive_int,
-    print_json,
-)
+from crfstereo.cli import _options
+from crfstereo.cli._options import non_negative_int, positive_int
 
 __all__ = ["COMMANDS"]
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
+    """time the CRF, SGM or a whole pipeline and print the results"""
     if args.target == "crf":
         from crfstereo.crf.benchmark import benchmark_crf
 
         result = benchmark_crf(
-            height=args.height,
-            width=args.width,
             num_labels=args.labels,
             num_iterations=args.iterations,
-            image=args.image,
-            repeats=args.repeats,
             backward=not args.no_backward,
             compare_pydensecrf=not args.no_peer,
-            reuse_memory=args.reuse_memory,
-            config=args.config,
-            engine=args.engine,
-            bilateral_filter=args.bilateral_filter,
-            unary_layout=args.unary_layout,
-            lattice_buffers=args.lattice_buffers,
-            device=args.device,
-            threads=args.threads,  # crfstereo --threads N reaches the benchmark's children
+            # threads: crfstereo --threads N reaches the benchmark's children
+            **_options.passed(
+                args,
+                "height width image repeats reuse_memory config engine bilateral_filter "
+                "unary_layout lattice_buffers device threads",
+            ),
         )
     elif args.target == "sgm":
         from crfstereo.sgm.benchmark import benchmark_sgm
 
         result = benchmark_sgm(
-            height=args.height,
-            width=args.width,
             num_disparities=args.disparities,
-            directions=args.directions,
-            repeats=args.repeats,
             compare_libsgm=not args.no_peer,
             competing_processes=args.competing_load,
-            engine=args.engine,
+            **_options.passed(args, "height width directions repeats engine"),
         )
     else:
         from crfstereo.runtime.benchmarking import benchmark_pipeline
@@ -56,17 +44,11 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             args.pipeline,
             args.left,
             args.right,
-            max_disparity=args.max_disparity,
-            weights=args.weights,
-            preset=args.preset,
-            post=args.post,
-            repeats=args.repeats,
             competing_processes=args.competing_load,
-            device=args.device,
-            engine=args.engine,
+            **_options.passed(args, "max_disparity weights preset post repeats device engine"),
         )
     if args.json:
-        print_json(result)
+        _options.print_json(result)
     else:
         for key, value in result.items():
             print(f"{key}: {value}")
@@ -76,10 +58,12 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 # --- parsers ---------------------------------------------------------------------------------
 
 
+def _add_engine_option(target, help: str, *, default: str | None = "auto") -> None:
+    target.add_argument("--engine", choices=("auto", "numba", "torch"), default=default, help=help)
+
+
 def add_bench(commands) -> None:
-    bench = commands.add_parser(
-        "bench", help="time the CRF, SGM or a whole pipeline and print the results"
-    )
+    bench = _options.add_command(commands, "bench", _cmd_bench)
     bench_targets = bench.add_subparsers(dest="target", required=True, metavar="TARGET")
     bench_crf = bench_targets.add_parser(
         "crf",
@@ -105,11 +89,8 @@ def add_bench(commands) -> None:
         help="widths and weights: the paper's, or the packaged calibrated CRF "
         "(weights/crf-default.json); pydensecrf2 gets the same",
     )
-    bench_crf.add_argument(
-        "--engine",
-        choices=("auto", "numba", "torch"),
-        default="auto",
-        help="lattice engine (auto: compiled Numba kernels on the CPU, PyTorch on CUDA)",
+    _add_engine_option(
+        bench_crf, "lattice engine (auto: compiled Numba kernels on the CPU, PyTorch on CUDA)"
     )
     bench_crf.add_argument(
         "--bilateral-filter",
@@ -137,12 +118,10 @@ def add_bench(commands) -> None:
     bench_sgm.add_argument("--width", type=positive_int, default=1242)
     bench_sgm.add_argument("--disparities", type=positive_int, default=228)
     bench_sgm.add_argument("--directions", type=int, choices=(4, 8), default=8)
-    bench_sgm.add_argument(
-        "--engine",
-        choices=("auto", "numba", "torch"),
-        default="auto",
-        help="SGM scan to time (default auto: numba on CPU); with numba, the torch scan's "
-        "result is compared after the timing",
+    _add_engine_option(
+        bench_sgm,
+        "SGM scan to time (default auto: numba on CPU); with numba, the torch scan's result is "
+        "compared after the timing",
     )
     bench_pipeline = bench_targets.add_parser(
         "pipeline",
@@ -164,11 +143,11 @@ def add_bench(commands) -> None:
         "--post", action=argparse.BooleanOptionalAction, default=True, help="post-processing"
     )
     bench_pipeline.add_argument("--device", help="torch device (default: cuda if available)")
-    bench_pipeline.add_argument(
-        "--engine",
-        choices=("auto", "numba", "torch"),
-        help="engine of SGM and the compiled post-processing stages (default: the pipeline's, "
-        "auto); torch times the PyTorch reference implementations",
+    _add_engine_option(
+        bench_pipeline,
+        "engine of SGM and the compiled post-processing stages (default: the pipeline's, auto); "
+        "torch times the PyTorch reference implementations",
+        default=None,
     )
     for target in (bench_crf, bench_sgm, bench_pipeline):
         target.add_argument(
@@ -188,7 +167,6 @@ def add_bench(commands) -> None:
                 help="run N CPU-bound busy-loop processes beside the timed runs (default 0)",
             )
         target.add_argument("--json", action="store_true", help="print JSON")
-    bench.set_defaults(handler=_cmd_bench)
 
 
 #: The commands of this family: name -> the function adding its subparser.

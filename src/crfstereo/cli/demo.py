@@ -5,15 +5,15 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from crfstereo.cli._options import (
-    positive_int,
-)
+from crfstereo.cli import _options
+from crfstereo.cli._options import positive_int
 from crfstereo.errors import InputError
 
 __all__ = ["COMMANDS"]
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
+    """run the best pipeline on the embedded Middlebury Motorcycle pair"""
     from crfstereo.demo import DemoConfig, run_demo
 
     config = DemoConfig(
@@ -48,6 +48,12 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _cmd_plot(args: argparse.Namespace) -> int:
+    """figures of a CRF: compatibility heat map, kernel weights, training curves
+
+    Writes compatibility.png (mu as a heat map, the paper's Figure 2) and kernel_weights.png of a
+    trained CRF (--weights) or of the initial CRF for N labels (--labels), and training_curves.png
+    from a training run's log.csv (--log).
+    """
     from crfstereo.plots import crf_figures, plot_training_curves
 
     if args.weights is None and args.log is None and args.labels is None:
@@ -82,9 +88,7 @@ def _cmd_plot(args: argparse.Namespace) -> int:
 
 
 def add_demo(commands) -> None:
-    demo = commands.add_parser(
-        "demo", help="run the best pipeline on the embedded Middlebury Motorcycle pair"
-    )
+    demo = _options.add_command(commands, "demo", _cmd_demo)
     demo.add_argument("--output", default="demo-output", help="output folder")
     demo.add_argument("--pipeline", help="main pipeline (default: the best available)")
     demo.add_argument(
@@ -99,23 +103,15 @@ def add_demo(commands) -> None:
         help="weights of the MC-CNN pipelines (default crf-trained-kitti: the trained CRF and its "
         "MC-CNN)",
     )
-    demo.set_defaults(handler=_cmd_demo)
 
 
 def add_plot(commands) -> None:
-    plot = commands.add_parser(
-        "plot",
-        help="figures of a CRF: compatibility heat map, kernel weights, training curves",
-        description="Writes compatibility.png (mu as a heat map, the paper's Figure 2) and "
-        "kernel_weights.png of a trained CRF (--weights) or of the initial CRF for N labels "
-        "(--labels), and training_curves.png from a training run's log.csv (--log).",
-    )
+    plot = _options.add_command(commands, "plot", _cmd_plot)
     plot.add_argument("--weights", help="a trained MC-CNN + CRF file (crfstereo train)")
     plot.add_argument("--labels", type=positive_int, help="initial CRF with N labels instead")
     plot.add_argument("--crf-config", help="CRF config JSON for --labels (default: packaged)")
     plot.add_argument("--log", help="log.csv of a training run")
     plot.add_argument("--output", default="figures", help="output folder")
-    plot.set_defaults(handler=_cmd_plot)
 
 
 #: The commands of this family: name -> the function adding its subparser.

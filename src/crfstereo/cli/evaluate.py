@@ -8,25 +8,25 @@ import json
 import sys
 from pathlib import Path
 
-from crfstereo.cli._options import (
-    add_device_option,
-    positive_float,
-    positive_int,
-    print_failures,
-    print_json,
-)
+from crfstereo.cli import _options
+from crfstereo.cli._options import positive_float, positive_int
 
 __all__ = ["COMMANDS"]
 
 
 def _cmd_score(args: argparse.Namespace) -> int:
+    """score one predicted disparity map against ground truth
+
+    Score a disparity map. Formats: PFM; 16-bit PNG = KITTI (value/256, 0 = invalid); 8-bit PNG
+    divided by --gt-scale. Zero or non-finite GT is invalid.
+    """
     from crfstereo.evaluation import score_files
 
     scores = score_files(
         args.prediction, args.ground_truth, gt_scale=args.gt_scale, max_disparity=None
     )
     if args.json:
-        print_json(scores)
+        _options.print_json(scores)
     else:
         print(
             "bad1 {bad1:.2f} %  bad2 {bad2:.2f} %  bad3 {bad3:.2f} %  D1 {d1:.2f} %  "
@@ -36,6 +36,13 @@ def _cmd_score(args: argparse.Namespace) -> int:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
+    """score a folder of predictions over a dataset
+
+    Score DIR/NAME.(pfm|png) predictions (NAME = the pair's name, its name with '/' as '_', or its
+    last component; also DIR/disp_0/, KITTI's layout) over every pair of a dataset. Pairs that
+    cannot be scored (unreadable, no or a wrong-size prediction) are listed at the end and left out
+    of the means; the exit status is then 1.
+    """
     from crfstereo.data import build_dataset
     from crfstereo.evaluation import evaluate_predictions
 
@@ -71,6 +78,13 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def _cmd_table(args: argparse.Namespace) -> int:
+    """the paper's Table 1 on a dataset: every pipeline, with and without post-processing
+
+    Runs MC-CNN-SGM, MC-CNN-CRF, MC-CNN-CRF-SGM (with and without post-processing), DispNetCorr1D,
+    OpenCV StereoSGBM and the census baseline (those installed) on the same pairs; writes table.md,
+    table.csv, table.json, report.html. A pair that cannot be read or that a row refuses is left out
+    of every row, listed at the end and in table.md/table.json; the exit status is then 1.
+    """
     from crfstereo.data import build_dataset
     from crfstereo.runtime.devices import resolve_device
     from crfstereo.table import run_table
@@ -81,17 +95,13 @@ def _cmd_table(args: argparse.Namespace) -> int:
     pipelines = args.pipelines.split(",") if args.pipelines else None
     result = run_table(
         dataset,
-        output=args.output,
         pipelines=pipelines,
-        max_disparity=args.max_disparity,
-        device=args.device,
-        weights=args.weights,
-        preset=args.preset,
-        subpixel=args.subpixel,
-        dispnet_weights=args.dispnet_weights,
+        **_options.passed(
+            args, "output max_disparity device weights preset subpixel dispnet_weights"
+        ),
     )
     print((Path(args.output) / "table.md").read_text(), end="")
-    print_failures(result.failed, "skipped pair")
+    _options.print_failures(result.failed, "skipped pair")
     print(
         f"wrote table.md, table.csv, table.json, report.html to {args.output}/ "
         f"({len(result.pairs)} pairs"
@@ -104,12 +114,7 @@ def _cmd_table(args: argparse.Namespace) -> int:
 
 
 def add_score(commands) -> None:
-    score = commands.add_parser(
-        "score",
-        help="score one predicted disparity map against ground truth",
-        description="Score a disparity map. Formats: PFM; 16-bit PNG = KITTI (value/256, 0 = "
-        "invalid); 8-bit PNG divided by --gt-scale. Zero or non-finite GT is invalid.",
-    )
+    score = _options.add_command(commands, "score", _cmd_score)
     score.add_argument("--prediction", required=True, help="predicted disparity (PFM or PNG)")
     score.add_argument("--ground-truth", required=True, help="ground-truth disparity")
     score.add_argument(
@@ -118,36 +123,19 @@ def add_score(commands) -> None:
     score.add_argument(
         "--json", action="store_true", help="print bad1, bad2, bad3, d1, epe, density as JSON"
     )
-    score.set_defaults(handler=_cmd_score)
 
 
 def add_evaluate(commands) -> None:
-    evaluate = commands.add_parser(
-        "evaluate",
-        help="score a folder of predictions over a dataset",
-        description="Score DIR/NAME.(pfm|png) predictions (NAME = the pair's name, its name with "
-        "'/' as '_', or its last component; also DIR/disp_0/, KITTI's layout) over every pair of "
-        "a dataset. Pairs that cannot be scored (unreadable, no or a wrong-size prediction) are "
-        "listed at the end and left out of the means; the exit status is then 1.",
-    )
+    evaluate = _options.add_command(commands, "evaluate", _cmd_evaluate)
     evaluate.add_argument("--dataset", required=True, help="dataset name, e.g. kitti2015")
     evaluate.add_argument("--root", required=True, help="dataset root folder")
     evaluate.add_argument("--predictions", required=True, help="folder of predicted maps")
     evaluate.add_argument("--split", help="split name (train, val, all) or a split file")
     evaluate.add_argument("--json", metavar="OUT", help="write per-pair and mean scores here")
-    evaluate.set_defaults(handler=_cmd_evaluate)
 
 
 def add_table(commands) -> None:
-    table = commands.add_parser(
-        "table",
-        help="the paper's Table 1 on a dataset: every pipeline, with and without post-processing",
-        description="Runs MC-CNN-SGM, MC-CNN-CRF, MC-CNN-CRF-SGM (with and without "
-        "post-processing), DispNetCorr1D, OpenCV StereoSGBM and the census baseline (those "
-        "installed) on the same pairs; writes table.md, table.csv, table.json, report.html. A "
-        "pair that cannot be read or that a row refuses is left out of every row, listed at the "
-        "end and in table.md/table.json; the exit status is then 1.",
-    )
+    table = _options.add_command(commands, "table", _cmd_table)
     table.add_argument("--dataset", required=True, help="dataset name, e.g. kitti2015, folder")
     table.add_argument("--root", help="dataset root folder (not needed for synthetic)")
     table.add_argument("--split", help="split name (train, val, all) or a split file")
@@ -171,8 +159,7 @@ def add_table(commands) -> None:
         help="sub-pixel read-out of the crf and crf-sgm rows (default: the pipelines' own; "
         "docs/crf.md 'Sub-pixel read-outs')",
     )
-    add_device_option(table)
-    table.set_defaults(handler=_cmd_table)
+    _options.add_device_option(table)
 
 
 #: The commands of this family: name -> the function adding its subparser.

@@ -5,38 +5,34 @@ from __future__ import annotations
 
 import argparse
 
-from crfstereo.cli._options import (
-    add_device_option,
-    given,
-    positive_float,
-    positive_int,
-    print_failures,
-)
+from crfstereo.cli import _options
+from crfstereo.cli._options import positive_float, positive_int
 from crfstereo.errors import InputError
 
 __all__ = ["COMMANDS"]
 
 
 def _cmd_predict(args: argparse.Namespace) -> int:
+    """disparity maps: one rectified pair, or every pair of a dataset
+
+    One pair: LEFT RIGHT --output OUT.pfm|png writes a left-referenced disparity map (x_right =
+    x_left - d), PFM float32 or KITTI 16-bit PNG by the suffix. A dataset: --dataset NAME --root DIR
+    --output-dir OUT writes one map per pair (KITTI: OUT/disp_0/000000_10.png, the submission
+    layout; others: OUT/NAME.pfm with '/' as '_'), skips maps already there (a rerun continues),
+    writes each map under a temporary name first, reports unreadable pairs at the end (exit status
+    1) and shares the pairs between processes with --shard I/N or under torchrun (RANK/WORLD_SIZE;
+    --device cuda then uses cuda:LOCAL_RANK). --depth and --point-cloud add depth in metres and a
+    coloured PLY point cloud of the left camera, from --calib or --focal/--baseline (one pair) or
+    the dataset's calibration (Middlebury 2014, ETH3D, KITTI with its calib folder).
+    """
     from crfstereo.predict import PredictConfig
 
     config = PredictConfig(
-        pipeline=args.pipeline,
-        max_disparity=args.max_disparity,
-        weights=args.weights,
-        preset=args.preset,
-        post=args.post,
-        device=args.device,
+        **_options.passed(args, "pipeline max_disparity weights preset post device")
     )
     if args.dataset is not None:
         return _predict_dataset(args, config)
-    batch_only = given(
-        ("--output-dir", args.output_dir),
-        ("--root", args.root),
-        ("--split", args.split),
-        ("--format", args.format),
-        ("--shard", args.shard),
-    )
+    batch_only = _options.given(args, "--output-dir", "--root", "--split", "--format", "--shard")
     if batch_only:
         raise InputError(
             f"{', '.join(batch_only)} need(s) --dataset NAME; for one pair pass LEFT RIGHT "
@@ -82,13 +78,7 @@ def _cmd_predict(args: argparse.Namespace) -> int:
 def _calibration_option(args: argparse.Namespace):
     """``--calib FILE`` (a path, read by predict_files), ``--focal/--baseline[/--cx/--cy/
     --doffs]`` (a StereoCalibration) or None."""
-    plain = given(
-        ("--focal", args.focal),
-        ("--baseline", args.baseline),
-        ("--cx", args.cx),
-        ("--cy", args.cy),
-        ("--doffs", args.doffs),
-    )
+    plain = _options.given(args, "--focal", "--baseline", "--cx", "--cy", "--doffs")
     if args.calib is not None:
         if plain:
             raise InputError(
@@ -121,24 +111,14 @@ def _predict_dataset(args: argparse.Namespace, config) -> int:
     from crfstereo.predict import parse_shard, predict_dataset
     from crfstereo.runtime.devices import resolve_device
 
-    single = given(
-        ("LEFT", args.left),
-        ("RIGHT", args.right),
-        ("--output", args.output),
-        ("--color", args.color),
-    )
+    single = _options.given(args, "LEFT", "RIGHT", "--output", "--color")
     if single:
         raise InputError(
             f"{', '.join(single)} belong(s) to one-pair prediction; with --dataset the maps go to "
             "--output-dir OUT (drop the others)"
         )
-    calibration = given(
-        ("--calib", args.calib),
-        ("--focal", args.focal),
-        ("--baseline", args.baseline),
-        ("--cx", args.cx),
-        ("--cy", args.cy),
-        ("--doffs", args.doffs),
+    calibration = _options.given(
+        args, "--calib", "--focal", "--baseline", "--cx", "--cy", "--doffs"
     )
     if calibration:
         raise InputError(
@@ -177,7 +157,7 @@ def _predict_dataset(args: argparse.Namespace, config) -> int:
         )
     finally:
         signal.signal(signal.SIGTERM, previous)
-    print_failures(report.failed, "failed pair")
+    _options.print_failures(report.failed, "failed pair")
     print(report.summary())
     return 0 if report.ok else 1
 
@@ -186,21 +166,7 @@ def _predict_dataset(args: argparse.Namespace, config) -> int:
 
 
 def add_predict(commands) -> None:
-    predict = commands.add_parser(
-        "predict",
-        help="disparity maps: one rectified pair, or every pair of a dataset",
-        description="One pair: LEFT RIGHT --output OUT.pfm|png writes a left-referenced disparity "
-        "map (x_right = x_left - d), PFM float32 or KITTI 16-bit PNG by the suffix. A dataset: "
-        "--dataset NAME --root DIR --output-dir OUT writes one map per pair (KITTI: "
-        "OUT/disp_0/000000_10.png, the submission layout; others: OUT/NAME.pfm with '/' as "
-        "'_'), skips maps already there (a rerun continues), writes each map under a temporary "
-        "name first, reports unreadable pairs at the end (exit status 1) and shares the pairs "
-        "between processes with --shard I/N or under torchrun (RANK/WORLD_SIZE; --device "
-        "cuda then uses cuda:LOCAL_RANK). --depth and --point-cloud add depth in metres and a "
-        "coloured PLY point cloud of the left camera, from --calib or --focal/--baseline (one "
-        "pair) or the dataset's calibration (Middlebury 2014, ETH3D, KITTI with its calib "
-        "folder).",
-    )
+    predict = _options.add_command(commands, "predict", _cmd_predict)
     predict.add_argument("left", nargs="?", help="left image (one pair)")
     predict.add_argument("right", nargs="?", help="right image (one pair)")
     predict.add_argument("--output", help="OUT.pfm or OUT.png (one pair)")
@@ -292,8 +258,7 @@ def add_predict(commands) -> None:
         metavar="PX",
         help="with --focal: right minus left principal point column (default 0)",
     )
-    add_device_option(predict)
-    predict.set_defaults(handler=_cmd_predict)
+    _options.add_device_option(predict)
 
 
 #: The commands of this family: name -> the function adding its subparser.

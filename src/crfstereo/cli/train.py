@@ -6,20 +6,19 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from crfstereo.cli._options import (
-    add_device_option,
-    add_training_data_options,
-    positive_float,
-    positive_int,
-    print_failures,
-    size,
-    training_datasets,
-)
+from crfstereo.cli import _options
+from crfstereo.cli._options import positive_float, positive_int, size
 
 __all__ = ["COMMANDS"]
 
 
 def _cmd_calibrate(args: argparse.Namespace) -> int:
+    """Nelder-Mead calibration of the CRF widths and kernel weights on training pairs
+
+    Minimises an error of the CRF's argmax, refined by a sub-pixel read-out, over N training pairs
+    (the paper: 20, on the 3-pixel error) over theta_alpha, theta_beta, theta_gamma, w1, w2. Every
+    evaluation is logged to --log; running again with the same log (and objective) resumes.
+    """
     from dataclasses import replace
 
     from crfstereo.calibration import run_calibration
@@ -31,18 +30,14 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     if args.unary_scale is not None:
         base = replace(base, unary_scale=args.unary_scale)
     result = run_calibration(
-        training_datasets(args, args.split),
-        weights=args.weights,
+        _options.training_datasets(args, args.split),
         base_config=base,
-        num_pairs=args.num_pairs,
-        max_disparity=args.max_disparity,
-        crop=args.crop,
-        max_evaluations=args.max_evaluations,
         log_path=args.log,
-        output=args.output,
-        calibrate_unary_scale=args.calibrate_unary_scale,
-        objective=args.objective,
-        subpixel=args.subpixel,
+        **_options.passed(
+            args,
+            "weights num_pairs max_disparity crop max_evaluations output calibrate_unary_scale "
+            "objective subpixel",
+        ),
     )
     config = result.config
     print(
@@ -57,6 +52,12 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
+    """train MC-CNN + CRF end to end (CRF-only stage, then joint)
+
+    Stage 1 trains the CRF with MC-CNN frozen (Adagrad, lr 0.1), stage 2 both jointly; random crops,
+    validation every epoch, atomic resumable checkpoints in --output/{crf,joint}, CSV logs; writes
+    --output/model.safetensors. Launch with torchrun for DDP.
+    """
     from dataclasses import replace
 
     from crfstereo.pipeline import load_crf_config
@@ -65,26 +66,19 @@ def _cmd_train(args: argparse.Namespace) -> int:
     defaults = CRFTrainingConfig()
     loop = replace(
         defaults.loop,
-        crop=args.crop,
-        batch_size=args.batch_size,
-        seed=args.seed,
         output_dir=args.output,
-        max_steps=args.max_steps,
-        checkpoint_every=args.checkpoint_every,
+        **_options.passed(args, "crop batch_size seed max_steps checkpoint_every"),
     )
     config = CRFTrainingConfig(
         weights=args.weights,
         num_labels=args.max_disparity or defaults.num_labels,
         crf=load_crf_config(args.crf_config),
-        loss=args.loss,
-        entropy_weight=args.entropy_weight,
-        crf_epochs=args.crf_epochs,
-        joint_epochs=args.joint_epochs,
-        crf_learning_rate=args.crf_learning_rate,
-        cnn_learning_rate=args.cnn_learning_rate,
         loop=loop,
+        **_options.passed(
+            args, "loss entropy_weight crf_epochs joint_epochs crf_learning_rate cnn_learning_rate"
+        ),
     )
-    train_data = training_datasets(args, args.split)
+    train_data = _options.training_datasets(args, args.split)
     val_data = None
     if args.val_split and args.dataset:
         from crfstereo.data import build_dataset
@@ -101,6 +95,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_train_dispnet(args: argparse.Namespace) -> int:
+    """train DispNetCorr1D (multi-scale L1) on crops of a dataset
+
+    Adam, random crops, validation every epoch, atomic resumable checkpoints in --output; writes
+    --output/dispnet.safetensors (the dispnet pipeline's --weights). Launch with torchrun for DDP.
+    """
     from dataclasses import replace
 
     from crfstereo.dispnet import DispNetConfig
@@ -113,14 +112,10 @@ def _cmd_train_dispnet(args: argparse.Namespace) -> int:
 
     config = replace(
         DISPNET_TRAIN_CONFIG,
-        epochs=args.epochs,
-        batch_size=args.batch_size,
-        crop=args.crop,
-        learning_rate=args.learning_rate,
-        seed=args.seed,
         output_dir=args.output,
-        max_steps=args.max_steps,
-        checkpoint_every=args.checkpoint_every,
+        **_options.passed(
+            args, "epochs batch_size crop learning_rate seed max_steps checkpoint_every"
+        ),
     )
     val_data = None
     if args.val_split and args.dataset:
@@ -129,7 +124,7 @@ def _cmd_train_dispnet(args: argparse.Namespace) -> int:
         val_data = build_dataset(args.dataset, args.root, split=args.val_split)
     result = train_dispnet(
         config,
-        train_datasets=training_datasets(args, args.split),
+        train_datasets=_options.training_datasets(args, args.split),
         val_datasets=val_data,
         model_config=DispNetConfig(width_multiplier=args.width),
         resume=args.resume,
@@ -144,6 +139,12 @@ def _cmd_train_dispnet(args: argparse.Namespace) -> int:
 
 
 def _cmd_train_mccnn(args: argparse.Namespace) -> int:
+    """train the MC-CNN fast network on patches (hinge loss, the original recipe)
+
+    Hinge loss (margin 0.2) on cosine similarities of positive/negative patch pairs, the original
+    offsets and augmentation per dataset kind, SGD 0.002 momentum 0.9, lr / 10 from epoch 12; atomic
+    checkpoints beside --output, --resume. Writes a safetensors file for --weights.
+    """
     from crfstereo.cost.mccnn import MCCNNConfig
     from crfstereo.cost.patch_training import PatchTrainingConfig, train_mccnn
     from crfstereo.runtime.devices import resolve_device
@@ -152,14 +153,11 @@ def _cmd_train_mccnn(args: argparse.Namespace) -> int:
         network=MCCNNConfig(num_layers=args.layers),
         dataset_kind=args.kind,
         augment=not args.no_augment,
-        epochs=args.epochs,
-        steps_per_epoch=args.steps_per_epoch,
         lr_drop_epoch=min(11, args.epochs - 1),
-        seed=args.seed,
-        checkpoint_every=args.checkpoint_every,
+        **_options.passed(args, "epochs steps_per_epoch seed checkpoint_every"),
     )
     network, sha256 = train_mccnn(
-        [training_datasets(args, args.split)],
+        [_options.training_datasets(args, args.split)],
         config=config,
         output=args.output,
         resume=args.resume,
@@ -171,25 +169,32 @@ def _cmd_train_mccnn(args: argparse.Namespace) -> int:
 
 
 def _cmd_pseudo_label(args: argparse.Namespace) -> int:
+    """confident disparities of pairs without ground truth, as a training set
+
+    Runs MC-CNN-SGM (or the CRF's -Q through SGM) on both views of every pair of a dataset and keeps
+    a left pixel's disparity only where the left-right check, the SGM cost margin and the 5x5 median
+    agree (thresholds below; chosen from the precision/density curves in docs/training.md). Writes
+    OUT/disparity/NAME.png (KITTI 16-bit, value / 256, 0 = no label; NAME is the pair's name with
+    '/' as '_') and links (or copies) OUT/left/NAME and OUT/right/NAME, so that --dataset folder
+    --root OUT reads the result as training data. Pairs already labelled are skipped (a rerun
+    continues); unreadable pairs are reported at the end (exit status 1).
+    """
     from crfstereo.data import build_dataset
     from crfstereo.runtime.devices import resolve_device
     from crfstereo.training.pseudo_labels import PseudoLabelConfig, pseudo_label_dataset
 
     config = PseudoLabelConfig(
-        pipeline=args.pipeline,
-        weights=args.weights,
-        preset=args.preset,
-        max_disparity=args.max_disparity,
-        lr_tolerance=args.lr_tolerance,
-        min_margin=args.min_margin,
-        max_median_deviation=args.max_median_deviation,
-        device=args.device,
+        **_options.passed(
+            args,
+            "pipeline weights preset max_disparity lr_tolerance min_margin max_median_deviation "
+            "device",
+        )
     )
     resolve_device(args.device)  # fail on an unusable --device before reading the dataset
     options = {"split": args.split} if args.split else {}
     dataset = build_dataset(args.dataset, args.root, **options)
     report = pseudo_label_dataset(dataset, args.output_dir, config=config)
-    print_failures(report.failed, "failed pair")
+    _options.print_failures(report.failed, "failed pair")
     print(report.summary())
     return 0 if report.ok else 1
 
@@ -198,18 +203,7 @@ def _cmd_pseudo_label(args: argparse.Namespace) -> int:
 
 
 def add_pseudo_label(commands) -> None:
-    pseudo_label = commands.add_parser(
-        "pseudo-label",
-        help="confident disparities of pairs without ground truth, as a training set",
-        description="Runs MC-CNN-SGM (or the CRF's -Q through SGM) on both views of every pair "
-        "of a dataset and keeps a left pixel's disparity only where the left-right check, the "
-        "SGM cost margin and the 5x5 median agree (thresholds below; chosen from the "
-        "precision/density curves in docs/training.md). Writes OUT/disparity/NAME.png (KITTI "
-        "16-bit, value / 256, 0 = no label; NAME is the pair's name with '/' as '_') and links "
-        "(or copies) OUT/left/NAME and OUT/right/NAME, so that --dataset folder --root OUT "
-        "reads the result as training data. Pairs already labelled are skipped (a rerun "
-        "continues); unreadable pairs are reported at the end (exit status 1).",
-    )
+    pseudo_label = _options.add_command(commands, "pseudo-label", _cmd_pseudo_label)
     pseudo_label.add_argument("--dataset", required=True, help="dataset name, e.g. folder")
     pseudo_label.add_argument("--root", required=True, help="dataset root folder")
     pseudo_label.add_argument("--split", help="split name (train, val, all) or a split file")
@@ -246,20 +240,12 @@ def add_pseudo_label(commands) -> None:
         default=0.1,
         help="largest |d - median 5x5 (d)| in pixels (default %(default)s; inf turns it off)",
     )
-    add_device_option(pseudo_label)
-    pseudo_label.set_defaults(handler=_cmd_pseudo_label)
+    _options.add_device_option(pseudo_label)
 
 
 def add_calibrate(commands) -> None:
-    calibrate = commands.add_parser(
-        "calibrate",
-        help="Nelder-Mead calibration of the CRF widths and kernel weights on training pairs",
-        description="Minimises an error of the CRF's argmax, refined by a sub-pixel read-out, "
-        "over N training pairs (the paper: 20, on the 3-pixel error) over theta_alpha, "
-        "theta_beta, theta_gamma, w1, w2. Every evaluation is logged to --log; running again "
-        "with the same log (and objective) resumes.",
-    )
-    add_training_data_options(calibrate, split=None, validation=False)
+    calibrate = _options.add_command(commands, "calibrate", _cmd_calibrate)
+    _options.add_training_data_options(calibrate, split=None, validation=False)
     calibrate.add_argument("--num-pairs", type=positive_int, default=20)
     calibrate.add_argument("--weights", default="mccnn-fast-kitti2012", help="MC-CNN weights")
     calibrate.add_argument("--crf-config", help="start from this CRF config JSON")
@@ -285,19 +271,11 @@ def add_calibrate(commands) -> None:
     )
     calibrate.add_argument("--log", default="calibration.jsonl", help="evaluation log (resume)")
     calibrate.add_argument("--output", default="crf.json", help="calibrated CRF config JSON")
-    calibrate.set_defaults(handler=_cmd_calibrate)
 
 
 def add_train(commands) -> None:
-    train = commands.add_parser(
-        "train",
-        help="train MC-CNN + CRF end to end (CRF-only stage, then joint)",
-        description="Stage 1 trains the CRF with MC-CNN frozen (Adagrad, lr 0.1), stage 2 both "
-        "jointly; random crops, validation every epoch, atomic resumable checkpoints in "
-        "--output/{crf,joint}, CSV logs; writes --output/model.safetensors. Launch with torchrun "
-        "for DDP.",
-    )
-    add_training_data_options(train, split="train", validation=True)
+    train = _options.add_command(commands, "train", _cmd_train)
+    _options.add_training_data_options(train, split="train", validation=True)
     train.add_argument("--weights", default="mccnn-fast-kitti2012", help="MC-CNN to start from")
     train.add_argument("--crf-config", help="initial CRF config JSON (e.g. from calibrate)")
     train.add_argument("--loss", choices=("pl", "ce", "tolerance"), default="pl")
@@ -312,19 +290,11 @@ def add_train(commands) -> None:
     train.add_argument("--checkpoint-every", type=positive_int, default=50)
     train.add_argument("--output", default="runs/crf", help="output folder")
     train.add_argument("--resume", action="store_true", help="continue an interrupted run")
-    train.set_defaults(handler=_cmd_train)
 
 
 def add_train_mccnn(commands) -> None:
-    train_mccnn = commands.add_parser(
-        "train-mccnn",
-        help="train the MC-CNN fast network on patches (hinge loss, the original recipe)",
-        description="Hinge loss (margin 0.2) on cosine similarities of positive/negative patch "
-        "pairs, the original offsets and augmentation per dataset kind, SGD 0.002 momentum 0.9, "
-        "lr / 10 from epoch 12; atomic checkpoints beside --output, --resume. Writes a "
-        "safetensors file for --weights.",
-    )
-    add_training_data_options(train_mccnn, split=None, validation=False)
+    train_mccnn = _options.add_command(commands, "train-mccnn", _cmd_train_mccnn)
+    _options.add_training_data_options(train_mccnn, split=None, validation=False)
     train_mccnn.add_argument(
         "--kind", choices=("kitti", "middlebury"), default="kitti", help="offsets/augmentation"
     )
@@ -334,21 +304,14 @@ def add_train_mccnn(commands) -> None:
     train_mccnn.add_argument("--steps-per-epoch", type=positive_int, default=1000)
     train_mccnn.add_argument("--checkpoint-every", type=positive_int, default=500)
     train_mccnn.add_argument("--max-steps", type=positive_int)
-    add_device_option(train_mccnn)
+    _options.add_device_option(train_mccnn)
     train_mccnn.add_argument("--output", default="mccnn-trained.safetensors")
     train_mccnn.add_argument("--resume", action="store_true")
-    train_mccnn.set_defaults(handler=_cmd_train_mccnn)
 
 
 def add_train_dispnet(commands) -> None:
-    train_dispnet = commands.add_parser(
-        "train-dispnet",
-        help="train DispNetCorr1D (multi-scale L1) on crops of a dataset",
-        description="Adam, random crops, validation every epoch, atomic resumable checkpoints in "
-        "--output; writes --output/dispnet.safetensors (the dispnet pipeline's --weights). "
-        "Launch with torchrun for DDP.",
-    )
-    add_training_data_options(train_dispnet, split="train", validation=True)
+    train_dispnet = _options.add_command(commands, "train-dispnet", _cmd_train_dispnet)
+    _options.add_training_data_options(train_dispnet, split="train", validation=True)
     train_dispnet.add_argument(
         "--width", type=positive_float, default=1.0, help="channel multiplier (1.0 = the paper's)"
     )
@@ -360,7 +323,6 @@ def add_train_dispnet(commands) -> None:
     train_dispnet.add_argument("--checkpoint-every", type=positive_int, default=500)
     train_dispnet.add_argument("--output", default="runs/dispnet", help="output folder")
     train_dispnet.add_argument("--resume", action="store_true")
-    train_dispnet.set_defaults(handler=_cmd_train_dispnet)
 
 
 #: The commands of this family: name -> the function adding its subparser.
