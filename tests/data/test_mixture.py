@@ -31,6 +31,25 @@ def test_items_depend_on_the_index_only():
     assert other_seed != forward
 
 
+def test_each_epoch_draws_new_items_and_an_epoch_repeats_exactly():
+    mixture = MixtureDataset([_Named("a", 10**9)], [1.0], length=20, seed=3)
+    first = [mixture[index] for index in range(20)]
+    mixture.set_epoch(1)
+    second = [mixture[index] for index in range(20)]
+    assert not set(first) & set(second)  # a stream of 10^9 items: no repeat across epochs
+    mixture.set_epoch(0)
+    assert [mixture[index] for index in range(20)] == first
+
+
+def test_the_training_loop_passes_the_epoch_to_the_dataset():
+    from crfstereo.training.loop import _CroppedDataset
+
+    mixture = MixtureDataset([_Named("a", 10**9)], [1.0], length=4, seed=3)
+    cropped = _CroppedDataset(mixture, crop=None, seed=0)
+    cropped.set_epoch(5)
+    assert mixture.epoch == 5 and cropped[0] == mixture[0]
+
+
 def test_weights_set_the_share_of_each_part_not_its_length():
     mixture = MixtureDataset([_Named("a", 3), _Named("b", 10**9)], [0.5, 0.5], length=2000)
     share = np.mean([mixture.source(index)[0] == 0 for index in range(2000)])

@@ -4,9 +4,11 @@ Long training runs mix an unlimited stream of synthetic pairs with a few dozen r
 :class:`torch.utils.data.ConcatDataset` would weight the parts by their lengths, so a stream of
 millions of synthetic pairs would drown the real ones. :class:`MixtureDataset` instead draws item
 ``i`` from part ``k`` with probability ``weights[k]`` and picks the pair inside that part, both
-from ``numpy.random.SeedSequence([seed, i])``: the same index always gives the same pair,
-whatever the order of access, the worker or a resumption (the training loop's exact resume
-relies on this).
+from ``numpy.random.SeedSequence([seed, epoch, i])``: the same index of the same epoch always
+gives the same pair, whatever the order of access, the worker or a resumption (the training
+loop's exact resume relies on this), and each epoch (:meth:`MixtureDataset.set_epoch`, which
+the loop calls) draws new pairs, so an unlimited part such as a synthetic stream is never
+repeated.
 
 Example:
     >>> from crfstereo.data import build_dataset
@@ -69,6 +71,11 @@ class MixtureDataset(Dataset):
         self.probabilities = weights / weights.sum()
         self.length = length
         self.seed = seed
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        """Draw epoch ``epoch``'s items (the training loop calls this before each epoch)."""
+        self.epoch = epoch
 
     def __len__(self) -> int:
         return self.length
@@ -77,7 +84,7 @@ class MixtureDataset(Dataset):
         """``(part, item within the part)`` of item ``index``, without loading it."""
         if not 0 <= index < self.length:
             raise IndexError(f"index {index} out of range for a mixture of {self.length} items")
-        rng = np.random.default_rng(np.random.SeedSequence([self.seed, index]))
+        rng = np.random.default_rng(np.random.SeedSequence([self.seed, self.epoch, index]))
         part = int(rng.choice(len(self.parts), p=self.probabilities))
         return part, int(rng.integers(len(self.parts[part])))
 

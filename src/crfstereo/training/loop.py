@@ -609,6 +609,9 @@ class _CroppedDataset(Dataset):
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
+        inner = getattr(self.dataset, "set_epoch", None)
+        if callable(inner):  # e.g. MixtureDataset: new draws every epoch
+            inner(epoch)
 
     def __len__(self) -> int:
         return len(self.dataset)
