@@ -113,6 +113,31 @@ def test_resume_equals_uninterrupted_run(tmp_path):
     assert len(digest) == 64 and len(resumed_digest) == 64
 
 
+def test_fine_tuning_starts_from_the_given_network(tmp_path):
+    start = load_mccnn("mccnn-fast-kitti2012")
+    pair = _shifted_pair(0, height=48, width=96)
+    # a wrong ground truth, so that the original network's hinge loss is not zero
+    pair = StereoSample(pair.left, pair.right, pair.disparity + 7, pair.valid_mask, pair.name)
+    datasets = [[pair]]
+    config = _tiny_config(learning_rate=1e-3)  # its 2-layer network is replaced by the start's
+    tuned, _ = train_mccnn(
+        datasets,
+        config=config,
+        output=tmp_path / "tuned.safetensors",
+        progress=False,
+        max_steps=1,
+        initial_weights="mccnn-fast-kitti2012",
+    )
+    assert tuned.config == start.config
+    changes = [
+        (tuned.state_dict()[key] - value).abs().max().item()
+        for key, value in start.state_dict().items()
+    ]
+    # one SGD step of rate 1e-3 moves the original weights a little, and not to random ones
+    assert 0 < max(changes) < 0.05
+    assert load_mccnn(tmp_path / "tuned.safetensors").config == start.config
+
+
 def test_training_lowers_the_loss(tmp_path):
     datasets = [[_shifted_pair(0)]]
     config = _tiny_config(

@@ -154,7 +154,7 @@ def _cmd_train_mccnn(args: argparse.Namespace) -> int:
         dataset_kind=args.kind,
         augment=not args.no_augment,
         lr_drop_epoch=min(11, args.epochs - 1),
-        **_options.passed(args, "epochs steps_per_epoch seed checkpoint_every"),
+        **_options.passed(args, "epochs steps_per_epoch seed checkpoint_every learning_rate"),
     )
     network, sha256 = train_mccnn(
         [_options.training_datasets(args, args.split)],
@@ -163,6 +163,7 @@ def _cmd_train_mccnn(args: argparse.Namespace) -> int:
         resume=args.resume,
         device=resolve_device(args.device),
         max_steps=args.max_steps,
+        initial_weights=args.initial_weights,
     )
     print(f"wrote {args.output} (sha256 {sha256}); use it with --weights {args.output}")
     return 0
@@ -307,6 +308,18 @@ def add_train_mccnn(commands) -> None:
     _options.add_device_option(train_mccnn)
     train_mccnn.add_argument("--output", default="mccnn-trained.safetensors")
     train_mccnn.add_argument("--resume", action="store_true")
+    train_mccnn.add_argument(
+        "--initial-weights",
+        metavar="WEIGHTS",
+        help="fine-tune this network (a registered name, e.g. mccnn-fast-kitti2012, or a path) "
+        "instead of random weights; its architecture replaces --layers",
+    )
+    train_mccnn.add_argument(
+        "--learning-rate",
+        type=positive_float,
+        default=0.002,
+        help="SGD learning rate (default %(default)s, the original's; lower it to fine-tune)",
+    )
 
 
 def add_train_dispnet(commands) -> None:

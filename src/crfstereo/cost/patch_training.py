@@ -304,6 +304,7 @@ def train_mccnn(
     device: str | torch.device = "cpu",
     origin: dict[str, Any] | None = None,
     max_steps: int | None = None,
+    initial_weights: str | Path | None = None,
 ) -> tuple[MCCNNFast, str]:
     """Train an MC-CNN fast network on patches of ``datasets``; write it as safetensors.
 
@@ -321,6 +322,9 @@ def train_mccnn(
         origin: extra provenance stored in the file's metadata.
         max_steps: stop after this many steps in total (a checkpoint is written), for tests
             and time-boxed runs.
+        initial_weights: fine-tune this network (a registered name or a path, e.g.
+            ``"mccnn-fast-kitti2012"``) instead of starting from random weights; its
+            architecture replaces ``config.network``. Ignored when resuming.
 
     Returns:
         ``(network, sha256)``.
@@ -335,7 +339,15 @@ def train_mccnn(
     checkpoint_path = checkpoint_dir / f"{output.stem}.checkpoint.pt"
     start_step = 0
     torch.manual_seed(config.seed)
+    start = None
+    if initial_weights is not None:
+        from crfstereo.cost.weights import load_mccnn
+
+        start = load_mccnn(initial_weights)
+        config = dataclasses.replace(config, network=start.config)
     network = MCCNNFast(config.network)
+    if start is not None:
+        network.load_state_dict(start.state_dict())
     optimizer = torch.optim.SGD(
         network.parameters(), lr=config.learning_rate, momentum=config.momentum
     )
@@ -397,6 +409,7 @@ def train_mccnn(
         "trained_with": "crfstereo.cost.patch_training.train_mccnn",
         "training_config": config.to_dict(),
         "steps": last_step,
+        "initial_weights": None if initial_weights is None else str(initial_weights),
         "pairs": [pair.name for pair in pairs],
         **(origin or {}),
     }
