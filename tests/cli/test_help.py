@@ -7,6 +7,7 @@ option or help text; these files pin that. A deliberate change to an option upda
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import pytest
@@ -18,10 +19,20 @@ COMMANDS = [(), *((name,) for name in COMMAND_ORDER), ("bench", "crf"), ("bench"
 COMMANDS.append(("bench", "pipeline"))
 
 
+# argparse's layout differs between Python versions (3.13 reformatted usage lines): the texts
+# were recorded with Python 3.11, the version CI runs.
+RECORDED_WITH = (3, 11)
+same_python = pytest.mark.skipif(
+    sys.version_info[:2] != RECORDED_WITH,
+    reason=f"help texts recorded with Python {RECORDED_WITH[0]}.{RECORDED_WITH[1]}",
+)
+
+
 def _file(command: tuple[str, ...]) -> Path:
     return HELP / ("_".join(("top", *command)) + ("_" if not command else "") + ".txt")
 
 
+@same_python
 @pytest.mark.parametrize("command", COMMANDS, ids=lambda command: " ".join(command) or "top")
 def test_help_text_is_unchanged(command, capsys, monkeypatch):
     monkeypatch.setenv("COLUMNS", "100")
