@@ -26,22 +26,23 @@ Rerunning the same command resumes from ``OUT/crf/checkpoint.pt``.
         --compatibility toeplitz --pseudo ~/crfstereo-runs/pseudo/kitti \\
         --photo-root ../shared/data/unlabeled/kitti/left \\
         --photo-root ../shared/data/unlabeled/other/left \\
-        --threads 1
+        --threads 2
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from dataclasses import replace
 from pathlib import Path
 
 import torch
 
-from crfstereo.data import MixtureDataset, build_dataset
-from crfstereo.data.transforms import center_crop
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from train_crf_dev import DATA, SPLITS, _CentreCropped  # noqa: E402  (the dev tools' parts)
+
+from crfstereo.data import MixtureDataset, build_dataset  # noqa: E402
 from crfstereo.pipeline import load_crf_config
 from crfstereo.training import TrainConfig
 from crfstereo.training.crf import (
@@ -52,26 +53,8 @@ from crfstereo.training.crf import (
     train_stereo_crf,
 )
 
-DATA = Path(
-    os.environ.get("CRFSTEREO_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data")
-)
-SPLITS = Path(__file__).resolve().parents[1] / "splits"
 LABELS = 228
 STREAM = 10**9  # the synthetic stream's length: item j of it is drawn from seed (seed, j)
-
-
-class _CentreCropped(torch.utils.data.Dataset):
-    def __init__(self, dataset, height: int, width: int) -> None:
-        self.dataset, self.height, self.width = dataset, height, width
-
-    def __len__(self) -> int:
-        return len(self.dataset)
-
-    def __getitem__(self, index):
-        sample = self.dataset[index]
-        height = min(self.height, sample.left.shape[1])
-        width = min(self.width, sample.left.shape[2])
-        return center_crop(sample, height, width)
 
 
 def _synthetic(args, *, num_samples: int, seed: int, layout: str):

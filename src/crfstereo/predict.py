@@ -9,7 +9,6 @@ pairs (reported at the end) and sharded over processes (``--shard I/N`` or ``tor
 
 from __future__ import annotations
 
-import os
 import time
 from collections import Counter
 from collections.abc import Mapping, Sequence
@@ -301,15 +300,10 @@ def write_atomically(path: str | Path, disparity: np.ndarray) -> None:
     a kill, see either no file or the complete one. The temporary file is removed on any
     failure, an interrupt included."""
     from crfstereo.io import write_disparity
+    from crfstereo.io._atomic import atomic_target
 
-    path = Path(path)
-    temporary = path.with_name(f"{_temporary_prefix(path)}{os.getpid()}.tmp{path.suffix}")
-    try:
+    with atomic_target(path) as temporary:  # named f"{_temporary_prefix(path)}{pid}.tmp..."
         write_disparity(temporary, disparity)
-        os.replace(temporary, path)
-    except BaseException:
-        temporary.unlink(missing_ok=True)
-        raise
 
 
 def _remove_stale_temporaries(path: Path) -> None:

@@ -277,18 +277,6 @@ def _place_view(source: Path | None, target_dir: Path, stem: str, image: torch.T
         shutil.copyfile(source, target)
 
 
-def _write_kitti_png(path: Path, disparity: np.ndarray, mask: np.ndarray) -> None:
-    from crfstereo.io import write_kitti_disparity
-
-    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp.png")
-    try:
-        write_kitti_disparity(temporary, np.where(mask, disparity, 0.0), valid=mask)
-        os.replace(temporary, path)
-    except BaseException:
-        temporary.unlink(missing_ok=True)
-        raise
-
-
 def pseudo_label_dataset(
     dataset,
     output_dir: str | Path,
@@ -312,7 +300,7 @@ def pseudo_label_dataset(
 
     from crfstereo.data.iteration import PAIR_ERRORS, PairFailure, describe_error, load_sample
     from crfstereo.data.iteration import sample_names as names_of
-    from crfstereo.predict import _output_folder
+    from crfstereo.predict import _output_folder, write_atomically
     from crfstereo.runtime.devices import resolve_device
 
     started = time.perf_counter()
@@ -344,7 +332,8 @@ def pseudo_label_dataset(
                 ):
                     _place_view(source, output_dir / view, stem, getattr(sample, view))
                 path.parent.mkdir(parents=True, exist_ok=True)
-                _write_kitti_png(path, features.disparity, mask)  # last: marks the pair done
+                # KITTI 16-bit PNG, 0 (no label) where not finite; last: marks the pair done
+                write_atomically(path, np.where(mask, features.disparity, np.inf))
             except PAIR_ERRORS as error:
                 failure = PairFailure(name, describe_error(error))
         if failure is not None:
