@@ -18,17 +18,21 @@ glibc = pytest.mark.skipif(
     reason="mallopt is glibc's (Linux); elsewhere reuse_freed_memory() is a no-op returning False",
 )
 
-# Page faults of each of six rounds allocating, filling and freeing a 256 MiB tensor.
+# Twelve rounds allocating, filling and freeing a 256 MiB tensor: whether every block lay in the
+# brk heap ("[heap]" in /proc/self/maps after the rounds), then each round's page faults.
 _SCRIPT = """
 import resource, sys, torch
 from crfstereo.runtime import reuse_freed_memory
 applied = reuse_freed_memory() if sys.argv[1] == "reuse" else False
-faults = []
-for _ in range(6):
+pointers, faults = [], []
+for _ in range(12):
     before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-    torch.ones(64 * 2**20)
+    pointers.append(torch.ones(64 * 2**20).data_ptr())
     faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
-print(applied, *faults)
+with open("/proc/self/maps") as maps:
+    heap = [line.split()[0] for line in maps if line.rstrip().endswith("[heap]")]
+start, end = (int(bound, 16) for bound in heap[0].split("-")) if heap else (0, 0)
+print(applied, all(start <= pointer < end for pointer in pointers), *faults)
 """
 
 
@@ -44,22 +48,28 @@ def _run(script: str, mode: str, huge_pages: str | None) -> str:
     ).stdout
 
 
-def _faults(mode: str, huge_pages: str = "0") -> tuple[str, list[int]]:
-    # huge pages off by default here: these tests count the 4 KiB faults that reuse avoids
+def _faults(mode: str, huge_pages: str = "0") -> tuple[str, str, list[int]]:
+    """Whether reuse applied, whether every block came from the heap, and each round's faults."""
+    # huge pages off by default here: these tests count 4 KiB pages
     output = _run(_SCRIPT, mode, huge_pages).split()
-    return output[0], [int(count) for count in output[1:]]
+    return output[0], output[1], [int(count) for count in output[2:]]
 
 
 @glibc
-def test_reuse_freed_memory_avoids_the_page_faults_of_later_large_tensors():
-    applied, reused = _faults("reuse")
-    _, default = _faults("default")
+def test_reuse_freed_memory_serves_large_tensors_from_the_heap_and_keeps_their_pages():
+    applied, in_heap, reused = _faults("reuse")
+    _, default_in_heap, default = _faults("default")
     assert applied == "True"
-    # glibc's default maps a fresh 256 MiB every round (65536 pages of 4 KiB); with reuse the
-    # heap settles within the first rounds (small allocations may split a freed block once or
-    # twice) and later rounds touch no new page
-    assert min(default[3:]) > 100
-    assert sum(reused[3:]) < sum(default[3:]) / 100
+    # glibc's default maps every 256 MiB block freshly and unmaps it on free: 65536 faults of
+    # 4 KiB pages in every round
+    assert default_in_heap == "False"
+    assert min(default) >= 65536
+    # with reuse every block comes from the heap, which is never trimmed. Whether a later block
+    # lands on a freed one varies from run to run: PyTorch's 64-byte-aligned request is larger
+    # than a freed block that a small live allocation keeps from merging into the heap's top
+    # (docs/crf.md measured 3 to 8 of the 8 last rounds reusing). Over 12 rounds some always did.
+    assert in_heap == "True"
+    assert sum(reused[1:]) < sum(default[1:]) - 65536
 
 
 @glibc
@@ -122,8 +132,8 @@ def test_importing_crfstereo_first_gives_torch_huge_pages_and_the_status_says_wh
 
 @needs_madvise_mode
 def test_huge_pages_take_over_20x_fewer_faults_for_a_large_tensor():
-    _, small_pages = _faults("default", huge_pages="0")
-    _, large_pages = _faults("default", huge_pages="1")
+    _, _, small_pages = _faults("default", huge_pages="0")
+    _, _, large_pages = _faults("default", huge_pages="1")
     # a fresh 256 MiB each round: 65536 faults of 4 KiB pages, or 128 of 2 MiB ones (where the
     # kernel has free huge pages; it falls back to small pages, so bound the sum loosely)
     assert min(small_pages) > 60000
