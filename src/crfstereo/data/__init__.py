@@ -4,6 +4,7 @@
 (name ``"synthetic"``) so that this package imports without it.
 """
 
+from crfstereo.data.augmentation import AugmentationConfig, AugmentedStereo
 from crfstereo.data.eth3d import ETH3D
 from crfstereo.data.flyingthings import FlyingThings3D
 from crfstereo.data.folder import PairDataset, PairFiles, StereoFolder
@@ -23,6 +24,8 @@ from crfstereo.data.transforms import center_crop, crop, random_crop
 
 __all__ = [
     "DATASETS",
+    "AugmentationConfig",
+    "AugmentedStereo",
     "ETH3D",
     "FlyingThings3D",
     "KITTI2012",
