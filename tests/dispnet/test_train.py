@@ -146,3 +146,36 @@ def test_train_dispnet_on_the_real_dev_readers(shared_data, tmp_path):
     losses = [row["loss"] for row in result.log if "loss" in row]
     assert len(losses) == 3 and all(math.isfinite(loss) for loss in losses)
     assert math.isfinite(result.validation["epe"])
+
+
+def test_loss_schedule_phases_by_step():
+    from crfstereo.dispnet import DEFAULT_LOSS_WEIGHTS, coarse_to_fine_schedule, weights_at
+
+    schedule = coarse_to_fine_schedule(100)
+    assert [start for start, _ in schedule] == [0, 25, 50, 75]
+    assert weights_at(schedule, 0)[5] == 1.0 and weights_at(schedule, 0)[0] == 0.0
+    assert weights_at(schedule, 24) == weights_at(schedule, 0)
+    assert weights_at(schedule, 25)[4] == 1.0
+    assert weights_at(schedule, 99) == DEFAULT_LOSS_WEIGHTS
+    with pytest.raises(InputError, match="starting at step 0"):
+        weights_at([(5, DEFAULT_LOSS_WEIGHTS)], 6)
+    with pytest.raises(InputError, match="total_steps"):
+        coarse_to_fine_schedule(2)
+
+
+def test_train_dispnet_takes_each_steps_loss_weights_from_the_schedule(tmp_path):
+    # pr1-only weights in the first phase and pr6-only in the second: each logged loss equals
+    # that step's weighted per-scale error, so the phase switch shows in the log
+    first, second = (1.0, 0, 0, 0, 0, 0), (0, 0, 0, 0, 0, 1.0)
+    result = train_dispnet(
+        _config(tmp_path, epochs=1),
+        train_datasets=SYNTHETIC,
+        model_config=TINY,
+        loss_schedule=[(0, first), (1, second)],
+        progress=False,
+    )
+    rows = [row for row in result.log if row["split"] == "train" and "loss" in row]
+    assert [row["step"] for row in rows] == [1, 2]
+    assert math.isclose(rows[0]["loss"], rows[0]["epe_pr1"], rel_tol=1e-6)
+    assert math.isclose(rows[1]["loss"], rows[1]["epe_pr6"], rel_tol=1e-6)
+    assert not math.isclose(rows[1]["loss"], rows[1]["epe_pr1"], rel_tol=1e-3)

@@ -9,9 +9,11 @@ averaged over the batch); the total is ``sum_k weight_k * loss_k``. For 1-D disp
 absolute error is the end-point error.
 
 Weights: Mayer et al. train with a curriculum that moves the loss weight from the coarse to the
-fine predictions. We use fixed weights ``(pr1 ... pr6) = (1, 1/2, 1/4, 1/8, 1/16, 1/32)`` by
-default (:data:`DEFAULT_LOSS_WEIGHTS`, our choice, not the paper's numbers); any schedule can be
-passed per step through ``weights``.
+fine predictions. Fixed weights ``(pr1 ... pr6) = (1, 1/2, 1/4, 1/8, 1/16, 1/32)`` are the
+default (:data:`DEFAULT_LOSS_WEIGHTS`, our choice, not the paper's numbers). A schedule is a
+sequence of ``(first_step, weights)`` phases (:func:`weights_at`);
+:func:`coarse_to_fine_schedule` gives ours: four equal phases over a run, each with its peak
+weight one scale finer, the last one the default weights.
 """
 
 from __future__ import annotations
@@ -24,9 +26,48 @@ from torch.nn import functional
 from crfstereo.dispnet.model import PREDICTION_SCALES, DispNetOutput
 from crfstereo.errors import InputError
 
-__all__ = ["DEFAULT_LOSS_WEIGHTS", "downsample_disparity", "multiscale_loss"]
+__all__ = [
+    "DEFAULT_LOSS_WEIGHTS",
+    "coarse_to_fine_schedule",
+    "downsample_disparity",
+    "multiscale_loss",
+    "weights_at",
+]
 
 DEFAULT_LOSS_WEIGHTS = (1.0, 0.5, 0.25, 0.125, 0.0625, 0.03125)
+
+#: pr1 ... pr6 weights of the four phases of :func:`coarse_to_fine_schedule`, coarse first.
+_PHASES = (
+    (0.0, 0.0, 0.125, 0.25, 0.5, 1.0),
+    (0.0, 0.125, 0.25, 0.5, 1.0, 0.5),
+    (0.25, 0.5, 1.0, 0.5, 0.25, 0.125),
+    DEFAULT_LOSS_WEIGHTS,
+)
+
+LossSchedule = Sequence[tuple[int, Sequence[float]]]
+
+
+def coarse_to_fine_schedule(total_steps: int) -> tuple[tuple[int, tuple[float, ...]], ...]:
+    """Four phases of ``total_steps / 4`` steps: the loss weight peaks at pr6 (1/64), then pr5,
+    then pr3, and ends on :data:`DEFAULT_LOSS_WEIGHTS` (peak at pr1), as Mayer et al. move it
+    from the coarse to the fine predictions (the numbers are ours)."""
+    if isinstance(total_steps, bool) or not isinstance(total_steps, int) or total_steps < 4:
+        raise InputError(f"expected total_steps an integer >= 4, got {total_steps!r}")
+    return tuple((phase * total_steps // 4, weights) for phase, weights in enumerate(_PHASES))
+
+
+def weights_at(schedule: LossSchedule, step: int) -> tuple[float, ...]:
+    """The weights of the last phase of ``schedule`` that starts at or before ``step``.
+
+    ``schedule``: ``(first_step, weights)`` phases in increasing ``first_step``, the first at 0.
+    """
+    starts = [int(start) for start, _ in schedule]
+    if not starts or starts[0] != 0 or starts != sorted(set(starts)):
+        raise InputError(
+            f"expected loss-schedule phases starting at step 0 in increasing order, got {starts}"
+        )
+    chosen = max(index for index, start in enumerate(starts) if start <= step)
+    return tuple(float(weight) for weight in schedule[chosen][1])
 
 
 def downsample_disparity(

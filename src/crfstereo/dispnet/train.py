@@ -18,7 +18,7 @@ from typing import Any
 import torch
 from torch.utils.data import ConcatDataset, Dataset
 
-from crfstereo.dispnet.loss import DEFAULT_LOSS_WEIGHTS, multiscale_loss
+from crfstereo.dispnet.loss import DEFAULT_LOSS_WEIGHTS, LossSchedule, multiscale_loss, weights_at
 from crfstereo.dispnet.model import DispNetConfig, DispNetCorr1D
 from crfstereo.errors import InputError
 from crfstereo.training import TrainConfig, TrainResult, load_checkpoint, train
@@ -87,6 +87,7 @@ def train_dispnet(
     val_datasets: Dataset | DatasetSpec | Sequence[Dataset | DatasetSpec] | None = None,
     model_config: DispNetConfig | None = None,
     loss_weights: Sequence[float] = DEFAULT_LOSS_WEIGHTS,
+    loss_schedule: LossSchedule | None = None,
     initial_weights: str | os.PathLike[str] | None = None,
     resume: bool | str | os.PathLike[str] = False,
     progress: bool = True,
@@ -101,6 +102,10 @@ def train_dispnet(
         val_datasets: validated every ``config.validate_every`` epochs on whole images.
         model_config: the network (default: the paper's, ``DispNetConfig()``).
         loss_weights: per-scale weights, pr1 first.
+        loss_schedule: ``(first_step, weights)`` phases that replace ``loss_weights`` by global
+            step (:func:`~crfstereo.dispnet.loss.weights_at`; e.g.
+            :func:`~crfstereo.dispnet.loss.coarse_to_fine_schedule`); a resumed run takes the
+            phase of its step.
         initial_weights: fine-tune from a checkpoint or safetensors file of :func:`load_dispnet`.
         resume: see :func:`crfstereo.training.train`.
         progress: progress bars.
@@ -120,6 +125,8 @@ def train_dispnet(
         torch.manual_seed(config.seed)
         model = DispNetCorr1D(model_config)
     weights = tuple(float(weight) for weight in loss_weights)
+    if loss_schedule is not None:
+        weights_at(loss_schedule, 0)  # checks the phases before the first step
 
     def loss_fn(network: torch.nn.Module, batch: dict[str, Any]):
         if batch["disparity"] is None:
@@ -128,7 +135,12 @@ def train_dispnet(
                 "choosing a training split that has disparity maps"
             )
         output = network(batch["left"], batch["right"])
-        return multiscale_loss(output, batch["disparity"], batch["valid_mask"], weights=weights)
+        step_weights = (
+            weights if loss_schedule is None else weights_at(loss_schedule, batch["global_step"])
+        )
+        return multiscale_loss(
+            output, batch["disparity"], batch["valid_mask"], weights=step_weights
+        )
 
     val_dataset = None if val_datasets is None else _dataset(val_datasets)
     return train(

@@ -109,7 +109,8 @@ def train(
         loss_fn: ``loss_fn(model, batch) -> loss`` or ``-> (loss, {name: value})``, where ``batch``
             is :func:`crfstereo.data.collate_samples` of the crops with tensors on the device
             (``left``, ``right``: ``(B, 3, h, w)``, ``disparity``: ``(B, 1, h, w)``,
-            ``valid_mask``...). ``model`` may be the DDP wrapper: call it, and reach inner
+            ``valid_mask``...), plus ``global_step``: the number of steps taken before this one
+            (for step-dependent losses). ``model`` may be the DDP wrapper: call it, and reach inner
             attributes through :func:`crfstereo.training.unwrap_model`. The loss should be a mean
             over the batch so that DDP's gradient averaging equals a bigger batch.
         train_dataset: a map-style dataset of :class:`~crfstereo.data.StereoSample`.
@@ -388,6 +389,7 @@ class _Run:
         for group in optimizer.param_groups:
             group["lr"] = group["initial_lr"] * factor
         optimizer.zero_grad(set_to_none=True)
+        batch = {**batch, "global_step": position.global_step}
         loss, values = _split_loss(loss_fn(self.wrapped, batch))
         # The mean over ranks: every rank sees the same value, so all stop together.
         mean_loss = float(all_reduce_mean(loss.to(torch.float64), self.context))
