@@ -20,7 +20,9 @@ set (KITTI 2015, KITTI 2012, FlyingThings3D, Middlebury 2005 Dolls) and on a fix
 of its own seed (``--val-seed``): per-set ``bad1``/``bad3`` columns in ``log.csv``, and their
 mean over the real sets as ``bad1``/``bad3`` (``best.pt`` keeps the lowest ``bad1``).
 The validation of the starting CRF is written once to ``initial_validation.json``.
-Rerunning the same command resumes from ``OUT/crf/checkpoint.pt``.
+Rerunning the same command resumes from ``OUT/crf/checkpoint.pt`` (or, in the joint stage,
+``--joint-epochs``: MC-CNN and the CRF end to end, MC-CNN at ``--cnn-lr``, from
+``OUT/joint/checkpoint.pt``).
 
     python tools/train_crf_scale.py --output ~/crfstereo-runs/crf-scale-toeplitz \\
         --compatibility toeplitz --pseudo ~/crfstereo-runs/pseudo/kitti \\
@@ -146,7 +148,11 @@ def main() -> None:
     parser.add_argument("--val-seed", type=int, default=900)
     parser.add_argument("--val-synthetic", type=int, default=8)
     parser.add_argument("--epoch-steps", type=int, default=100)
-    parser.add_argument("--epochs", type=int, default=40)
+    parser.add_argument("--epochs", type=int, default=40, help="CRF-stage epochs")
+    parser.add_argument(
+        "--joint-epochs", type=int, default=0, help="then MC-CNN + CRF end to end (stage 2)"
+    )
+    parser.add_argument("--cnn-lr", type=float, default=2e-4, help="MC-CNN's rate, joint stage")
     parser.add_argument("--milestones", type=int, nargs="*", default=[2500, 3500])
     parser.add_argument("--gamma", type=float, default=0.3)
     parser.add_argument("--crop", type=int, nargs=2, default=(256, 512))
@@ -193,7 +199,8 @@ def main() -> None:
         crf=crf,
         loss=args.loss,
         crf_epochs=args.epochs,
-        joint_epochs=0,
+        joint_epochs=args.joint_epochs,
+        cnn_learning_rate=args.cnn_lr,
         crf_learning_rate=args.lr,
         crf_learning_rates={
             "appearance_weight": args.weight_lr,
@@ -225,7 +232,7 @@ def main() -> None:
         output.mkdir(parents=True, exist_ok=True)
         initial_path.write_text(json.dumps(initial, indent=1))
     print(f"validation of the starting CRF: {initial_path.read_text()}", flush=True)
-    resume = (output / "crf" / "checkpoint.pt").is_file()
+    resume = (output / "crf" / "checkpoint.pt").is_file()  # a joint stage resumes from joint/
     model, results = train_stereo_crf(
         config,
         train_data,
@@ -233,7 +240,7 @@ def main() -> None:
         resume=resume,
         evaluate_fn=evaluate_sets,
     )
-    best = output / "crf" / "best.pt"
+    best = output / ("joint" if args.joint_epochs else "crf") / "best.pt"
     if best.is_file():  # ship the epoch with the best validation bad1, not the last
         model.load_state_dict(torch.load(best, map_location="cpu", weights_only=False)["model"])
     path = save_stereo_crf(output / "model.safetensors", model, origin="train_crf_scale")

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -92,6 +92,7 @@ def train_dispnet(
     resume: bool | str | os.PathLike[str] = False,
     progress: bool = True,
     max_val_pairs: int | None = None,
+    evaluate_fn: Callable[[torch.nn.Module, Any], dict[str, float]] | None = None,
 ) -> TrainResult:
     """Train a :class:`DispNetCorr1D` and return the :class:`~crfstereo.training.TrainResult`.
 
@@ -110,6 +111,9 @@ def train_dispnet(
         resume: see :func:`crfstereo.training.train`.
         progress: progress bars.
         max_val_pairs: validate on at most this many pairs.
+        evaluate_fn: replaces :func:`evaluate_dispnet`: ``evaluate_fn(model, val_datasets)``
+            with ``val_datasets`` as given (for example a dict of per-set datasets), returning
+            ``{metric: value}`` with ``config.monitor`` among them.
 
     The checkpoints in ``config.output_dir`` carry ``"model_config"``, so
     ``load_dispnet(output_dir / "best.pt")`` rebuilds the network.
@@ -142,16 +146,22 @@ def train_dispnet(
             output, batch["disparity"], batch["valid_mask"], weights=step_weights
         )
 
-    val_dataset = None if val_datasets is None else _dataset(val_datasets)
+    if evaluate_fn is not None:
+        val_dataset = val_datasets
+    else:
+        val_dataset = None if val_datasets is None else _dataset(val_datasets)
+        evaluate_fn = (
+            None
+            if val_dataset is None
+            else lambda network, data: evaluate_dispnet(network, data, max_pairs=max_val_pairs)
+        )
     return train(
         model,
         loss_fn,
         _dataset(train_datasets),
         config=config,
         val_dataset=val_dataset,
-        evaluate_fn=None
-        if val_dataset is None
-        else lambda network, data: evaluate_dispnet(network, data, max_pairs=max_val_pairs),
+        evaluate_fn=evaluate_fn,
         resume=resume,
         progress=progress,
         metadata={"model_config": model.config.to_dict(), "model_class": "DispNetCorr1D"},
