@@ -5,17 +5,19 @@ index, so the loop's exact resume holds) from the parts of ``tools/train_crf_sca
 
 - streamed synthetic pairs (``--synthetic-weight``, half ``objects`` and half ``road`` layout,
   two seed streams, nothing pre-generated, textures procedural and photographic, two cameras'
-  exposure, gamma, noise and blur), rendered at ``--synthetic-size`` so that the scale
-  augmentation can shrink them and still hold the crop,
+  exposure, gamma, noise and blur), rendered at ``--synthetic-size`` (the crop by default: a
+  scene costs 0.2-0.6 s to render alone, 2-3 s while two runs share the 2 cores, so they are
+  rendered no larger than needed and scaled up only),
 - pseudo-labelled real pairs (``--pseudo ROOT``, the output of ``crfstereo pseudo-label``),
 - the dev training pairs with ground truth (KITTI 2015 / 2012 and FlyingThings3D split
   ``train``); never a validation pair.
 
-Every item is then augmented (:class:`crfstereo.data.AugmentedStereo`: a common scale
-``U(0.8, 1.2)``, colour changes shared by both views plus a small part of each view's own) and
-the loop takes a random ``--crop``. The loss is the multi-scale L1 loss with a coarse-to-fine
-schedule over the run (:func:`crfstereo.dispnet.coarse_to_fine_schedule`); Adam, learning rate
-``--lr``, halved at 60 % and 80 % of the steps.
+Every item is then augmented (:class:`crfstereo.data.AugmentedStereo`: a random window of the
+crop's size over a common scale ``U(0.8, 1.2)``, raised where the image is too small; colour
+changes shared by both views plus a small part of each view's own). The loss is the
+multi-scale L1 loss with a coarse-to-fine schedule over the run
+(:func:`crfstereo.dispnet.coarse_to_fine_schedule`); Adam, learning rate ``--lr``, halved at
+60 % and 80 % of the steps.
 
 Validation every epoch (``--epoch-steps`` steps) on centre crops (``--val-crop``) of each dev
 validation set (KITTI 2015, KITTI 2012, FlyingThings3D, Middlebury 2005 Dolls) and on the fixed
@@ -81,7 +83,7 @@ def main() -> None:
     parser.add_argument("--pseudo-weight", type=float, default=0.3)
     parser.add_argument("--dev-weight", type=float, default=0.2)
     parser.add_argument("--synthetic-disparity", type=int, default=160)
-    parser.add_argument("--synthetic-size", type=int, nargs=2, default=(320, 640))
+    parser.add_argument("--synthetic-size", type=int, nargs=2, default=(256, 512))
     parser.add_argument("--textures", choices=("procedural", "photo", "mixed"), default="mixed")
     parser.add_argument("--photo-root", action="append", help="photo folder(s) for textures")
     parser.add_argument("--view-differences", action=argparse.BooleanOptionalAction, default=True)
@@ -130,7 +132,7 @@ def main() -> None:
     weights.append(args.dev_weight)
     mixture = MixtureDataset(parts, weights, length=args.epoch_steps * args.batch_size,
                              seed=args.seed)  # fmt: skip
-    train_data = AugmentedStereo(mixture, min_size=tuple(args.crop), seed=args.seed)
+    train_data = AugmentedStereo(mixture, crop=tuple(args.crop), seed=args.seed)
     val_sets = _validation_sets(args)
     config = replace(
         DISPNET_TRAIN_CONFIG,

@@ -68,17 +68,33 @@ def test_colour_augmentation_stays_in_range_and_changes_both_views_alike():
     assert not torch.equal(left, right)  # each view's own part
 
 
-def test_augmented_dataset_is_deterministic_per_epoch_and_holds_the_crop():
+def test_augmented_dataset_is_deterministic_per_epoch_and_gives_the_crop():
     base = build_dataset("synthetic", None, num_samples=3, height=48, width=80, max_disparity=8)
-    augmented = AugmentedStereo(base, AugmentationConfig(scale_range=(0.5, 0.6)),
-                                min_size=(40, 72), seed=5)  # fmt: skip
+    augmented = AugmentedStereo(base, crop=(32, 64), seed=5)
     first = augmented[1]
     assert torch.equal(first.left, augmented[1].left)
-    assert first.left.shape[1] >= 40 and first.left.shape[2] >= 72  # the factor was raised
+    assert first.left.shape == (3, 32, 64) and first.disparity.shape == (1, 32, 64)
     augmented.set_epoch(1)
     assert not torch.equal(first.left, augmented[1].left)
+    whole = AugmentedStereo(base, AugmentationConfig(scale_range=(0.5, 0.5)))[0]
+    assert whole.left.shape == (3, 24, 40)
     with pytest.raises(InputError, match="at least 50 x 72"):
-        AugmentedStereo(base, min_size=(50, 72))[0]
+        AugmentedStereo(base, crop=(50, 72))[0]
+
+
+def test_a_window_at_scale_one_is_the_crop_of_the_original():
+    base = build_dataset("synthetic", None, num_samples=1, height=48, width=80, max_disparity=8)
+    augmented = AugmentedStereo(base, AugmentationConfig(scale_range=(1.0, 1.0)), crop=(32, 64))
+    window = augmented[0]
+    original = base[0]
+    # find the window by its disparity: one of the offsets matches exactly
+    matches = [
+        (top, left)
+        for top in range(17)
+        for left in range(17)
+        if torch.equal(original.disparity[:, top : top + 32, left : left + 64], window.disparity)
+    ]
+    assert matches
 
 
 def test_bad_ranges_are_rejected():

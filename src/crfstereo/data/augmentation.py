@@ -7,8 +7,10 @@ mostly shared by both views plus a small part of each view's own (two cameras di
 - **Scale** ``s ~ U(scale_range)``: both views resized by ``s`` (bilinear, antialiased when
   shrinking), the disparity multiplied by ``s``. Ground truth is resampled by its nearest valid
   pixel only, never interpolated across invalid ones, so a sparse map (KITTI, pseudo-labels)
-  stays sparse and exact: an output pixel is valid where its nearest source pixel is. ``s`` is
-  raised where needed so that the result still holds ``min_size`` (the training crop).
+  stays sparse and exact: an output pixel is valid where its nearest source pixel is. With a
+  training ``crop``, a random window of ``crop / s`` is cut first and resized to exactly
+  ``crop`` (the cost follows the crop, not the image); ``s`` is raised where the image is too
+  small for the window.
 - **Colour**, in this order, on ``[0, 1]`` images: gamma ``U(gamma_range)``, contrast about 0.5
   ``U(contrast_range)``, per-channel gain ``U(colour_range)``, additive brightness
   ``N(0, brightness_std)``, each drawn once for the pair; then each view's own contrast factor
@@ -34,9 +36,10 @@ from torch.utils.data import Dataset
 
 from crfstereo._config import JSONConfig
 from crfstereo.data.sample import StereoSample
+from crfstereo.data.transforms import crop as crop_window
 from crfstereo.errors import InputError
 
-__all__ = ["AugmentationConfig", "AugmentedStereo", "augment_colour", "rescale"]
+__all__ = ["AugmentationConfig", "AugmentedStereo", "augment_colour", "rescale", "resize"]
 
 
 @dataclass(frozen=True)
@@ -72,28 +75,34 @@ def _nearest_index(size: int, new_size: int) -> torch.Tensor:
 
 
 def rescale(sample: StereoSample, factor: float) -> StereoSample:
-    """Both views resized by ``factor`` (rounded to whole pixels per axis) and the disparity
-    multiplied by the horizontal factor actually applied; ground truth by its nearest pixel.
+    """Both views resized by ``factor`` (rounded to whole pixels per axis): :func:`resize`."""
+    if not (math.isfinite(factor) and factor > 0):
+        raise InputError(f"expected a positive scale factor, got {factor!r}")
+    _, height, width = sample.left.shape
+    return resize(sample, max(1, round(height * factor)), max(1, round(width * factor)))
+
+
+def resize(sample: StereoSample, height: int, width: int) -> StereoSample:
+    """Both views resized to ``height x width`` and the disparity multiplied by the horizontal
+    factor; ground truth by its nearest pixel.
 
     ``sample.calibration`` does not survive (the focal length changes with the scale): the
     result has none.
     """
-    if not (math.isfinite(factor) and factor > 0):
-        raise InputError(f"expected a positive scale factor, got {factor!r}")
-    _, height, width = sample.left.shape
-    new_height, new_width = max(1, round(height * factor)), max(1, round(width * factor))
-    if (new_height, new_width) == (height, width):
+    _, old_height, old_width = sample.left.shape
+    if (height, width) == (old_height, old_width):
         return dataclasses.replace(sample, calibration=None)
     images = torch.stack([sample.left, sample.right])  # (2, 3, H, W)
-    images = functional.interpolate(images, size=(new_height, new_width), mode="bilinear",
-                                    align_corners=False, antialias=factor < 1)  # fmt: skip
+    shrinking = height < old_height or width < old_width
+    images = functional.interpolate(images, size=(height, width), mode="bilinear",
+                                    align_corners=False, antialias=shrinking)  # fmt: skip
     changes: dict = {"left": images[0].clamp(0, 1), "right": images[1].clamp(0, 1)}
-    rows, columns = _nearest_index(height, new_height), _nearest_index(width, new_width)
+    rows, columns = _nearest_index(old_height, height), _nearest_index(old_width, width)
     if sample.disparity is not None:
-        applied = new_width / width
-        changes["disparity"] = sample.disparity[:, rows][:, :, columns] * applied
-        changes["valid_mask"] = sample.valid_mask[:, rows][:, :, columns]
-        changes["disparity"] = torch.where(changes["valid_mask"], changes["disparity"], 0.0)
+        valid = sample.valid_mask[:, rows][:, :, columns]
+        disparity = sample.disparity[:, rows][:, :, columns] * (width / old_width)
+        changes["disparity"] = torch.where(valid, disparity, 0.0)
+        changes["valid_mask"] = valid
     if sample.nonoccluded_mask is not None:
         changes["nonoccluded_mask"] = sample.nonoccluded_mask[:, rows][:, :, columns]
     return dataclasses.replace(sample, calibration=None, **changes)
@@ -131,8 +140,8 @@ class AugmentedStereo(Dataset):
     Args:
         dataset: a map-style dataset of :class:`StereoSample`.
         config: the ranges.
-        min_size: ``(height, width)`` every result must still hold (the training crop); items
-            smaller than it are an error.
+        crop: ``(height, width)`` of every result (a random window, rescaled), or ``None`` for
+            the whole pair rescaled; items smaller than ``crop`` are an error.
         seed: the augmentation's seed (non-negative integer).
     """
 
@@ -141,14 +150,16 @@ class AugmentedStereo(Dataset):
         dataset: Dataset,
         config: AugmentationConfig | None = None,
         *,
-        min_size: tuple[int, int] = (1, 1),
+        crop: tuple[int, int] | None = None,
         seed: int = 0,
     ) -> None:
         if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
             raise InputError(f"expected a non-negative integer seed, got {seed!r}")
+        if crop is not None and not (len(crop) == 2 and all(int(size) >= 1 for size in crop)):
+            raise InputError(f"expected crop = (height, width) of positive sizes, got {crop!r}")
         self.dataset = dataset
         self.config = config or AugmentationConfig()
-        self.min_size = tuple(int(size) for size in min_size)
+        self.crop = None if crop is None else (int(crop[0]), int(crop[1]))
         self.seed = seed
         self.epoch = 0
 
@@ -165,16 +176,29 @@ class AugmentedStereo(Dataset):
     def __getitem__(self, index: int) -> StereoSample:
         sample = self.dataset[index]
         rng = np.random.default_rng(np.random.SeedSequence([self.seed, self.epoch, index]))
-        _, height, width = sample.left.shape
-        min_height, min_width = self.min_size
-        if height < min_height or width < min_width:
-            raise InputError(
-                f"expected pairs of at least {min_height} x {min_width}, got {height} x {width} "
-                f"for '{sample.name}'; fix by choosing a smaller crop or leaving the pair out"
-            )
-        # the smallest factor that still holds min_size after rounding to whole pixels
-        smallest = max((min_height - 0.49) / height, (min_width - 0.49) / width)
-        factor = max(rng.uniform(*self.config.scale_range), smallest)
-        sample = rescale(sample, factor)
+        factor = rng.uniform(*self.config.scale_range)
+        if self.crop is None:
+            sample = rescale(sample, factor)
+        else:
+            sample = self._window(sample, factor, rng)
         left, right = augment_colour(sample.left, sample.right, self.config, rng)
         return dataclasses.replace(sample, left=left, right=right)
+
+    def _window(self, sample: StereoSample, factor: float, rng: np.random.Generator):
+        """A random window of ``crop / factor`` resized to ``crop`` (``factor`` raised until the
+        window fits in the image)."""
+        _, height, width = sample.left.shape
+        crop_height, crop_width = self.crop
+        if height < crop_height or width < crop_width:
+            raise InputError(
+                f"expected pairs of at least {crop_height} x {crop_width}, got {height} x "
+                f"{width} for '{sample.name}'; fix by choosing a smaller crop or leaving the "
+                "pair out"
+            )
+        factor = max(factor, crop_height / height, crop_width / width)
+        window_height = min(height, math.ceil(crop_height / factor))
+        window_width = min(width, math.ceil(crop_width / factor))
+        top = int(rng.integers(height - window_height + 1))
+        left = int(rng.integers(width - window_width + 1))
+        window = crop_window(sample, top, left, window_height, window_width)
+        return resize(window, crop_height, crop_width)
