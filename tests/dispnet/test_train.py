@@ -153,9 +153,9 @@ def test_loss_schedule_phases_by_step():
 
     schedule = coarse_to_fine_schedule(100)
     assert [start for start, _ in schedule] == [0, 25, 50, 75]
-    assert weights_at(schedule, 0)[5] == 1.0 and weights_at(schedule, 0)[0] == 0.0
+    assert weights_at(schedule, 0)[5] == 1.0 and 0 < weights_at(schedule, 0)[0] < 0.25
     assert weights_at(schedule, 24) == weights_at(schedule, 0)
-    assert weights_at(schedule, 25)[4] == 1.0
+    assert weights_at(schedule, 25)[3] == 1.0 and weights_at(schedule, 50)[2] == 1.0
     assert weights_at(schedule, 99) == DEFAULT_LOSS_WEIGHTS
     with pytest.raises(InputError, match="starting at step 0"):
         weights_at([(5, DEFAULT_LOSS_WEIGHTS)], 6)

@@ -37,10 +37,12 @@ __all__ = [
 DEFAULT_LOSS_WEIGHTS = (1.0, 0.5, 0.25, 0.125, 0.0625, 0.03125)
 
 #: pr1 ... pr6 weights of the four phases of :func:`coarse_to_fine_schedule`, coarse first.
+#: Every prediction keeps some weight, so that the full-resolution output (from pr1) is trained,
+#: and its validation means something, from the first step.
 _PHASES = (
-    (0.0, 0.0, 0.125, 0.25, 0.5, 1.0),
-    (0.0, 0.125, 0.25, 0.5, 1.0, 0.5),
-    (0.25, 0.5, 1.0, 0.5, 0.25, 0.125),
+    (0.125, 0.125, 0.25, 0.5, 1.0, 1.0),
+    (0.25, 0.25, 0.5, 1.0, 1.0, 0.5),
+    (0.5, 0.5, 1.0, 0.5, 0.25, 0.125),
     DEFAULT_LOSS_WEIGHTS,
 )
 
@@ -48,9 +50,10 @@ LossSchedule = Sequence[tuple[int, Sequence[float]]]
 
 
 def coarse_to_fine_schedule(total_steps: int) -> tuple[tuple[int, tuple[float, ...]], ...]:
-    """Four phases of ``total_steps / 4`` steps: the loss weight peaks at pr6 (1/64), then pr5,
-    then pr3, and ends on :data:`DEFAULT_LOSS_WEIGHTS` (peak at pr1), as Mayer et al. move it
-    from the coarse to the fine predictions (the numbers are ours)."""
+    """Four phases of ``total_steps / 4`` steps: the loss weight peaks at pr5-pr6 (1/32-1/64),
+    then pr4-pr5, then pr3, and ends on :data:`DEFAULT_LOSS_WEIGHTS` (peak at pr1), as Mayer et
+    al. move it from the coarse to the fine predictions (the numbers are ours; unlike theirs,
+    no prediction has weight 0)."""
     if isinstance(total_steps, bool) or not isinstance(total_steps, int) or total_steps < 4:
         raise InputError(f"expected total_steps an integer >= 4, got {total_steps!r}")
     return tuple((phase * total_steps // 4, weights) for phase, weights in enumerate(_PHASES))
