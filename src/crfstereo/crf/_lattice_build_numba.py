@@ -103,8 +103,10 @@ def key_bounds(keys):
     highs = np.empty((blocks, d), np.int64)
     for block in prange(blocks):
         low, high = lows[block], highs[block]
-        low[:] = keys[block * _BLOCK, 0]
-        high[:] = low
+        first = keys[block * _BLOCK, 0]
+        for j in range(d):  # element loops, not low[:] = first: no shape-mismatch error path
+            low[j] = first[j]
+            high[j] = first[j]
         for pixel in range(block * _BLOCK, min(M, (block + 1) * _BLOCK)):
             for k in range(points):
                 key = keys[pixel, k]

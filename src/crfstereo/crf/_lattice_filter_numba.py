@@ -217,7 +217,9 @@ def splat(values, start, rows, entries, entry_weights, points_per_pixel, out, co
             for channel in range(c):
                 _put(target, channel, accumulator[channel])
             if twice:
-                copy[vertex] = target
+                duplicate = copy[vertex]
+                for channel in range(c):  # an element loop: no shape-mismatch error path
+                    duplicate[channel] = target[channel]
 
 
 @njit(cache=True, parallel=True)
@@ -338,7 +340,8 @@ def blur_step(source, neighbours, direction, half, average, out):
                 for channel in range(c):
                     _put(target, channel, _get(centre, channel) + half * _get(side, channel))
             else:
-                target[:] = centre
+                for channel in range(c):
+                    target[channel] = centre[channel]
 
 
 @njit(cache=True, inline="always")
@@ -372,7 +375,9 @@ def slice_(blurred, vertex_of, entry_weights, points_per_pixel, order, out, star
             pixel = order[index]
             _prefetch_slice(blurred, vertex_of, points_per_pixel, order[min(index + _AHEAD, M - 1)])
             _slice_pixel(blurred, vertex_of, entry_weights, points_per_pixel, pixel, acc)
-            out[pixel, start : start + c] = acc
+            target = out[pixel]
+            for channel in range(c):
+                target[start + channel] = acc[channel]
 
 
 @njit(cache=True, parallel=True)

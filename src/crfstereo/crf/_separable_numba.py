@@ -77,7 +77,7 @@ def _horizontal(target, padded, taps, D):
     ``t`` is one contiguous slice: the whole strip row is one long vector per tap."""
     K = taps.shape[0]
     size = target.shape[0]
-    t = 0
+    t = np.int64(0)  # not the literal 0: one compiled _add_rows8 serves both passes
     while t + 8 <= K:
         _add_rows8(
             target,

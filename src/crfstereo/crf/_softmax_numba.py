@@ -32,7 +32,8 @@ def _logits_row(target, source, padded, unary, scale, diagonals, row_mask, maske
     if K > 0:  # source is not read otherwise: q0 writes fresh buffers, and reading a fresh
         # page before writing it (two faults: the zero page, then a copy) took q0 at KITTI size
         # from 0.4-0.5 s to 1.4-1.6 s here
-        padded[half : half + D] = source
+        for label in range(D):  # an element loop: no shape-mismatch error path to compile
+            padded[half + label] = source[label]
     for label in range(D):
         target[label] = -(scale * unary[label])
     if diagonals.shape[1] == 1:  # Toeplitz: one coefficient per diagonal (toeplitz_band)
@@ -358,7 +359,9 @@ def banded_product(values, diagonals, out):
     for block in prange((M + _BLOCK - 1) // _BLOCK):
         padded = np.zeros(D + 2 * half, values.dtype)
         for pixel in range(block * _BLOCK, min(M, (block + 1) * _BLOCK)):
-            padded[half : half + D] = values[pixel]
+            row = values[pixel]
+            for label in range(D):
+                padded[half + label] = row[label]
             target = out[pixel]
             target[:] = 0.0
             for offset in range(K):
@@ -381,7 +384,9 @@ def banded_outer(left, right, partial):
         sums = partial[block]
         sums[:] = 0.0
         for pixel in range(block * _BLOCK, min(M, (block + 1) * _BLOCK)):
-            padded[half : half + D] = right[pixel]
+            source = right[pixel]
+            for label in range(D):
+                padded[half + label] = source[label]
             row = left[pixel]
             for offset in range(K):
                 target, shifted = sums[offset], padded[offset : offset + D]

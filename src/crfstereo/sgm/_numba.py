@@ -153,7 +153,10 @@ def scan_direction(
                 _store(scratch[n, 1 - slot], accumulator[b, y, x], mode, divisor)
 
 
-@njit(cache=True, inline="always")
+# Not inline="always" (Numba inlining its IR 24 times made scan_direction's compilation take
+# 12-13 s instead of 7-9 s here): a function of its own, with the scan's flags, which LLVM
+# inlines; the same comparisons and selects, bit-identical results on 160 cases.
+@njit(cache=True, fastmath={"nnan", "ninf", "nsz"})
 def _lesser(best, candidate):
     """``candidate`` where it is below ``best``, else ``best`` (one compare and select)."""
     return candidate if candidate < best else best
