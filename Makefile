@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 TORCH_SPEC ?= torch==2.13.0
 STAMP := $(VENV)/.crfstereo-installed
 
-.PHONY: demo test lint format bench clean
+.PHONY: demo warmup test lint format bench clean
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -17,7 +17,12 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(VENV)/bin/crfstereo demo --output demo-output
 
-test: $(STAMP)
+# The demo's Numba kernels into Numba's cache, one process per core (a first run compiles them
+# one at a time): `crfstereo demo` does this by itself; the tests then load them.
+warmup: $(STAMP)
+	$(VENV)/bin/crfstereo warmup
+
+test: warmup
 	$(PY) -m pytest -q
 
 lint: $(STAMP)

@@ -58,12 +58,16 @@ class DemoConfig:
     compare: further pipelines scored beside it (those not installed are skipped).
     weights: weights of the MC-CNN pipelines: the trained MC-CNN + CRF file by default, whose
         MC-CNN (the original KITTI 2012 network) also serves ``wta`` and ``sgm``.
+    compile_kernels: first compile (or load) every listed kernel of the pipelines, with as many
+        processes as :func:`crfstereo.runtime.num_threads` (``crfstereo.runtime.warmup``);
+        ``False`` leaves each kernel to its first call.
     """
 
     output: Path = Path("demo-output")
     pipeline: str | None = None
     compare: tuple[str, ...] = ("wta", "sgm", "opencv-sgbm")
     weights: str = "crf-trained-kitti"
+    compile_kernels: bool = True
 
 
 def default_pipeline() -> str:
@@ -87,7 +91,8 @@ def embedded_pair() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
 
 def run_demo(config: DemoConfig) -> list[dict[str, object]]:
     """Run the demo; returns one row per pipeline with its scores, ``seconds`` (the timed run)
-    and ``warm_up_seconds`` (building it and its first call on a crop, compilation included)."""
+    and ``warm_up_seconds`` (building it and its first call on a crop, compilation included; the
+    first row's includes compiling every pipeline's listed kernels, ``config.compile_kernels``)."""
     from crfstereo.io import write_pfm
     from crfstereo.metrics import disparity_metrics
     from crfstereo.visualize import colorize_disparity, error_map, save_png
@@ -101,6 +106,13 @@ def run_demo(config: DemoConfig) -> list[dict[str, object]]:
     output = Path(config.output)
     output.mkdir(parents=True, exist_ok=True)
     rows = []
+    kernels_start = time.perf_counter()
+    if config.compile_kernels:
+        from crfstereo.runtime.warmup import compile_kernels, demo_kernels
+
+        # a cold cache: every pipeline's kernels at once, in parallel (the first row's warm-up)
+        compile_kernels(demo_kernels(names))
+    kernel_seconds = time.perf_counter() - kernels_start
     for name in names:
         start = time.perf_counter()
         pipeline = build_pipeline(name, weights=config.weights)
@@ -114,7 +126,7 @@ def run_demo(config: DemoConfig) -> list[dict[str, object]]:
             right[..., :crop_height, :crop_width],
             DEMO_MAX_DISPARITY,
         )
-        warm_up_seconds = time.perf_counter() - start
+        warm_up_seconds = time.perf_counter() - start + (0.0 if rows else kernel_seconds)
         start = time.perf_counter()
         disparity = predict_disparity(pipeline, left, right, DEMO_MAX_DISPARITY)[0, 0].numpy()
         seconds = time.perf_counter() - start

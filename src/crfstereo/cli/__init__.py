@@ -1,10 +1,10 @@
 """The ``crfstereo`` command line: argument parsing only; every command calls a library function.
 
 One module per command family (``evaluate``: score, evaluate, table; ``predict``; ``train``:
-calibrate, train, train-mccnn, train-dispnet, pseudo-label; ``demo``: demo, plot; ``bench``),
-each with a ``COMMANDS`` mapping of its command names to the function that adds the subparser
-(whose handler ``args.handler(args) -> int`` only turns arguments into a library call); the
-options several commands share are defined once in ``_options``. User errors (bad files, bad
+calibrate, train, train-mccnn, train-dispnet, pseudo-label; ``demo``: demo, warmup, plot;
+``bench``), each with a ``COMMANDS`` mapping of its command names to the function that adds the
+subparser (whose handler ``args.handler(args) -> int`` only turns arguments into a library call);
+the options several commands share are defined once in ``_options``. User errors (bad files, bad
 options, wrong dataset layout) print one line ``crfstereo: error: …`` and exit with status 2,
 without a traceback.
 """
@@ -28,6 +28,7 @@ COMMAND_ORDER = (
     "predict",
     "pseudo-label",
     "demo",
+    "warmup",
     "calibrate",
     "train",
     "train-mccnn",

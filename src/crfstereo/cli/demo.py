@@ -1,4 +1,5 @@
-"""``crfstereo demo`` and ``plot``: the embedded pair's run with its scores, and a CRF's figures."""
+"""``crfstereo demo``, ``warmup`` and ``plot``: the embedded pair's run with its scores, compiling
+its kernels ahead, and a CRF's figures."""
 
 from __future__ import annotations
 
@@ -38,12 +39,42 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         )
     print(
         "seconds: the full pair after a first call on a 32x160 crop (warm-up s: building the "
-        "pipeline and that call, compilation included)"
+        "pipeline and that call; the first row's also loads every pipeline's compiled kernels, "
+        "or on a first run compiles them, one process per core)"
     )
     print(
         f"wrote disparity.pfm, disparity.png, error.png, cloud.ply ({rows[0]['pipeline']}) and "
         f"disparity-NAME.png of the others to {args.output}/"
     )
+    return 0
+
+
+def _cmd_warmup(args: argparse.Namespace) -> int:
+    """compile the demo's CPU kernels into Numba's cache, one process per core
+
+    A first run compiles every Numba kernel it calls, one at a time, before it can start
+    (about a minute on 2 cores); this compiles the kernels the demo's pipelines use (or those
+    of --pipelines) ahead, in parallel, into Numba's on-disk cache (NUMBA_CACHE_DIR, else
+    __pycache__ beside the sources), which later runs load. crfstereo demo does the same by
+    itself. With a warm cache it only checks the cache.
+    """
+    from crfstereo.runtime.warmup import compile_kernels, demo_kernels
+
+    pipelines = [name for name in args.pipelines.split(",") if name] or None
+    report = compile_kernels(demo_kernels(pipelines), workers=args.workers)
+    if report.kernels == 0:
+        print("no kernel to compile (Numba is not installed, or no listed kernel matches)")
+        return 0
+    print(
+        f"{report.compiled} kernels compiled, {report.loaded} already in the cache, in "
+        f"{report.seconds:.1f} s with {report.processes} process"
+        f"{'es' if report.processes > 1 else ''}"
+    )
+    for line in report.skipped:
+        print(f"skipped (compiles at its first call): {line}")
+    if report.failed_helpers:
+        print(f"crfstereo: error: {report.failed_helpers} helper process(es) failed (see above)")
+        return 1
     return 0
 
 
@@ -105,6 +136,21 @@ def add_demo(commands) -> None:
     )
 
 
+def add_warmup(commands) -> None:
+    warmup = _options.add_command(commands, "warmup", _cmd_warmup)
+    warmup.add_argument(
+        "--pipelines",
+        default="",
+        help="comma-separated pipelines whose kernels to compile (default: all the demo's)",
+    )
+    warmup.add_argument(
+        "--workers",
+        type=positive_int,
+        help="processes compiling at once (default: --threads, else the cores this process "
+        "may use)",
+    )
+
+
 def add_plot(commands) -> None:
     plot = _options.add_command(commands, "plot", _cmd_plot)
     plot.add_argument("--weights", help="a trained MC-CNN + CRF file (crfstereo train)")
@@ -117,5 +163,6 @@ def add_plot(commands) -> None:
 #: The commands of this family: name -> the function adding its subparser.
 COMMANDS = {
     "demo": add_demo,
+    "warmup": add_warmup,
     "plot": add_plot,
 }
