@@ -60,7 +60,8 @@ def embed(positions, elevation_scale, keys, weights):
                 rem0[i] = up if up - elevated[i] < elevated[i] - down else down
                 total += rem0[i]
                 residual[i] = elevated[i] - rem0[i]
-            coordinate_sum = np.int64(np.round(total / (d + 1)))
+            # np.rint, not np.round: the same llvm.rint, without compiling np.round's decimals path
+            coordinate_sum = np.int64(np.rint(total / (d + 1)))
             for i in range(d + 1):
                 count = 0
                 for j in range(d + 1):
@@ -68,7 +69,7 @@ def embed(positions, elevation_scale, keys, weights):
                         count += 1
                 rank[i] = count
             for i in range(d + 1):
-                value = np.int64(np.round(rem0[i]))
+                value = np.int64(np.rint(rem0[i]))
                 r = rank[i]
                 if coordinate_sum > 0 and r >= d + 1 - coordinate_sum:
                     value -= d + 1
