@@ -11,7 +11,9 @@ user waits for), their ratio, whether the first-run notice appeared on stderr (i
 cold run and must not on the warm one), the printed table, and the compile seconds of every
 kernel and kernel family: a ``sitecustomize`` hook put first on ``PYTHONPATH`` records Numba's
 ``numba:compile`` events in every Python process of the run, the demo's and any it starts, each
-outermost compilation once (the helpers it compiles inside count towards it). ``--source``
+outermost compilation once (the helpers it compiles inside count towards it), as wall seconds in
+its process and as that process's CPU seconds (the fair sum when processes compile side by side
+and share the cores: their wall seconds overlap). ``--source``
 picks the ``src`` folder whose crfstereo runs (e.g. a ``git worktree`` of an older commit).
 Correctness, checked after timing: both runs exit 0 and write byte-identical ``disparity.pfm``;
 the file's SHA-256 is recorded so that two JSONs (before and after a change) can be compared.
@@ -59,10 +61,11 @@ if event is not None:
 
     class _Recorder(event.Listener):
         def on_start(self, record):
-            _starts.append(time.perf_counter())
+            _starts.append((time.perf_counter(), time.process_time()))
 
         def on_end(self, record):
-            seconds = time.perf_counter() - _starts.pop()
+            start, cpu_start = _starts.pop()
+            seconds, cpu_seconds = time.perf_counter() - start, time.process_time() - cpu_start
             if _starts:
                 return  # compiled inside an outer kernel's compilation: counted there
             data = record.data or {}
@@ -72,6 +75,7 @@ if event is not None:
                 "kernel": getattr(function, "__qualname__", "?"),
                 "signature": str(data.get("args")),
                 "seconds": seconds,
+                "cpu_seconds": cpu_seconds,
                 "pid": os.getpid(),
             })
 
@@ -121,9 +125,11 @@ def _run_demo(source: Path, cache: Path, hook: Path, output: Path, log: Path) ->
         [json.loads(line) for line in log.read_text().splitlines()] if log.exists() else []
     )
     families: dict[str, float] = {}
+    cpu_families: dict[str, float] = {}
     for record in compilations:
         family = FAMILIES.get(record["module"], record["module"])
         families[family] = families.get(family, 0.0) + record["seconds"]
+        cpu_families[family] = cpu_families.get(family, 0.0) + record["cpu_seconds"]
     disparity = output / "disparity.pfm"
     return {
         "seconds": seconds,
@@ -136,7 +142,11 @@ def _run_demo(source: Path, cache: Path, hook: Path, output: Path, log: Path) ->
         else None,
         "processes_compiling": len({record["pid"] for record in compilations}),
         "compile_seconds_total": sum(record["seconds"] for record in compilations),
+        "compile_cpu_seconds_total": sum(record["cpu_seconds"] for record in compilations),
         "compile_seconds_by_family": dict(sorted(families.items(), key=lambda item: -item[1])),
+        "compile_cpu_seconds_by_family": dict(
+            sorted(cpu_families.items(), key=lambda item: -item[1])
+        ),
         "compilations": sorted(compilations, key=lambda record: -record["seconds"]),
         "load_average_before": load_before,
         "load_average_after": list(os.getloadavg()),
@@ -186,6 +196,7 @@ def main() -> None:
         "notice_cold": cold["notice_on_stderr"],
         "notice_warm": warm["notice_on_stderr"],
         "compile_seconds_by_family_cold": cold["compile_seconds_by_family"],
+        "compile_cpu_seconds_by_family_cold": cold["compile_cpu_seconds_by_family"],
         "environment": environment(torch, torch.device("cpu")),
         "runs": runs,
     }
