@@ -2,7 +2,8 @@
 
 Usage:
     .venv/bin/python benchmarks/bench_first_run.py [--source src] [--label after]
-        [--note "training paused"] [--output benchmarks/results/first_run_demo_after.json]
+        [--note "training paused"] [--warmup-workers 1 2]
+        [--output benchmarks/results/first_run_demo_after.json]
 
 Runs ``crfstereo demo --output DIR`` twice, each in a fresh process, with one new, empty
 ``NUMBA_CACHE_DIR``: first cold (every kernel compiles), then warm (every kernel loads from that
@@ -17,6 +18,8 @@ and share the cores: their wall seconds overlap). ``--source``
 picks the ``src`` folder whose crfstereo runs (e.g. a ``git worktree`` of an older commit).
 Correctness, checked after timing: both runs exit 0 and write byte-identical ``disparity.pfm``;
 the file's SHA-256 is recorded so that two JSONs (before and after a change) can be compared.
+``--warmup-workers 1 2`` also times ``crfstereo warmup --workers N`` alone, each N with a new,
+empty cache (code that has the command): what compiling in parallel gains on this machine.
 """
 
 from __future__ import annotations
@@ -153,11 +156,36 @@ def _run_demo(source: Path, cache: Path, hook: Path, output: Path, log: Path) ->
     }
 
 
+def _run_warmup(source: Path, cache: Path, hook: Path, log: Path, workers: int) -> dict:
+    environment_variables = dict(os.environ)
+    environment_variables.update(
+        NUMBA_CACHE_DIR=str(cache),
+        PYTHONPATH=os.pathsep.join([str(hook), str(source)]),
+        CRFSTEREO_BENCH_COMPILE_LOG=str(log),
+    )
+    command = [sys.executable, "-c", DEMO, "warmup", "--workers", str(workers)]
+    start = time.perf_counter()
+    completed = subprocess.run(
+        command, capture_output=True, text=True, env=environment_variables, check=False
+    )
+    seconds = time.perf_counter() - start
+    compilations = [json.loads(line) for line in log.read_text().splitlines()]
+    return {
+        "workers": workers,
+        "seconds": seconds,
+        "returncode": completed.returncode,
+        "stdout": completed.stdout.strip(),
+        "processes_compiling": len({record["pid"] for record in compilations}),
+        "compile_cpu_seconds_total": sum(record["cpu_seconds"] for record in compilations),
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--source", type=Path, default=HERE.parent / "src")
     parser.add_argument("--label", default="", help="recorded as is (e.g. before, after)")
     parser.add_argument("--note", default="", help="recorded as is (e.g. the machine's state)")
+    parser.add_argument("--warmup-workers", type=int, nargs="*", default=[])
     parser.add_argument("--output", type=Path, help="also write the JSON here")
     args = parser.parse_args()
     source = args.source.resolve()
@@ -180,6 +208,12 @@ def main() -> None:
                 source, cache, folder / "hook", folder / name, folder / f"{name}.jsonl"
             )
             print(f"{name}: {runs[name]['seconds']:.1f} s", file=sys.stderr, flush=True)
+        warmups = []
+        for workers in args.warmup_workers:
+            cache = folder / f"warmup-cache-{workers}"
+            log = folder / f"warmup-{workers}.jsonl"
+            warmups.append(_run_warmup(source, cache, folder / "hook", log, workers))
+            print(f"warmup --workers {workers}: {warmups[-1]['seconds']:.1f} s", file=sys.stderr)
     cold, warm = runs["cold"], runs["warm"]
     record = {
         "benchmark": "first crfstereo demo (empty NUMBA_CACHE_DIR) against a second (same cache)",
@@ -198,6 +232,7 @@ def main() -> None:
         "compile_seconds_by_family_cold": cold["compile_seconds_by_family"],
         "compile_cpu_seconds_by_family_cold": cold["compile_cpu_seconds_by_family"],
         "environment": environment(torch, torch.device("cpu")),
+        "warmup_alone": warmups,
         "runs": runs,
     }
     text = json.dumps(record, indent=2)
@@ -212,6 +247,7 @@ def main() -> None:
             (not cold["notice_on_stderr"], "no first-run notice on the cold run"),
             (warm["notice_on_stderr"], "the first-run notice on the warm run"),
             (warm["compilations"] != [], "the warm run compiled kernels"),
+            (any(run["returncode"] != 0 for run in warmups), "a warmup run failed"),
             (
                 cold["disparity_sha256"] != warm["disparity_sha256"],
                 "cold and warm disparity.pfm differ",
