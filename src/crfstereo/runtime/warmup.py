@@ -4,7 +4,7 @@ Numba compiles a kernel the first time it is called with new argument types, and
 here being ``cache=True``, writes the machine code to its on-disk cache (``NUMBA_CACHE_DIR``,
 else ``__pycache__`` beside the source), which later processes load in milliseconds. A process
 compiles one kernel at a time (Numba holds a global compiler lock), so a first run leaves every
-other core idle for as long as the compilation takes (``docs/first-run.md``).
+other core idle for as long as the compilation takes (``docs/results.md``, "The first run").
 
 ``demo_kernels.json`` lists the kernel specialisations (function and argument types) that the
 demo's pipelines compile, which pipelines need each, and the seconds each took to compile,
