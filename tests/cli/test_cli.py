@@ -299,3 +299,15 @@ def test_bench_pipeline_reports_every_stage(tmp_path, capsys):
     assert seconds["cost"] > 0 and seconds["total"] >= seconds["cost"]
     assert set(result["stages"]) == {"cost", "readout"}
     assert result["environment"]["competing_processes"] == 1
+
+
+@pytest.mark.parametrize("module", ["crfstereo", "crfstereo.cli"])
+def test_python_dash_m_runs_the_command(module):
+    # torchrun -m crfstereo.cli (docs/predict.md) and python -m crfstereo run the same CLI
+    import subprocess
+
+    completed = subprocess.run(
+        [sys.executable, "-m", module, "--help"], capture_output=True, text=True, check=False
+    )
+    assert completed.returncode == 0, completed.stderr
+    assert completed.stdout.startswith("usage: crfstereo") and "predict" in completed.stdout
