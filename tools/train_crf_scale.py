@@ -114,6 +114,34 @@ def _validation_sets(args) -> dict[str, torch.utils.data.Dataset]:
     return sets
 
 
+def training_parts(args, synthetic_size: tuple[int, int] | None = None):
+    """``(parts, weights)`` of the training mixture: the two synthetic streams (half of
+    ``--synthetic-weight`` each, rendered at ``synthetic_size``, default ``--crop``), the
+    pseudo-labelled folders (their pairs at least ``--crop`` in size) and the dev training
+    pairs."""
+    stream_args = argparse.Namespace(**{**vars(args), "crop": synthetic_size or args.crop})
+    parts, weights = [], []
+    for offset, layout in enumerate(("objects", "road")):  # two streams, half the weight each
+        seed = args.synthetic_seed + offset
+        parts.append(_synthetic(stream_args, num_samples=STREAM, seed=seed, layout=layout))
+        weights.append(args.synthetic_weight / 2)
+    if args.pseudo:
+        pseudo = [
+            _at_least(build_dataset("folder", Path(root).expanduser()), *args.crop)
+            for root in args.pseudo
+        ]
+        parts.append(torch.utils.data.ConcatDataset(pseudo))
+        weights.append(args.pseudo_weight)
+    dev = [
+        build_dataset("kitti2015", DATA / "kitti2015", split="train"),
+        build_dataset("kitti2012", DATA / "kitti2012", split="train"),
+        build_dataset("flyingthings3d", DATA / "flyingthings3d", split="train"),
+    ]
+    parts.append(torch.utils.data.ConcatDataset(dev))
+    weights.append(args.dev_weight)
+    return parts, weights
+
+
 REAL_SETS = ("kitti2015", "kitti2012", "flyingthings3d", "middlebury2005")
 
 
@@ -168,26 +196,7 @@ def main() -> None:
 
         set_num_threads(args.threads)
     output = Path(args.output).expanduser()
-    parts, weights = [], []
-    for offset, layout in enumerate(("objects", "road")):  # two streams, half the weight each
-        parts.append(
-            _synthetic(args, num_samples=STREAM, seed=args.synthetic_seed + offset, layout=layout)
-        )
-        weights.append(args.synthetic_weight / 2)
-    if args.pseudo:
-        pseudo = [
-            _at_least(build_dataset("folder", Path(root).expanduser()), *args.crop)
-            for root in args.pseudo
-        ]
-        parts.append(torch.utils.data.ConcatDataset(pseudo))
-        weights.append(args.pseudo_weight)
-    dev = [
-        build_dataset("kitti2015", DATA / "kitti2015", split="train"),
-        build_dataset("kitti2012", DATA / "kitti2012", split="train"),
-        build_dataset("flyingthings3d", DATA / "flyingthings3d", split="train"),
-    ]
-    parts.append(torch.utils.data.ConcatDataset(dev))
-    weights.append(args.dev_weight)
+    parts, weights = training_parts(args)
     train_data = MixtureDataset(parts, weights, length=args.epoch_steps, seed=args.seed)
     val_sets = _validation_sets(args)
     crf = load_crf_config(None)

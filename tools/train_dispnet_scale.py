@@ -45,10 +45,9 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from train_crf_dev import DATA  # noqa: E402
-from train_crf_scale import REAL_SETS, STREAM, _at_least, _synthetic, _validation_sets  # noqa: E402
+from train_crf_scale import REAL_SETS, _validation_sets, training_parts  # noqa: E402
 
-from crfstereo.data import AugmentedStereo, MixtureDataset, build_dataset  # noqa: E402
+from crfstereo.data import AugmentedStereo, MixtureDataset  # noqa: E402
 from crfstereo.dispnet import (  # noqa: E402
     DISPNET_TRAIN_CONFIG,
     DispNetConfig,
@@ -107,29 +106,7 @@ def main() -> None:
     total_steps = args.epochs * args.epoch_steps
     # the synthetic streams at --synthetic-size; the validation set at --val-crop, as in the
     # CRF run (the same seeds, so the same scenes)
-    stream_args = replace_namespace(args, crop=tuple(args.synthetic_size))
-    parts, weights = [], []
-    for offset, layout in enumerate(("objects", "road")):
-        parts.append(
-            _synthetic(
-                stream_args, num_samples=STREAM, seed=args.synthetic_seed + offset, layout=layout
-            )  # fmt: skip
-        )
-        weights.append(args.synthetic_weight / 2)
-    if args.pseudo:
-        pseudo = [
-            _at_least(build_dataset("folder", Path(root).expanduser()), *args.crop)
-            for root in args.pseudo
-        ]
-        parts.append(torch.utils.data.ConcatDataset(pseudo))
-        weights.append(args.pseudo_weight)
-    dev = [
-        build_dataset("kitti2015", DATA / "kitti2015", split="train"),
-        build_dataset("kitti2012", DATA / "kitti2012", split="train"),
-        build_dataset("flyingthings3d", DATA / "flyingthings3d", split="train"),
-    ]
-    parts.append(torch.utils.data.ConcatDataset(dev))
-    weights.append(args.dev_weight)
+    parts, weights = training_parts(args, tuple(args.synthetic_size))
     mixture = MixtureDataset(parts, weights, length=args.epoch_steps * args.batch_size,
                              seed=args.seed)  # fmt: skip
     train_data = AugmentedStereo(mixture, crop=tuple(args.crop), seed=args.seed)
@@ -170,11 +147,6 @@ def main() -> None:
         "model": str(path),
     }
     print(json.dumps(summary, indent=2, default=str))
-
-
-def replace_namespace(args: argparse.Namespace, **changes) -> argparse.Namespace:
-    """A copy of ``args`` with ``changes``."""
-    return argparse.Namespace(**{**vars(args), **changes})
 
 
 if __name__ == "__main__":
