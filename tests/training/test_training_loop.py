@@ -215,6 +215,33 @@ def test_too_few_samples_and_small_images(tmp_path):
         )
 
 
+class _ReaderWithAMissingFile(torch.utils.data.Dataset):
+    """A reader's surface: items, plus the ``problems`` of crfstereo.data.PairDataset."""
+
+    def __init__(self, samples) -> None:
+        self.samples = samples
+        self.problems = {"kitti2015/000001_10": "expected the right view image_3/000001_10.png"}
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def __getitem__(self, index):
+        return self.samples[index]
+
+
+def test_a_training_pair_with_a_missing_file_is_refused_before_the_first_step(tmp_path):
+    reader = _ReaderWithAMissingFile(tiny_samples(4))
+    nested = torch.utils.data.ConcatDataset(
+        [tiny_samples(4), torch.utils.data.Subset(reader, [0, 1])]
+    )
+    with pytest.raises(InputError, match=r"1 with a file missing: kitti2015/000001_10: expected "
+                       r"the right view"):  # fmt: skip
+        train(TinyStereoNet(), tiny_loss, nested, config=_config(tmp_path, "a"), progress=False)
+    assert not (tmp_path / "a" / "checkpoint.pt").exists()
+    reader.problems = {}
+    train(TinyStereoNet(), tiny_loss, nested, config=_config(tmp_path, "b"), progress=False)
+
+
 def test_non_finite_loss_raises(tmp_path):
     def bad_loss(model, batch):
         return model(batch["left"], batch["right"]).sum() * float("nan")

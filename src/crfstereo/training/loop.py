@@ -239,8 +239,36 @@ def _optimizer(
     return optimizer
 
 
+def _unreadable_pairs(dataset: Any, depth: int = 0) -> dict[str, str]:
+    """``{sample name: reason}`` of the pairs a reader indexed with a file missing
+    (:attr:`crfstereo.data.PairDataset.problems`), found through the usual wrappers
+    (``ConcatDataset.datasets``, ``Subset.dataset``, ``MixtureDataset.parts``, ...)."""
+    problems = getattr(dataset, "problems", None)
+    if isinstance(problems, dict):
+        return dict(problems)
+    found: dict[str, str] = {}
+    if depth > 8:
+        return found
+    children = list(getattr(dataset, "datasets", None) or getattr(dataset, "parts", None) or [])
+    inner = getattr(dataset, "dataset", None)
+    if inner is not None:
+        children.append(inner)
+    for child in children:
+        found.update(_unreadable_pairs(child, depth + 1))
+    return found
+
+
 def _training_data(train_dataset: Dataset, config: TrainConfig, context: DistributedContext):
     """``(cropped dataset, sampler, loader, steps per epoch)`` of this rank."""
+    unreadable = _unreadable_pairs(train_dataset)
+    if unreadable:
+        listed = "; ".join(f"{name}: {reason}" for name, reason in list(unreadable.items())[:5])
+        more = f" (and {len(unreadable) - 5} more)" if len(unreadable) > 5 else ""
+        raise InputError(
+            f"expected every training pair readable, got {len(unreadable)} with a file missing: "
+            f"{listed}{more}; fix by restoring the files or leaving those pairs out (a split "
+            "file), before a long run stops at the first of them"
+        )
     cropped = _CroppedDataset(train_dataset, crop=config.crop, seed=config.seed)
     sampler = ResumableDistributedSampler(
         cropped, num_replicas=context.world_size, rank=context.rank, seed=config.seed
