@@ -67,7 +67,7 @@ def test_reuse_freed_memory_serves_large_tensors_from_the_heap_and_keeps_their_p
     # with reuse every block comes from the heap, which is never trimmed. Whether a later block
     # lands on a freed one varies from run to run: PyTorch's 64-byte-aligned request is larger
     # than a freed block that a small live allocation keeps from merging into the heap's top
-    # (docs/crf.md measured 3 to 8 of the 8 last rounds reusing). Over 12 rounds some always did.
+    # (docs/crf.md: 1 or 6 of the 11 later rounds faulted, in 12 processes); some always reuse.
     assert in_heap == "True"
     assert sum(reused[1:]) < sum(default[1:]) - 65536
 
