@@ -118,11 +118,16 @@ def main() -> None:
         initial_weights=args.initial,
         resume=args.resume,
     )
-    output = Path(args.output)
+    finish_run(result, Path(args.output), "tools/train_dispnet_dev.py", start)
+
+
+def finish_run(result, output: Path, script: str, start: float) -> None:
+    """Write the best epoch (else the last) as ``output/dispnet.safetensors`` and print the
+    run's summary: command, steps, best epoch and bad3, last validation, wall time."""
     best = output / ("best.pt" if (output / "best.pt").is_file() else "last.pt")
     path = save_dispnet_weights(load_dispnet(best), output / "dispnet.safetensors")
     summary = {
-        "command": "python tools/train_dispnet_dev.py " + " ".join(sys.argv[1:]),
+        "command": f"python {script} " + " ".join(sys.argv[1:]),
         "steps": result.global_step,
         "best_epoch": result.best_epoch,
         "best_bad3": result.best_metric,

@@ -36,7 +36,6 @@ columns in ``OUT/log.csv`` and their means over the real sets as ``bad1``/``bad3
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from dataclasses import replace
@@ -46,6 +45,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from train_crf_scale import REAL_SETS, _validation_sets, training_parts  # noqa: E402
+from train_dispnet_dev import finish_run  # noqa: E402
 
 from crfstereo.data import AugmentedStereo, MixtureDataset  # noqa: E402
 from crfstereo.dispnet import (  # noqa: E402
@@ -53,8 +53,6 @@ from crfstereo.dispnet import (  # noqa: E402
     DispNetConfig,
     coarse_to_fine_schedule,
     evaluate_dispnet,
-    load_dispnet,
-    save_dispnet_weights,
     train_dispnet,
 )
 
@@ -67,9 +65,9 @@ def evaluate_sets(model, sets) -> dict[str, float]:
         scores = evaluate_dispnet(model, dataset)
         for key in ("bad1", "bad3", "epe"):
             metrics[f"{name}_{key}"] = scores[key]
-    for key in ("bad3", "bad1", "epe"):  # bad3 first: the monitored metric
+    for key in ("bad1", "bad3", "epe"):  # the loop monitors "bad3" (DISPNET_TRAIN_CONFIG)
         metrics[key] = sum(metrics[f"{name}_{key}"] for name in REAL_SETS) / len(REAL_SETS)
-    return {"bad3": metrics.pop("bad3"), **metrics}
+    return metrics
 
 
 def main() -> None:
@@ -135,18 +133,7 @@ def main() -> None:
         resume=(output / "checkpoint.pt").is_file(),
         evaluate_fn=evaluate_sets,
     )
-    best = output / ("best.pt" if (output / "best.pt").is_file() else "last.pt")
-    path = save_dispnet_weights(load_dispnet(best), output / "dispnet.safetensors")
-    summary = {
-        "command": "python tools/train_dispnet_scale.py " + " ".join(sys.argv[1:]),
-        "steps": result.global_step,
-        "best_epoch": result.best_epoch,
-        "best_bad3": result.best_metric,
-        "last_validation": result.validation,
-        "wall_s": time.perf_counter() - start,
-        "model": str(path),
-    }
-    print(json.dumps(summary, indent=2, default=str))
+    finish_run(result, output, "tools/train_dispnet_scale.py", start)
 
 
 if __name__ == "__main__":
