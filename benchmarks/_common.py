@@ -68,16 +68,27 @@ def run_benchmark(
             del arguments[index : index + 2]
         else:  # --output=PATH
             arguments = [a for a in arguments if not a.startswith("--output=")]
+    report(run_worker(script, arguments), args.output)
+
+
+def run_worker(script: str, arguments: list[str]) -> dict:
+    """The JSON ``python script --worker *arguments`` prints last, from a fresh process (its
+    stderr is shown and the run stops when it fails)."""
     command = [sys.executable, script, "--worker", *arguments]
     completed = subprocess.run(command, capture_output=True, text=True, check=False)
     if completed.returncode != 0:
         sys.stderr.write(completed.stderr)
         raise SystemExit(completed.returncode)
-    text = json.dumps(json.loads(completed.stdout.strip().splitlines()[-1]), indent=2)
+    return json.loads(completed.stdout.strip().splitlines()[-1])
+
+
+def report(result: dict, output: Path | None) -> None:
+    """Print ``result`` as indented JSON and write it to ``output`` when given."""
+    text = json.dumps(result, indent=2)
     print(text)
-    if args.output is not None:
-        args.output.parent.mkdir(parents=True, exist_ok=True)
-        args.output.write_text(text + "\n")
+    if output is not None:
+        output.parent.mkdir(parents=True, exist_ok=True)
+        output.write_text(text + "\n")
 
 
 def add_crf_arguments(parser: argparse.ArgumentParser) -> None:

@@ -19,12 +19,11 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
 
-from _common import environment, memory_record, status_kib
+from _common import environment, memory_record, report, run_worker, status_kib
 
 
 def _crop(text: str) -> tuple[int, int]:
@@ -100,16 +99,11 @@ def main() -> None:
     rows = []
     for crop in args.crops:
         for width in args.widths:
-            command = [sys.executable, __file__, "--worker", "--widths", str(width),
-                       "--crops", crop, "--batch", str(args.batch),
-                       "--repeats", str(args.repeats)]  # fmt: skip
+            arguments = ["--widths", str(width), "--crops", crop, "--batch", str(args.batch),
+                         "--repeats", str(args.repeats)]  # fmt: skip
             if args.threads:
-                command += ["--threads", str(args.threads)]
-            completed = subprocess.run(command, capture_output=True, text=True, check=False)
-            if completed.returncode != 0:
-                sys.stderr.write(completed.stderr)
-                raise SystemExit(completed.returncode)
-            row = json.loads(completed.stdout.strip().splitlines()[-1])
+                arguments += ["--threads", str(args.threads)]
+            row = run_worker(__file__, arguments)
             rows.append(row)
             print(
                 f"width {width:g} crop {crop}: {row['step_s']:.2f} s/step, "
@@ -117,11 +111,7 @@ def main() -> None:
                 file=sys.stderr,
                 flush=True,
             )
-    text = json.dumps({"benchmark": "dispnet_train_step", "rows": rows}, indent=2)
-    print(text)
-    if args.output is not None:
-        args.output.parent.mkdir(parents=True, exist_ok=True)
-        args.output.write_text(text + "\n")
+    report({"benchmark": "dispnet_train_step", "rows": rows}, args.output)
 
 
 if __name__ == "__main__":

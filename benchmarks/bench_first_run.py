@@ -110,13 +110,20 @@ def _table(stdout: str) -> list[dict]:
     return rows
 
 
-def _run_demo(source: Path, cache: Path, hook: Path, output: Path, log: Path) -> dict:
+def _environment(source: Path, cache: Path, hook: Path, log: Path) -> dict[str, str]:
+    """This environment with Numba's cache at ``cache``, ``source`` (and the compile-log hook)
+    first on the path, compilations logged to ``log``."""
     environment_variables = dict(os.environ)
     environment_variables.update(
         NUMBA_CACHE_DIR=str(cache),
         PYTHONPATH=os.pathsep.join([str(hook), str(source)]),
         CRFSTEREO_BENCH_COMPILE_LOG=str(log),
     )
+    return environment_variables
+
+
+def _run_demo(source: Path, cache: Path, hook: Path, output: Path, log: Path) -> dict:
+    environment_variables = _environment(source, cache, hook, log)
     command = [sys.executable, "-c", DEMO, "demo", "--output", str(output)]
     load_before = list(os.getloadavg())
     start = time.perf_counter()
@@ -157,12 +164,7 @@ def _run_demo(source: Path, cache: Path, hook: Path, output: Path, log: Path) ->
 
 
 def _run_warmup(source: Path, cache: Path, hook: Path, log: Path, workers: int) -> dict:
-    environment_variables = dict(os.environ)
-    environment_variables.update(
-        NUMBA_CACHE_DIR=str(cache),
-        PYTHONPATH=os.pathsep.join([str(hook), str(source)]),
-        CRFSTEREO_BENCH_COMPILE_LOG=str(log),
-    )
+    environment_variables = _environment(source, cache, hook, log)
     command = [sys.executable, "-c", DEMO, "warmup", "--workers", str(workers)]
     start = time.perf_counter()
     completed = subprocess.run(
