@@ -38,26 +38,12 @@ RUN = textwrap.dedent(
 )
 
 
-def _run(tmp_path, cache):
-    environment = {"NUMBA_CACHE_DIR": str(cache), "PYTHONPATH": str(tmp_path)}
-    environment.update({"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "PATH": "/usr/bin"})
-    return subprocess.run(
-        [sys.executable, "-c", RUN],
-        capture_output=True,
-        text=True,
-        env=environment,
-        cwd=tmp_path,
-        timeout=300,
-        check=True,
-    )
-
-
-def test_notice_once_on_a_cold_cache_and_never_on_a_warm_one(tmp_path):
+def test_notice_once_on_a_cold_cache_and_never_on_a_warm_one(tmp_path, run_isolated):
     (tmp_path / "fake_kernels.py").write_text(KERNEL)
-    cold = _run(tmp_path, tmp_path / "cache")
+    cold = run_isolated(RUN, tmp_path, tmp_path / "cache")
     assert cold.stdout.strip() == "result 2 3"
     assert cold.stderr.count(FIRST_COMPILATION_NOTICE) == 1  # two kernels compiled, one line
-    warm = _run(tmp_path, tmp_path / "cache")
+    warm = run_isolated(RUN, tmp_path, tmp_path / "cache")
     assert warm.stdout.strip() == "result 2 3"
     assert FIRST_COMPILATION_NOTICE not in warm.stderr
 

@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import inspect
 import json
-import subprocess
-import sys
 import textwrap
 
 import pytest
@@ -105,30 +103,20 @@ RUN = textwrap.dedent(
 )
 
 
-def _run(tmp_path):
-    environment = {"NUMBA_CACHE_DIR": str(tmp_path / "cache"), "PYTHONPATH": str(tmp_path)}
-    environment.update({"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "PATH": "/usr/bin"})
-    completed = subprocess.run(
-        [sys.executable, "-c", RUN],
-        capture_output=True,
-        text=True,
-        env=environment,
-        cwd=tmp_path,
-        timeout=300,
-        check=True,
-    )
+def _run(run_isolated, tmp_path):
+    completed = run_isolated(RUN, tmp_path, tmp_path / "cache")
     return json.loads(completed.stdout.strip().splitlines()[-1]), completed.stderr
 
 
 @pytest.mark.slow  # three fresh interpreters (one a helper), each importing torch
-def test_two_processes_fill_the_cache_once_and_a_warm_run_starts_none(tmp_path):
+def test_two_processes_fill_the_cache_once_and_a_warm_run_starts_none(tmp_path, run_isolated):
     (tmp_path / "fake_kernels.py").write_text(KERNELS)
-    cold, stderr = _run(tmp_path)
+    cold, stderr = _run(run_isolated, tmp_path)
     assert cold["kernels"] == 4 and cold["compiled"] == 3 and cold["loaded"] == 0
     assert cold["processes"] == 2 and cold["failed_helpers"] == 0
     assert len(cold["skipped"]) == 1 and cold["skipped"][0].startswith("fake_kernels.gone: ")
     assert stderr.count(FIRST_COMPILATION_NOTICE) == 1  # the helper says nothing
-    warm, stderr = _run(tmp_path)
+    warm, stderr = _run(run_isolated, tmp_path)
     assert warm["compiled"] == 0 and warm["loaded"] == 3 and warm["processes"] == 1
     assert FIRST_COMPILATION_NOTICE not in stderr
 
