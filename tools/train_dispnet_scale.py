@@ -16,8 +16,10 @@ Every item is then augmented (:class:`crfstereo.data.AugmentedStereo`: a random 
 crop's size over a common scale ``U(0.8, 1.2)``, raised where the image is too small; colour
 changes shared by both views plus a small part of each view's own). The loss is the
 multi-scale L1 loss with a coarse-to-fine schedule over the run
-(:func:`crfstereo.dispnet.coarse_to_fine_schedule`); Adam, learning rate ``--lr``, halved at
-60 % and 80 % of the steps.
+(:func:`crfstereo.dispnet.coarse_to_fine_schedule`), or with ``--schedule fine`` the final
+weights throughout (:data:`crfstereo.dispnet.DEFAULT_LOSS_WEIGHTS`, for fine-tuning a trained
+network given by ``--initial``); Adam, learning rate ``--lr``, halved at 60 % and 80 % of the
+steps.
 
 Validation every epoch (``--epoch-steps`` steps) on centre crops (``--val-crop``) of each dev
 validation set (KITTI 2015, KITTI 2012, FlyingThings3D, Middlebury 2005 Dolls) and on the fixed
@@ -95,6 +97,13 @@ def main() -> None:
     parser.add_argument("--val-crop", type=int, nargs=2, default=(256, 512))
     parser.add_argument("--batch-size", type=int, default=1)
     parser.add_argument("--lr", type=float, default=1e-4)
+    parser.add_argument(
+        "--schedule",
+        choices=("coarse-to-fine", "fine"),
+        default="coarse-to-fine",
+        help="loss weights: moved from coarse to fine over the run, or the final (fine) "
+        "weights throughout, for fine-tuning a trained network with --initial",
+    )
     parser.add_argument("--threads", type=int, default=None)
     args = parser.parse_args()
     if args.threads:
@@ -128,7 +137,9 @@ def main() -> None:
         train_datasets=train_data,
         val_datasets=val_sets,
         model_config=None if args.initial else DispNetConfig(width_multiplier=args.width),
-        loss_schedule=coarse_to_fine_schedule(total_steps),
+        loss_schedule=(
+            coarse_to_fine_schedule(total_steps) if args.schedule == "coarse-to-fine" else None
+        ),
         initial_weights=args.initial,
         resume=(output / "checkpoint.pt").is_file(),
         evaluate_fn=evaluate_sets,
