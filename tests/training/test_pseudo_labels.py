@@ -3,6 +3,8 @@ the batch command's files, resume and bad-pair report."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -18,6 +20,7 @@ from crfstereo.training.pseudo_labels import (
     _cost_margin,
     _lr_difference,
     confident_mask,
+    left_right_mask,
     pseudo_label_dataset,
 )
 
@@ -59,6 +62,7 @@ def test_confident_mask_applies_each_threshold():
         ({"pipeline": "wta"}, "pseudo-label pipeline"),
         ({"lr_tolerance": 0.0}, "lr_tolerance > 0"),
         ({"min_margin": -1.0}, "min_margin >= 0"),
+        ({"left_right_mask_tolerance": 0.0}, "left_right_mask_tolerance > 0"),
     ],
 )
 def test_config_rejects_bad_values(options, message):
@@ -150,10 +154,50 @@ def test_cli_pseudo_label(tmp_path, capsys):
             str(tmp_path / "out"),
             "--max-disparity",
             str(LABELS),
+            "--lr-mask-tolerance",
+            "0.5",
         ]
     )
     assert code == 0 and "1 written" in capsys.readouterr().out
     assert (tmp_path / "out" / "disparity" / "pairs_pair0.png").is_file()
+    assert (tmp_path / "out" / "lr_mask" / "pairs_pair0.png").is_file()
     with pytest.raises(SystemExit) as stop:
         main(["pseudo-label", "--dataset", "folder", "--root", str(root)])
     assert stop.value.code == 2  # --output-dir is required
+
+
+def test_left_right_mask_is_the_left_right_check_alone():
+    features = ConfidenceFeatures(
+        disparity=np.array([[1.0, 2.0, 3.0, 0.0]], np.float32),
+        lr_difference=np.array([[0.1, 0.4, 0.6, np.inf]], np.float32),
+        margin=np.zeros((1, 4), np.float32),  # fails the margin test everywhere
+        median_deviation=np.full((1, 4), 9.0, np.float32),
+    )
+    assert left_right_mask(features, 0.5).tolist() == [[True, True, False, False]]
+    assert not confident_mask(features, PseudoLabelConfig()).any()
+
+
+def test_masks_are_added_to_a_labelled_folder_and_read_back_with_the_pairs(tmp_path):
+    root = _folder(tmp_path)
+    output = tmp_path / "out"
+    config = PseudoLabelConfig(weights="mccnn-fast-kitti2012", max_disparity=LABELS)
+    dataset = build_dataset("folder", root)
+    pseudo_label_dataset(dataset, output, config=config, progress=False)
+    maps = {path.name: path.read_bytes() for path in (output / "disparity").iterdir()}
+    masked = replace(config, left_right_mask_tolerance=0.5)
+    report = pseudo_label_dataset(dataset, output, config=masked, progress=False)
+    assert report.ok and report.written == ["pairs/pair0", "pairs/pair1"]
+    assert {path.name: path.read_bytes() for path in (output / "disparity").iterdir()} == maps
+    assert sorted(path.name for path in (output / "lr_mask").iterdir()) == sorted(maps)
+    for name in report.written:  # the left-right check alone keeps more than all three tests
+        assert report.mask_density[name] > report.label_density[name] > 0
+    sample = build_dataset("folder", output, left_right_mask_dir="lr_mask")[0]
+    assert sample.left_right_mask is not None
+    # a labelled pixel passed a stricter left-right check (0.2 px) of the same maps
+    assert bool(sample.left_right_mask[sample.valid_mask].all())
+    assert sample.left_right_mask.float().mean() > sample.valid_mask.float().mean()
+    again = pseudo_label_dataset(dataset, output, config=masked, progress=False)
+    assert again.written == [] and len(again.skipped) == 2
+    fresh = pseudo_label_dataset(dataset, tmp_path / "fresh", config=masked, progress=False)
+    assert fresh.ok and set(fresh.density) == set(fresh.mask_density) == set(fresh.written)
+    assert "left-right masks" in fresh.summary()

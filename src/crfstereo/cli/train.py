@@ -177,8 +177,10 @@ def _cmd_pseudo_label(args: argparse.Namespace) -> int:
     agree (thresholds below; chosen from the precision/density curves in docs/training.md). Writes
     OUT/disparity/NAME.png (KITTI 16-bit, value / 256, 0 = no label; NAME is the pair's name with
     '/' as '_') and links (or copies) OUT/left/NAME and OUT/right/NAME, so that --dataset folder
-    --root OUT reads the result as training data. Pairs already labelled are skipped (a rerun
-    continues); unreadable pairs are reported at the end (exit status 1).
+    --root OUT reads the result as training data. With --lr-mask-tolerance it also writes
+    OUT/lr_mask/NAME.png, the pixels that pass the left-right check alone. Pairs already labelled
+    (and masked, when asked) are skipped (a rerun continues); unreadable pairs are reported at
+    the end (exit status 1).
     """
     from crfstereo.data import build_dataset
     from crfstereo.runtime.devices import resolve_device
@@ -188,7 +190,7 @@ def _cmd_pseudo_label(args: argparse.Namespace) -> int:
         **_options.passed(
             args,
             "pipeline weights preset max_disparity lr_tolerance min_margin max_median_deviation "
-            "device",
+            "left_right_mask_tolerance device",
         )
     )
     resolve_device(args.device)  # fail on an unusable --device before reading the dataset
@@ -240,6 +242,15 @@ def add_pseudo_label(commands) -> None:
         type=float,
         default=0.1,
         help="largest |d - median 5x5 (d)| in pixels (default %(default)s; inf turns it off)",
+    )
+    pseudo_label.add_argument(
+        "--lr-mask-tolerance",
+        dest="left_right_mask_tolerance",
+        type=positive_float,
+        metavar="PX",
+        help="also write OUT/lr_mask/NAME.png (255 = passes the left-right check alone at PX "
+        "pixels, no other measure; the photometric loss's mask); on a folder labelled "
+        "before, only the masks are added (default: no masks)",
     )
     _options.add_device_option(pseudo_label)
 

@@ -19,6 +19,14 @@ copies) of both views as ``OUT/left/NAME.EXT`` and ``OUT/right/NAME.EXT``, so th
 ``build_dataset("folder", OUT)`` (``--dataset folder --root OUT``) reads the result back as a
 training set with sparse ground truth. It is resumable (a pair whose map exists is skipped),
 writes atomically and reports bad pairs at the end instead of stopping.
+
+With ``left_right_mask_tolerance`` set it also writes ``OUT/lr_mask/NAME.png`` (8-bit, 255 =
+the pixel passes the left-right check alone at that tolerance, 0 = it does not): the denser
+mask of the pixels seen consistently by both views, which a self-supervised photometric loss
+uses (:mod:`crfstereo.losses.photometric`); ``build_dataset("folder", OUT,
+left_right_mask_dir="lr_mask")`` yields it with each pair as ``StereoSample.left_right_mask``.
+A rerun on a folder labelled without masks adds the masks and leaves the maps and views as they
+are.
 """
 
 from __future__ import annotations
@@ -41,11 +49,14 @@ __all__ = [
     "PseudoLabelConfig",
     "PseudoLabelReport",
     "PseudoLabeler",
+    "LEFT_RIGHT_MASK_DIR",
     "confident_mask",
+    "left_right_mask",
     "pseudo_label_dataset",
 ]
 
 PSEUDO_LABEL_PIPELINES = ("sgm", "crf-sgm")
+LEFT_RIGHT_MASK_DIR = "lr_mask"  # OUT/lr_mask/NAME.png
 
 
 @dataclass(frozen=True)
@@ -61,6 +72,9 @@ class PseudoLabelConfig:
         min_margin: the SGM-aggregated cost's margin between the best and the second-best
             minimum (at least two labels away); 0 disables it.
         max_median_deviation: largest ``|d - median_5x5(d)|`` in pixels; ``inf`` disables it.
+        left_right_mask_tolerance: when set, also write ``OUT/lr_mask/NAME.png``, the pixels
+            with ``|d_L(x) - d_R(x - d_L)|`` at most this many pixels (the left-right check
+            alone, no other measure; :func:`left_right_mask`); ``None``: no mask.
 
     The defaults (0.2 px, 0.75, 0.1 px) are the densest setting of the grid of
     ``tools/pseudo_label_curves.py`` with the highest 1-px precision at >= 40 % density on the
@@ -77,6 +91,7 @@ class PseudoLabelConfig:
     lr_tolerance: float = 0.2
     min_margin: float = 0.75
     max_median_deviation: float = 0.1
+    left_right_mask_tolerance: float | None = None
     device: str | None = "auto"
 
     def __post_init__(self) -> None:
@@ -91,6 +106,11 @@ class PseudoLabelConfig:
             raise InputError(
                 f"expected min_margin >= 0 and max_median_deviation >= 0, got "
                 f"{self.min_margin} and {self.max_median_deviation}"
+            )
+        if self.left_right_mask_tolerance is not None and not self.left_right_mask_tolerance > 0:
+            raise InputError(
+                "expected left_right_mask_tolerance > 0 px (or None for no mask), got "
+                f"{self.left_right_mask_tolerance}"
             )
 
 
@@ -120,6 +140,12 @@ def confident_mask(features: ConfidenceFeatures, config: PseudoLabelConfig) -> n
         & (features.median_deviation <= config.max_median_deviation)
         & (features.disparity > 0)
     )
+
+
+def left_right_mask(features: ConfidenceFeatures, tolerance: float) -> np.ndarray:
+    """``(H, W)`` bool: the pixels whose left and right disparities agree within ``tolerance``
+    pixels (the left-right check alone; False where ``x - d_L`` leaves the image)."""
+    return features.lr_difference <= tolerance
 
 
 def _cost_margin(cost: torch.Tensor, match_mask: torch.Tensor, best: torch.Tensor) -> np.ndarray:
@@ -223,12 +249,17 @@ DEFAULT_MAX_DISPARITY = 228
 @dataclass
 class PseudoLabelReport:
     """What :func:`pseudo_label_dataset` did: names written, skipped, failed (with reasons),
-    the share of pixels labelled per written pair, and the run's seconds."""
+    the share of pixels labelled per written pair (``density``; with
+    ``left_right_mask_tolerance``, also per pair whose mask was written: ``mask_density``, the
+    share of pixels in the left-right mask, and ``label_density``, the share labelled by the
+    thresholds, whether its map was written now or earlier), and the run's seconds."""
 
     total: int
     output_dir: Path
     written: list[str] = field(default_factory=list)
     density: dict[str, float] = field(default_factory=dict)
+    mask_density: dict[str, float] = field(default_factory=dict)
+    label_density: dict[str, float] = field(default_factory=dict)
     skipped: list[str] = field(default_factory=list)
     failed: list = field(default_factory=list)  # list[PairFailure]
     elapsed: float = 0.0
@@ -239,8 +270,15 @@ class PseudoLabelReport:
 
     def summary(self) -> str:
         mean = np.mean(list(self.density.values())) if self.density else float("nan")
+        masks = ""
+        if self.mask_density:
+            masks = (
+                f", {len(self.mask_density)} left-right masks (mean density "
+                f"{100 * np.mean(list(self.mask_density.values())):.1f} % of pixels, labels "
+                f"{100 * np.mean(list(self.label_density.values())):.1f} %)"
+            )
         return (
-            f"{len(self.written)} written (mean density {100 * mean:.1f} % of pixels), "
+            f"{len(self.written)} written (mean density {100 * mean:.1f} % of pixels){masks}, "
             f"{len(self.skipped)} already there, {len(self.failed)} failed of {self.total} "
             f"pairs in {self.elapsed:.1f} s -> {self.output_dir}/"
         )
@@ -277,6 +315,17 @@ def _place_view(source: Path | None, target_dir: Path, stem: str, image: torch.T
         shutil.copyfile(source, target)
 
 
+def _write_mask_atomically(path: Path, mask: np.ndarray) -> None:
+    """``mask`` ``(H, W)`` bool as an 8-bit PNG (255 = True), through a temporary name."""
+    from PIL import Image
+
+    from crfstereo.io._atomic import atomic_target
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_target(path) as temporary:
+        Image.fromarray(mask.astype(np.uint8) * 255).save(temporary, format="PNG")
+
+
 def pseudo_label_dataset(
     dataset,
     output_dir: str | Path,
@@ -288,7 +337,8 @@ def pseudo_label_dataset(
 
     Args:
         dataset: any crfstereo dataset (e.g. ``build_dataset("folder", "unlabeled/kitti")``).
-        output_dir: ``OUT``; ``OUT/disparity``, ``OUT/left`` and ``OUT/right`` are created.
+        output_dir: ``OUT``; ``OUT/disparity``, ``OUT/left`` and ``OUT/right`` are created
+            (and ``OUT/lr_mask`` with ``config.left_right_mask_tolerance``).
         config: pipeline, weights, labels and thresholds.
         progress: show a progress bar (stderr).
 
@@ -316,7 +366,10 @@ def pseudo_label_dataset(
         bar.set_postfix_str(name, refresh=False)
         stem = _file_name(name)
         path = output_dir / "disparity" / f"{stem}.png"
-        if path.is_file():
+        mask_path = None
+        if config.left_right_mask_tolerance is not None:
+            mask_path = output_dir / LEFT_RIGHT_MASK_DIR / f"{stem}.png"
+        if path.is_file() and (mask_path is None or mask_path.is_file()):
             report.skipped.append(name)
             continue
         sample, failure = load_sample(dataset, index, name)
@@ -327,6 +380,14 @@ def pseudo_label_dataset(
                     sample.left[None].to(device), sample.right[None].to(device), labels
                 )
                 mask = confident_mask(features, config)
+                if mask_path is not None:
+                    consistent = left_right_mask(features, config.left_right_mask_tolerance)
+                    _write_mask_atomically(mask_path, consistent)
+                    report.mask_density[name] = float(consistent.mean())
+                    report.label_density[name] = float(mask.mean())
+                if path.is_file():  # labelled by an earlier run: only its mask was missing
+                    report.written.append(name)
+                    continue
                 for view, source in zip(
                     ("left", "right"), _pair_files(dataset, index), strict=True
                 ):
