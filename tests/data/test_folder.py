@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 from PIL import Image
 
 from crfstereo.data import StereoFolder
@@ -92,3 +93,41 @@ def test_split_file(tmp_path):
     assert StereoFolder(tmp_path, split=tmp_path / "split.txt").names == ["a", "c"]
     with pytest.raises(InputError, match="stereo folder has no predefined 'val' split"):
         StereoFolder(tmp_path, split="val")
+
+
+def _mask(path, mask):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(mask.astype(np.uint8) * 255).save(path)
+
+
+def test_left_right_masks_are_read_with_each_pair_and_cropped_with_it(tmp_path):
+    from crfstereo.data import crop
+
+    for name, seed in (("a", 0), ("b", 2)):
+        _rgb(tmp_path / f"left/{name}", seed)
+        _rgb(tmp_path / f"right/{name}", seed + 1)
+    masks = {"a": np.eye(HEIGHT, WIDTH, dtype=bool), "b": np.ones((HEIGHT, WIDTH), bool)}
+    for name, mask in masks.items():
+        _mask(tmp_path / f"lr_mask/{name}.png", mask)
+    dataset = StereoFolder(tmp_path, left_right_mask_dir="lr_mask")
+    assert dataset.problems == {}
+    first = dataset[0]
+    assert first.left_right_mask.dtype == torch.bool and first.left_right_mask.shape == (1, 3, 4)
+    assert np.array_equal(first.left_right_mask[0].numpy(), masks["a"])
+    cut = crop(first, 1, 1, 2, 3)
+    assert np.array_equal(cut.left_right_mask[0].numpy(), masks["a"][1:3, 1:4])
+    assert StereoFolder(tmp_path)[0].left_right_mask is None  # only when asked
+
+
+def test_a_missing_or_misfit_left_right_mask_is_named(tmp_path):
+    for name, seed in (("a", 0), ("b", 2)):
+        _rgb(tmp_path / f"left/{name}", seed)
+        _rgb(tmp_path / f"right/{name}", seed + 1)
+    _mask(tmp_path / "lr_mask/a.png", np.ones((HEIGHT + 1, WIDTH), bool))
+    dataset = StereoFolder(tmp_path, left_right_mask_dir="lr_mask")
+    problem = dataset.problems[f"{tmp_path.name}/b"]
+    assert "lr_mask/b.png" in problem and "--lr-mask-tolerance" in problem
+    with pytest.raises(InputError, match="left-right mask of the image size"):
+        dataset[0]
+    with pytest.raises(InputError, match="lr_mask/b.png"):
+        dataset[1]

@@ -103,8 +103,10 @@ def resize(sample: StereoSample, height: int, width: int) -> StereoSample:
         disparity = sample.disparity[:, rows][:, :, columns] * (width / old_width)
         changes["disparity"] = torch.where(valid, disparity, 0.0)
         changes["valid_mask"] = valid
-    if sample.nonoccluded_mask is not None:
-        changes["nonoccluded_mask"] = sample.nonoccluded_mask[:, rows][:, :, columns]
+    for name in ("nonoccluded_mask", "left_right_mask"):
+        mask = getattr(sample, name)
+        if mask is not None:
+            changes[name] = mask[:, rows][:, :, columns]
     return dataclasses.replace(sample, calibration=None, **changes)
 
 

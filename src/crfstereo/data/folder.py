@@ -7,6 +7,7 @@ find their files and, where the format needs it, override :meth:`PairDataset.loa
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -234,8 +235,11 @@ class StereoFolder(PairDataset):
         root/
         ├── left/NAME.png          left views
         ├── right/NAME.png         right views, same NAME
-        └── disparity/NAME.pfm     optional, left-referenced: .pfm (non-finite = unknown) or
-                                   .png (16-bit = KITTI ÷256; 8-bit needs disparity_scale)
+        ├── disparity/NAME.pfm     optional, left-referenced: .pfm (non-finite = unknown) or
+        │                          .png (16-bit = KITTI ÷256; 8-bit needs disparity_scale)
+        └── lr_mask/NAME.png       only with left_right_mask_dir="lr_mask": 8-bit, non-zero =
+                                   passes the left-right check (``crfstereo pseudo-label
+                                   --lr-mask-tolerance``)
 
     The Scene Flow sample layout is recognised too (used when ``root/left`` is absent)::
 
@@ -253,6 +257,9 @@ class StereoFolder(PairDataset):
         disparity_scale: divisor for 8-bit PNG ground truth.
         max_disparity: stored in every sample (None = not prescribed).
         split: ``"all"`` or a split file (see :mod:`crfstereo.data.splits`).
+        left_right_mask_dir: sub-folder of ``root`` with a left-right check mask per pair,
+            yielded as ``StereoSample.left_right_mask``; a pair without its mask cannot be
+            read (it is listed in :attr:`PairDataset.problems`). ``None`` (default): no mask.
     """
 
     dataset_label = "stereo folder"
@@ -267,9 +274,11 @@ class StereoFolder(PairDataset):
         disparity_scale: float | None = None,
         max_disparity: int | None = None,
         split: str | os.PathLike = "all",
+        left_right_mask_dir: str | None = None,
     ) -> None:
         self.root = Path(root)
         self.disparity_scale = disparity_scale
+        self.left_right_masks: dict[str, Path] = {}
         if left_dir is None and right_dir is None and disparity_dir is None:
             if not (self.root / "left").is_dir() and (self.root / "images" / "left").is_dir():
                 left_dir, right_dir, disparity_dir = "images/left", "images/right", "disparity/left"
@@ -307,6 +316,14 @@ class StereoFolder(PairDataset):
                 if disparity_folder.is_dir()
                 else None
             )
+            if left_right_mask_dir is not None and problem is None:
+                mask = self.root / left_right_mask_dir / f"{left.stem}.png"
+                self.left_right_masks[left.stem] = mask
+                if not mask.is_file():
+                    problem = (
+                        f"expected a left-right mask {mask} for '{left}', found none; fix by "
+                        f"running crfstereo pseudo-label --lr-mask-tolerance PX on {self.root}"
+                    )
             pairs.append(
                 PairFiles(
                     left.stem, left, right, disparity, max_disparity=max_disparity, problem=problem
@@ -319,3 +336,16 @@ class StereoFolder(PairDataset):
             return None
         disparity, valid = read_disparity(pair.disparity, scale=self.disparity_scale)
         return disparity, valid, None
+
+    def __getitem__(self, index: int) -> StereoSample:
+        sample = super().__getitem__(index)
+        if not self.left_right_masks:
+            return sample
+        path = self.left_right_masks[self.pairs[index].name]
+        mask = read_image(path)[..., 0] > 0  # (H, W)
+        if mask.shape != tuple(sample.left.shape[1:]):
+            raise InputError(
+                f"expected a left-right mask of the image size {tuple(sample.left.shape[1:])} "
+                f"in '{path}', got {mask.shape}"
+            )
+        return dataclasses.replace(sample, left_right_mask=_mask_tensor(mask))

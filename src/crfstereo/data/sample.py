@@ -26,6 +26,11 @@ class StereoSample:
         valid_mask: ``(1, H, W)`` bool, True where ``disparity`` is known; ``None`` without GT.
         nonoccluded_mask: ``(1, H, W)`` bool, True where the pixel is valid and visible in the
             right view, when the dataset provides it; else ``None``.
+        left_right_mask: ``(1, H, W)`` bool, True where an *estimated* disparity of the pair
+            passes the left-right check (no ground truth needed: the mask a self-supervised
+            photometric loss uses), when the reader is asked for it (``crfstereo
+            pseudo-label --lr-mask-tolerance``, read back by the ``folder`` reader's
+            ``left_right_mask_dir``); else ``None``.
         name: a stable identifier, e.g. ``"kitti2015/000000_10"``.
         max_disparity: the number of disparity labels the dataset prescribes for this pair
             (Middlebury ``calib.txt`` ``ndisp``), or ``None`` when it prescribes none.
@@ -43,6 +48,7 @@ class StereoSample:
     nonoccluded_mask: torch.Tensor | None = None
     max_disparity: int | None = None
     calibration: StereoCalibration | None = None
+    left_right_mask: torch.Tensor | None = None
 
     def __post_init__(self) -> None:
         # Internal invariant: readers build records, users do not; shapes must agree.
@@ -51,6 +57,8 @@ class StereoSample:
         if self.disparity is not None:
             assert self.disparity.shape == (1, height, width), self.disparity.shape
             assert self.valid_mask is not None and self.valid_mask.shape == (1, height, width)
+        if self.left_right_mask is not None:
+            assert self.left_right_mask.shape == (1, height, width), self.left_right_mask.shape
 
     @property
     def has_ground_truth(self) -> bool:

@@ -38,7 +38,14 @@ def crop(sample: StereoSample, top: int, left: int, height: int, width: int) -> 
             f"'{sample.name}', got top={top}, left={left}, size {height} x {width}"
         )
     changes = {}
-    for field in ("left", "right", "disparity", "valid_mask", "nonoccluded_mask"):
+    for field in (
+        "left",
+        "right",
+        "disparity",
+        "valid_mask",
+        "nonoccluded_mask",
+        "left_right_mask",
+    ):
         value = getattr(sample, field)
         if value is not None:
             changes[field] = value[..., top : top + height, left : left + width].contiguous()

@@ -689,4 +689,5 @@ def _private_random_crop(
         disparity=cut(sample.disparity),
         valid_mask=cut(sample.valid_mask),
         nonoccluded_mask=cut(sample.nonoccluded_mask),
+        left_right_mask=cut(sample.left_right_mask),
     )
