@@ -187,6 +187,7 @@ def test_masks_are_added_to_a_labelled_folder_and_read_back_with_the_pairs(tmp_p
     masked = replace(config, left_right_mask_tolerance=0.5)
     report = pseudo_label_dataset(dataset, output, config=masked, progress=False)
     assert report.ok and report.written == ["pairs/pair0", "pairs/pair1"]
+    assert "nan" not in report.summary() and "2 left-right masks" in report.summary()
     assert {path.name: path.read_bytes() for path in (output / "disparity").iterdir()} == maps
     assert sorted(path.name for path in (output / "lr_mask").iterdir()) == sorted(maps)
     for name in report.written:  # the left-right check alone keeps more than all three tests

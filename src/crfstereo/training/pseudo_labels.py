@@ -269,7 +269,11 @@ class PseudoLabelReport:
         return not self.failed
 
     def summary(self) -> str:
-        mean = np.mean(list(self.density.values())) if self.density else float("nan")
+        labelled = ""
+        if self.density:
+            labelled = (
+                f" (mean density {100 * np.mean(list(self.density.values())):.1f} % of pixels)"
+            )
         masks = ""
         if self.mask_density:
             masks = (
@@ -278,7 +282,7 @@ class PseudoLabelReport:
                 f"{100 * np.mean(list(self.label_density.values())):.1f} %)"
             )
         return (
-            f"{len(self.written)} written (mean density {100 * mean:.1f} % of pixels){masks}, "
+            f"{len(self.written)} written{labelled}{masks}, "
             f"{len(self.skipped)} already there, {len(self.failed)} failed of {self.total} "
             f"pairs in {self.elapsed:.1f} s -> {self.output_dir}/"
         )
