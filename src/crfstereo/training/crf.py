@@ -6,12 +6,16 @@ learning rate. Both stages run :func:`crfstereo.training.train` (random crops, v
 1-px and 3-px errors every epoch, atomic resumable checkpoints, CSV logs, DDP under
 ``torchrun``), each in its own sub-folder of ``output_dir`` (``crf/`` and ``joint/``); stage 2
 starts from stage 1's final weights. The loss is CE or PL on the CRF's marginals plus
-``alpha * H(Q)`` (:mod:`crfstereo.losses`).
+``alpha * H(Q)`` (:mod:`crfstereo.losses`), and, with ``photometric_weight > 0``, that weight
+times the self-supervised photometric loss (:func:`crfstereo.losses.photometric_loss`, SSIM +
+L1 of the left view rebuilt from the right by the CRF's expected disparity) on the pixels of each
+pair's ``left_right_mask`` (pairs without one add no such term).
 """
 
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -24,7 +28,8 @@ from crfstereo.cost.weights import STEREO_CRF_FORMAT as FORMAT
 from crfstereo.cost.weights import is_stereo_crf_file
 from crfstereo.crf.mean_field import MeanFieldConfig, MeanFieldCRF
 from crfstereo.errors import InputError
-from crfstereo.losses import disparity_distribution_loss_from_logits
+from crfstereo.losses import disparity_distribution_loss_from_logits, photometric_loss
+from crfstereo.readout import argmax_disparity, local_expectation
 from crfstereo.training.loop import TrainConfig, TrainResult, train
 
 __all__ = [
@@ -32,6 +37,7 @@ __all__ = [
     "CRFTrainingConfig",
     "train_stereo_crf",
     "evaluate_stereo_crf",
+    "expected_disparity",
     "save_stereo_crf",
     "load_stereo_crf",
     "is_stereo_crf_file",
@@ -82,6 +88,14 @@ class CRFTrainingConfig:
             ``appearance_weight``, ``smoothness_weight``, ``compatibility``): the parameters
             live on very different scales (weights ~20, compatibility ~1).
         cnn_learning_rate: learning rate of MC-CNN in the joint stage.
+        photometric_weight: weight of the photometric loss on the pixels of a pair's
+            ``StereoSample.left_right_mask`` (0: none, and the loss is exactly the supervised
+            one); it is added to the supervised loss on the pair's labelled pixels, and a pair
+            with a mask but no labels trains on it alone.
+        photometric_alpha: SSIM's share of the photometric error (Godard et al.: 0.85).
+        photometric_radius: the expected disparity the right view is warped by: ``None``, the
+            mean of ``Q`` over all labels (the soft-argmax); ``k``, its mean over the labels
+            within ``k`` of the argmax (:func:`crfstereo.readout.local_expectation`).
         loop: the loop settings shared by both stages (crop, batch, seed, output_dir, ...).
     """
 
@@ -95,6 +109,9 @@ class CRFTrainingConfig:
     crf_learning_rate: float = 0.1
     crf_learning_rates: dict[str, float] | None = None
     cnn_learning_rate: float = 1e-3
+    photometric_weight: float = 0.0
+    photometric_alpha: float = 0.85
+    photometric_radius: int | None = None
     loop: TrainConfig = field(
         default_factory=lambda: TrainConfig(
             epochs=1,
@@ -108,35 +125,102 @@ class CRFTrainingConfig:
         )
     )
 
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.photometric_weight) and self.photometric_weight >= 0):
+            raise InputError(
+                f"expected a finite photometric_weight >= 0 (0 = none), got "
+                f"{self.photometric_weight}"
+            )
+        if not 0 <= self.photometric_alpha <= 1:
+            raise InputError(f"expected photometric_alpha in [0, 1], got {self.photometric_alpha}")
+        if self.photometric_radius is not None and self.photometric_radius < 0:
+            raise InputError(
+                f"expected photometric_radius >= 0 labels or None (all labels), got "
+                f"{self.photometric_radius}"
+            )
+
+
+def expected_disparity(
+    logits: torch.Tensor, match_mask: torch.Tensor, *, radius: int | None = None
+) -> torch.Tensor:
+    """The CRF's expected disparity ``(B, 1, H, W)``, differentiable in ``logits``.
+
+    ``Q = softmax(logits)`` read out by :func:`crfstereo.readout.local_expectation`: with
+    ``radius=None`` over every label (the window centred on the middle label, wide enough for
+    all ``D``: the plain soft-argmax ``sum_l l Q(l)``), else over the labels within ``radius``
+    of the argmax.
+
+    Args:
+        logits: ``(B, D, H, W)`` CRF logits (a score).
+        match_mask: bool, broadcastable to ``(B, D, H, W)``.
+        radius: ``None`` or the window's half-width ``k >= 0`` in labels.
+    """
+    B, D, H, W = logits.shape
+    probability = torch.softmax(logits, dim=1)
+    if radius is None:
+        middle = (D - 1) // 2
+        centre = torch.full((B, 1, H, W), float(middle), dtype=logits.dtype, device=logits.device)
+        return local_expectation(centre, probability, match_mask, radius=D - 1 - middle)
+    centre = argmax_disparity(logits.detach(), match_mask)
+    return local_expectation(centre, probability, match_mask, radius=radius)
+
 
 def _loss_fn(config: CRFTrainingConfig):
+    photometric = config.photometric_weight != 0
+
     def loss_fn(model: nn.Module, batch: dict[str, Any]):
-        if batch["disparity"] is None:
+        unlabeled = photometric and batch.get("left_right_mask") is not None
+        if batch["disparity"] is None and not unlabeled:
             raise InputError(
                 f"expected training pairs with ground truth, got {batch['name']}; choose a "
                 "split with disparity maps"
             )
         logits, match_mask = model(batch["left"], batch["right"])
-        mask = batch["valid_mask"]
-        if batch.get("nonoccluded_mask") is not None:
-            mask = mask & batch["nonoccluded_mask"]  # the paper excludes occluded pixels
-        loss = disparity_distribution_loss_from_logits(
-            logits,
-            batch["disparity"],
-            mask,
-            kind=config.loss,
-            entropy_weight=config.entropy_weight,
-            match_mask=match_mask,
+        if not photometric:
+            return _supervised_loss(config, batch, logits, match_mask)
+        supervised = None
+        if batch["disparity"] is not None:
+            supervised = _supervised_loss(config, batch, logits, match_mask)
+        if batch.get("left_right_mask") is None:  # no mask: the supervised term alone
+            return supervised, {"supervised": supervised.detach(), "photometric": math.nan}
+        disparity = expected_disparity(logits, match_mask, radius=config.photometric_radius)
+        term = photometric_loss(
+            batch["left"],
+            batch["right"],
+            disparity,
+            batch["left_right_mask"],
+            alpha=config.photometric_alpha,
         )
-        return loss
+        total = config.photometric_weight * term
+        if supervised is not None:
+            total = supervised + total
+        values = {
+            "supervised": math.nan if supervised is None else supervised.detach(),
+            "photometric": term.detach(),
+        }
+        return total, values
 
     return loss_fn
+
+
+def _supervised_loss(config: CRFTrainingConfig, batch: dict[str, Any], logits, match_mask):
+    """CE / PL / tolerance (+ entropy) on the pair's labelled, non-occluded pixels."""
+    mask = batch["valid_mask"]
+    if batch.get("nonoccluded_mask") is not None:
+        mask = mask & batch["nonoccluded_mask"]  # the paper excludes occluded pixels
+    return disparity_distribution_loss_from_logits(
+        logits,
+        batch["disparity"],
+        mask,
+        kind=config.loss,
+        entropy_weight=config.entropy_weight,
+        match_mask=match_mask,
+    )
 
 
 def evaluate_stereo_crf(model: nn.Module, dataset, *, max_pairs: int | None = None):
     """Mean over pairs of ``bad1`` and ``bad3`` (percent) of the CRF's argmax, whole images."""
     from crfstereo.evaluation import validate_model
-    from crfstereo.readout import argmax_disparity
 
     def predict(network, left, right):
         logits, mask = network(left, right)
