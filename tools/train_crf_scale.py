@@ -15,6 +15,15 @@ CRF with either prior). Each training item is drawn by :class:`crfstereo.data.Mi
 - the dev training pairs with ground truth (KITTI 2015 / 2012 and FlyingThings3D split
   ``train``; ``--dev-weight``); never a validation pair.
 
+``--photometric-weight W`` (default 0: the run is exactly the one without it) adds, on each
+pseudo-labelled real pair, ``W`` times the self-supervised photometric loss
+(:func:`crfstereo.losses.photometric_loss`: SSIM + L1, ``--photometric-alpha``, of the left view
+rebuilt from the right by the CRF's expected disparity, ``--photometric-radius``) on the pixels
+of its left-right mask ``ROOT/lr_mask/NAME.png`` (``crfstereo pseudo-label --lr-mask-tolerance
+PX``), to the supervised loss on its labelled pixels; the CRF and, in the joint stage, MC-CNN
+get its gradient. ``log.csv`` then has ``supervised`` and ``photometric`` columns (NaN on steps
+whose pair has no mask: the synthetic and dev pairs).
+
 Validation every epoch (``--epoch-steps`` steps) on 256x512 centre crops of each dev validation
 set (KITTI 2015, KITTI 2012, FlyingThings3D, Middlebury 2005 Dolls) and on a fixed synthetic set
 of its own seed (``--val-seed``): per-set ``bad1``/``bad3`` columns in ``log.csv``, and their
@@ -54,6 +63,7 @@ from crfstereo.training.crf import (
     save_stereo_crf,
     train_stereo_crf,
 )
+from crfstereo.training.pseudo_labels import LEFT_RIGHT_MASK_DIR
 
 LABELS = 228
 STREAM = 10**9  # the synthetic stream's length: item j of it is drawn from seed (seed, j)
@@ -126,8 +136,11 @@ def training_parts(args, synthetic_size: tuple[int, int] | None = None):
         parts.append(_synthetic(stream_args, num_samples=STREAM, seed=seed, layout=layout))
         weights.append(args.synthetic_weight / 2)
     if args.pseudo:
+        # the photometric loss reads each pair's left-right mask with it
+        photometric = getattr(args, "photometric_weight", 0.0) != 0
+        options = {"left_right_mask_dir": LEFT_RIGHT_MASK_DIR} if photometric else {}
         pseudo = [
-            _at_least(build_dataset("folder", Path(root).expanduser()), *args.crop)
+            _at_least(build_dataset("folder", Path(root).expanduser(), **options), *args.crop)
             for root in args.pseudo
         ]
         parts.append(torch.utils.data.ConcatDataset(pseudo))
@@ -189,6 +202,22 @@ def main() -> None:
     parser.add_argument("--lr", type=float, default=0.02, help="compatibility learning rate")
     parser.add_argument("--weight-lr", type=float, default=0.5, help="kernel weights' rate")
     parser.add_argument("--scale-lr", type=float, default=0.1, help="unary scale's rate")
+    parser.add_argument(
+        "--photometric-weight",
+        type=float,
+        default=0.0,
+        help="weight W of the photometric loss on the pseudo-labelled pairs' left-right masks "
+        "(ROOT/lr_mask, crfstereo pseudo-label --lr-mask-tolerance); 0 (default): none",
+    )
+    parser.add_argument(
+        "--photometric-alpha", type=float, default=0.85, help="SSIM's share against L1"
+    )
+    parser.add_argument(
+        "--photometric-radius",
+        type=int,
+        default=None,
+        help="warp by Q's mean over the labels within K of its argmax (default: all labels)",
+    )
     parser.add_argument("--threads", type=int, default=None)
     args = parser.parse_args()
     if args.threads:
@@ -210,6 +239,9 @@ def main() -> None:
         crf_epochs=args.epochs,
         joint_epochs=args.joint_epochs,
         cnn_learning_rate=args.cnn_lr,
+        photometric_weight=args.photometric_weight,
+        photometric_alpha=args.photometric_alpha,
+        photometric_radius=args.photometric_radius,
         crf_learning_rate=args.lr,
         crf_learning_rates={
             "appearance_weight": args.weight_lr,
