@@ -173,10 +173,16 @@ def test_blur_chains_in_place_equals_blur_step_bit_for_bit(crop, dtype):
 
 @pytest.mark.parametrize("pixels", [1, 1023, 2500])
 def test_key_bounds_are_numpy_min_and_max(pixels):
-    from crfstereo.crf._permutohedral_numba import key_bounds
+    from crfstereo.crf._permutohedral_numba import embed, embed_blocks, key_bounds
 
-    keys = np.random.default_rng(pixels).integers(-(2**40), 2**40, (pixels, 6, 5))
-    low, high = key_bounds(keys)
+    d = 5
+    positions = np.random.default_rng(pixels).normal(0.0, 50.0, (pixels, d))
+    keys = np.empty((pixels, d + 1, d), np.int64)
+    weights = np.empty((pixels, d + 1))
+    lows = np.empty((embed_blocks(pixels), d), np.int64)
+    highs = np.empty_like(lows)
+    embed(positions, np.ones(d), keys, weights, lows, highs)
+    low, high = key_bounds(lows, highs)
     assert np.array_equal(low, keys.min(axis=(0, 1)))
     assert np.array_equal(high, keys.max(axis=(0, 1)))
 

@@ -3,7 +3,8 @@
 
 - :func:`embed`: per pixel, the enclosing simplex's ``d + 1`` vertex codes and barycentric
   weights (the PyTorch build's arithmetic, in float64, pixel by pixel);
-- :func:`encode`: the vertex keys as mixed-radix codes (:func:`key_bounds`: their range);
+- :func:`encode`: the vertex keys as mixed-radix codes (:func:`key_bounds`: their range,
+  from the per-block bounds :func:`embed` writes);
 - :func:`number_vertices`: a hash table of the codes, vertices numbered in tile order
   (:func:`tile_order`), so the same input always gives the same lattice;
 - :func:`neighbour_table`: for every vertex and each of the ``d + 1`` lattice directions, the
@@ -18,21 +19,29 @@ from numba import njit, prange
 
 _EMPTY = -1
 _BLOCK = 1024  # pixels or vertices per parallel task (scratch buffers are per block)
+_KEY_MAX = np.int64(2**62)  # above any key coordinate (codes must stay below 2**62 anyway)
 
 
 # ---------------------------------------------------------------------------- build
 @njit(cache=True, parallel=True)
-def embed(positions, elevation_scale, keys, weights):
-    """Simplex vertices and barycentric weights of every pixel.
+def embed(positions, elevation_scale, keys, weights, lows, highs):
+    """Simplex vertices and barycentric weights of every pixel, and the keys' bounds per block.
 
     Args:
         positions: ``(M, d)`` float64 features (already divided by the widths).
         elevation_scale: ``(d,)`` float64 embedding factors (those of the PyTorch engine).
         keys: ``(M, d + 1, d)`` int64 output, vertex ``k``'s first ``d`` lattice coordinates.
         weights: ``(M, d + 1)`` float64 output, the barycentric weight of vertex ``k``.
+        lows, highs: ``(embed_blocks(M), d)`` int64 outputs: the smallest and largest of
+            every key coordinate over each block's pixels, reduced by :func:`key_bounds` (no
+            second pass over the keys, and no kernel of its own to compile on a first run).
     """
     M, d = positions.shape
     for block in prange((M + _BLOCK - 1) // _BLOCK):
+        low, high = lows[block], highs[block]
+        for i in range(d):
+            low[i] = _KEY_MAX
+            high[i] = -_KEY_MAX
         # scratch once per block of pixels, not per pixel
         scaled = np.empty(d)
         elevated = np.empty(d + 1)
@@ -89,37 +98,24 @@ def embed(positions, elevation_scale, keys, weights):
             for k in range(d + 1):
                 weights[pixel, k] = barycentric[k]
                 for i in range(d):
-                    keys[pixel, k, i] = rem0_int[i] + k - (d + 1) * (rank[i] > d - k)
+                    key = rem0_int[i] + k - (d + 1) * (rank[i] > d - k)
+                    keys[pixel, k, i] = key
+                    low[i] = min(low[i], key)
+                    high[i] = max(high[i], key)
 
 
-@njit(cache=True, parallel=True)
-def key_bounds(keys):
+def embed_blocks(pixels: int) -> int:
+    """The number of :func:`embed`'s blocks of pixels (rows of its ``lows`` and ``highs``)."""
+    return (pixels + _BLOCK - 1) // _BLOCK
+
+
+def key_bounds(lows: np.ndarray, highs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(low, high)``, each ``(d,)`` int64: the smallest and largest of every coordinate of
-    the vertex keys ``(M, d + 1, d)`` (per-block bounds in parallel, then their bounds: one
-    pass over the keys instead of NumPy's two serial reductions; the whole build's time with
-    it against without: benchmarks/results/lattice_build_and_filtering_vs_d930104.json)."""
-    M, points, d = keys.shape
-    blocks = (M + _BLOCK - 1) // _BLOCK
-    lows = np.empty((blocks, d), np.int64)
-    highs = np.empty((blocks, d), np.int64)
-    for block in prange(blocks):
-        low, high = lows[block], highs[block]
-        first = keys[block * _BLOCK, 0]
-        for j in range(d):  # element loops, not low[:] = first: no shape-mismatch error path
-            low[j] = first[j]
-            high[j] = first[j]
-        for pixel in range(block * _BLOCK, min(M, (block + 1) * _BLOCK)):
-            for k in range(points):
-                key = keys[pixel, k]
-                for i in range(d):
-                    low[i] = min(low[i], key[i])
-                    high[i] = max(high[i], key[i])
-    low, high = lows[0].copy(), highs[0].copy()
-    for block in range(1, blocks):
-        for i in range(d):
-            low[i] = min(low[i], lows[block, i])
-            high[i] = max(high[i], highs[block, i])
-    return low, high
+    the vertex keys, from :func:`embed`'s per-block bounds (computed while the keys are
+    written: one pass over the keys fewer than a reduction of its own; the whole build's time
+    with a parallel reduction against NumPy's two serial ones:
+    benchmarks/results/lattice_build_and_filtering_vs_d930104.json)."""
+    return lows.min(axis=0), highs.max(axis=0)
 
 
 @njit(cache=True)

@@ -294,14 +294,22 @@ def blur_chains(values, starts, members, half):
                         _put(centre, channel, _get(centre, channel) + half * behind[channel])
 
 
-@njit(cache=True, parallel=True)
 def blur_step(source, neighbours, direction, half, average, out):
     """One ``[1/2, 1, 1/2]`` step along ``direction``: ``out[v] = source[v] + (source[v + u] +
     source[v - u]) / 2``, missing neighbours contributing 0. ``source``, ``out``: ``(V, c)``;
     ``half`` is 0.5 in the accumulation dtype. With ``average``, the mean of that and what
     ``out[v]`` holds is written instead: the symmetrised blur's last step averages its two
     orders over the first one's result, so that the slice gathers from one buffer, not two.
-    (The reference that :func:`blur_chains` is tested against, and that last step.)"""
+    (The reference that :func:`blur_chains` is tested against, and that last step.) Two
+    compiled kernels, one per ``average``: the pipelines run only the averaging one, so a first
+    run compiles only it."""
+    kernel = _blur_step_average if average else _blur_step_plain
+    kernel(source, neighbours, direction, half, out)
+
+
+@njit(cache=True, parallel=True)
+def _blur_step_average(source, neighbours, direction, half, out):
+    # blur_step with average
     V, c = out.shape
     for block in prange((V + _BLOCK - 1) // _BLOCK):
         for vertex in range(block * _BLOCK, min(V, (block + 1) * _BLOCK)):
@@ -314,23 +322,39 @@ def blur_step(source, neighbours, direction, half, average, out):
             backward = neighbours[vertex, direction, 1]
             centre = source[vertex]
             target = out[vertex]
-            if average:
-                if forward >= 0 and backward >= 0:
-                    ahead, behind = source[forward], source[backward]
-                    for channel in range(c):
-                        value = _get(ahead, channel) + _get(behind, channel)
-                        step = _get(centre, channel) + half * value
-                        _put(target, channel, half * (step + _get(target, channel)))
-                elif forward >= 0 or backward >= 0:
-                    side = source[max(forward, backward)]
-                    for channel in range(c):
-                        step = _get(centre, channel) + half * _get(side, channel)
-                        _put(target, channel, half * (step + _get(target, channel)))
-                else:
-                    for channel in range(c):
-                        step = _get(centre, channel) + _get(target, channel)
-                        _put(target, channel, half * step)
-            elif forward >= 0 and backward >= 0:
+            if forward >= 0 and backward >= 0:
+                ahead, behind = source[forward], source[backward]
+                for channel in range(c):
+                    value = _get(ahead, channel) + _get(behind, channel)
+                    step = _get(centre, channel) + half * value
+                    _put(target, channel, half * (step + _get(target, channel)))
+            elif forward >= 0 or backward >= 0:
+                side = source[max(forward, backward)]
+                for channel in range(c):
+                    step = _get(centre, channel) + half * _get(side, channel)
+                    _put(target, channel, half * (step + _get(target, channel)))
+            else:
+                for channel in range(c):
+                    step = _get(centre, channel) + _get(target, channel)
+                    _put(target, channel, half * step)
+
+
+@njit(cache=True, parallel=True)
+def _blur_step_plain(source, neighbours, direction, half, out):
+    # blur_step without average
+    V, c = out.shape
+    for block in prange((V + _BLOCK - 1) // _BLOCK):
+        for vertex in range(block * _BLOCK, min(V, (block + 1) * _BLOCK)):
+            # the neighbours' rows are random gathers: ask for those of a later vertex now
+            later = min(vertex + _AHEAD, V - 1)
+            for side in range(2):
+                if neighbours[later, direction, side] >= 0:
+                    _prefetch_row(source, neighbours[later, direction, side], 0, c)
+            forward = neighbours[vertex, direction, 0]
+            backward = neighbours[vertex, direction, 1]
+            centre = source[vertex]
+            target = out[vertex]
+            if forward >= 0 and backward >= 0:
                 ahead, behind = source[forward], source[backward]
                 for channel in range(c):
                     value = _get(ahead, channel) + _get(behind, channel)
@@ -363,21 +387,14 @@ def _slice_pixel(blurred, vertex_of, entry_weights, points_per_pixel, pixel, acc
             acc[channel] += weight * _get(row, channel)
 
 
-@njit(cache=True, parallel=True)
 def slice_(blurred, vertex_of, entry_weights, points_per_pixel, order, out, start):
     """``out[pixel, start + c] = sum_k w * blurred[v_k, c]`` (``entry_weights`` already hold the
-    slice factor), the pixels visited in ``order`` ``(M,)``."""
-    M = out.shape[0]
-    c = blurred.shape[1]
-    for block in prange((M + _BLOCK - 1) // _BLOCK):
-        acc = np.empty(c, entry_weights.dtype)
-        for index in range(block * _BLOCK, min(M, (block + 1) * _BLOCK)):
-            pixel = order[index]
-            _prefetch_slice(blurred, vertex_of, points_per_pixel, order[min(index + _AHEAD, M - 1)])
-            _slice_pixel(blurred, vertex_of, entry_weights, points_per_pixel, pixel, acc)
-            target = out[pixel]
-            for channel in range(c):
-                target[start + channel] = acc[channel]
+    slice factor), the pixels visited in ``order`` ``(M,)``: :func:`slice_message` with no
+    label weights (one compiled kernel for both: a first run compiles one fewer)."""
+    slice_message(
+        blurred, vertex_of, entry_weights, points_per_pixel, order, out, start, out,
+        entry_weights, entry_weights[:0], False,
+    )  # fmt: skip
 
 
 @njit(cache=True, parallel=True)
@@ -398,9 +415,11 @@ def slice_message(
     forward, and its backward with the adjoint lattice):
     ``out[p, l] (+)= label_weight[l] * (slice[p, l] - self_coefficient[p] * q[p, l])`` for the
     labels ``l = start ... start + c - 1``; ``out``, ``q`` ``(M, D)``; the pixels visited in
-    ``order`` ``(M,)``."""
+    ``order`` ``(M,)``. With no label weights (``(0,)``) the plain slice:
+    ``out[p, start + c] = slice[p, c]`` (:func:`slice_`; ``q`` and ``self_coefficient`` unread)."""
     M = out.shape[0]
     c = blurred.shape[1]
+    message = label_weight.shape[0] > 0
     for block in prange((M + _BLOCK - 1) // _BLOCK):
         acc = np.empty(c, entry_weights.dtype)
         for index in range(block * _BLOCK, min(M, (block + 1) * _BLOCK)):
@@ -408,6 +427,10 @@ def slice_message(
             _prefetch_slice(blurred, vertex_of, points_per_pixel, order[min(index + _AHEAD, M - 1)])
             _slice_pixel(blurred, vertex_of, entry_weights, points_per_pixel, pixel, acc)
             target = out[pixel, start : start + c]
+            if not message:
+                for channel in range(c):
+                    target[channel] = acc[channel]
+                continue
             marginal = q[pixel, start : start + c]
             weights = label_weight[start : start + c]
             own = self_coefficient[pixel]

@@ -26,6 +26,7 @@ import numpy as np
 from crfstereo.crf._lattice_build_numba import (
     _EMPTY,
     embed,
+    embed_blocks,
     encode,
     key_bounds,
     neighbour_table,
@@ -53,6 +54,7 @@ __all__ = [
     "blur_step",
     "chain_lists",
     "embed",
+    "embed_blocks",
     "encode",
     "float16_supported",
     "key_bounds",
@@ -120,11 +122,13 @@ class NumbaLattice:
         self.block_channels = block_channels
         keys = np.empty((M, d + 1, d), np.int64)
         weights = np.empty((M, d + 1), np.float64)
-        embed(positions, elevation_scale, keys, weights)
+        lows = np.empty((embed_blocks(M), d), np.int64)
+        highs = np.empty((embed_blocks(M), d), np.int64)
+        embed(positions, elevation_scale, keys, weights, lows, highs)
         self.barycentric = weights  # (M, d+1) float64, vertex k has remainder k
         # Mixed-radix codes with a margin of d+1 so that neighbours stay in range (as the
         # PyTorch engine); the image index is the most significant digit.
-        low, high = key_bounds(keys)
+        low, high = key_bounds(lows, highs)
         low, high = low - (d + 1), high + (d + 1)
         strides = np.ones(d, np.int64)
         total = 1

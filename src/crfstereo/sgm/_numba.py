@@ -324,39 +324,40 @@ def to_path_layout(cost, match_mask, masked, no_match, work):
                     work[b, y, x, d] = value
 
 
-@njit(cache=True, parallel=True)
 def to_path_layout_pixel_major(cost, match_mask, masked, no_match, work):
     """:func:`to_path_layout` for a cost already in the scan's layout: ``cost`` ``(B, H, W,
     D)`` (``cost[b, y, x, d]`` the ``(B, D, H, W)`` volume's ``[b, d, y, x]``), copied row by
     row with ``no_match`` where ``match_mask`` (``(B, D, H, W)``, any strides) is False."""
-    B, H, W, D = cost.shape
-    for row in prange(B * H):
-        b = row // H
-        y = row % H
-        for x in range(W):
-            source = cost[b, y, x]
-            target = work[b, y, x]
-            if masked:
-                for d in range(D):
-                    target[d] = source[d] if match_mask[b, d, y, x] else no_match
-            else:
-                for d in range(D):
-                    target[d] = source[d]
+    _copy_pixel_major(cost, match_mask, masked, no_match, work, False)
+
+
+def restore_unmatched_pixel_major(accumulator, cost, match_mask):
+    """:func:`restore_unmatched` for a cost in the scan's layout ``(B, H, W, D)``."""
+    _copy_pixel_major(cost, match_mask, True, cost.dtype.type(0), accumulator, True)
 
 
 @njit(cache=True, parallel=True)
-def restore_unmatched_pixel_major(accumulator, cost, match_mask):
-    """:func:`restore_unmatched` for a cost in the scan's layout ``(B, H, W, D)``."""
-    B, H, W, D = accumulator.shape
+def _copy_pixel_major(source, match_mask, masked, no_match, target, restore):
+    # both copies between (B, H, W, D) volumes, one compiled kernel (a first run compiles one
+    # fewer): restore: target = source where match_mask is False (else kept); else target =
+    # source, no_match where match_mask (read when masked) is False
+    B, H, W, D = source.shape
     for row in prange(B * H):
         b = row // H
         y = row % H
         for x in range(W):
-            total = accumulator[b, y, x]
-            source = cost[b, y, x]
-            for d in range(D):
-                if not match_mask[b, d, y, x]:
-                    total[d] = source[d]
+            values = source[b, y, x]
+            out = target[b, y, x]
+            if restore:
+                for d in range(D):
+                    if not match_mask[b, d, y, x]:
+                        out[d] = values[d]
+            elif masked:
+                for d in range(D):
+                    out[d] = values[d] if match_mask[b, d, y, x] else no_match
+            else:
+                for d in range(D):
+                    out[d] = values[d]
 
 
 @njit(cache=True, parallel=True)
