@@ -12,12 +12,14 @@ volumes; :func:`banded_product` and :func:`banded_outer` are the backward's ``mu
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 from numba import njit, prange, types
 from numba.extending import overload
-from torch import Tensor
+
+if TYPE_CHECKING:  # PyTorch only in band_of: a compiling helper process imports no PyTorch
+    from torch import Tensor
 
 _BLOCK = 256  # pixels per parallel task
 
@@ -315,6 +317,8 @@ def band_of(
     K // 2`` (``diagonals[o, l] = matrix[l, l + o - K // 2]``, 0 outside), or None when that
     band is wider than ``max_width`` (a dense GEMM is then cheaper). ``half``: take the band
     ``|i - j| <= half`` as given (entries outside it are left out, not checked)."""
+    import torch
+
     D = matrix.shape[0]
     if half is None:
         nonzero = torch.nonzero(matrix)

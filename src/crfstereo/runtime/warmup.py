@@ -320,7 +320,9 @@ def compile_kernels(
         helpers: list[subprocess.Popen] = []
 
         def start_helpers() -> None:
-            command = [sys.executable, "-m", "crfstereo.runtime.warmup", str(claims)]
+            # this file as a script, not -m crfstereo.runtime.warmup: no package __init__ runs
+            # (see _import_without_packages)
+            command = [sys.executable, str(Path(__file__).resolve()), str(claims)]
             helpers.extend(
                 subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
                 for _ in range(workers - 1)
@@ -352,6 +354,36 @@ def compile_kernels(
     )
 
 
+def _import_without_packages(root: Path) -> None:
+    """Let ``import crfstereo.crf._softmax_numba`` (say) run that module alone: every package
+    under ``root`` (the folder holding ``crfstereo``) is registered as an empty module with its
+    folder as its path, so no package ``__init__`` runs. A helper process compiles kernels
+    only, and those ``__init__`` import PyTorch and the pipelines (about 2 s of CPU on these
+    cores before its first compilation, while the demo's process compiles alone); the kernel
+    modules themselves import NumPy and Numba. For the helper processes only."""
+    import importlib.abc
+    import importlib.machinery
+    import types
+
+    class _EmptyPackages(importlib.abc.MetaPathFinder):
+        def find_spec(self, name, path=None, target=None):
+            folder = root.joinpath(*name.split("."))
+            if name.split(".")[0] != "crfstereo" or not (folder / "__init__.py").is_file():
+                return None  # a module (found as usual), or not crfstereo's
+            spec = importlib.machinery.ModuleSpec(name, _EmptyLoader(), is_package=True)
+            spec.submodule_search_locations = [str(folder)]
+            return spec
+
+    class _EmptyLoader(importlib.abc.Loader):
+        def create_module(self, spec):
+            return types.ModuleType(spec.name)
+
+        def exec_module(self, module) -> None:
+            pass
+
+    sys.meta_path.insert(0, _EmptyPackages())
+
+
 def _helper(claims: Path) -> int:
     """A helper process of :func:`compile_kernels`: compile the entries nobody has taken."""
     entries = json.loads((claims / "kernels.json").read_text())
@@ -374,4 +406,9 @@ def _helper(claims: Path) -> int:
 
 
 if __name__ == "__main__":
+    # run as a script by compile_kernels: the folder holding crfstereo replaces this one on the
+    # path, and crfstereo's packages import empty (_import_without_packages)
+    _root = Path(__file__).resolve().parents[2]
+    sys.path[0] = str(_root)
+    _import_without_packages(_root)
     sys.exit(_helper(Path(sys.argv[1])))
