@@ -94,6 +94,20 @@ def test_expected_disparity_is_the_soft_argmax_or_a_window_around_the_argmax():
     assert torch.autograd.gradcheck(lambda x: expected_disparity(x, match_mask), (logits,))
 
 
+def test_expected_disparity_over_all_labels_equals_the_all_label_window_of_local_expectation():
+    # the fast all-label path against local_expectation's window centred on the middle label,
+    # with unmasked logits (the mask renormalises) and a pixel without any match
+    generator = torch.Generator().manual_seed(1)
+    logits = torch.randn(2, 9, 4, 6, generator=generator, dtype=torch.float64)
+    match_mask = torch.arange(9).view(1, 9, 1, 1) <= torch.arange(6).view(1, 1, 1, 6) + 2
+    match_mask = match_mask.expand(2, 9, 4, 6).clone()
+    match_mask[1, :, 2, 3] = False
+    centre = torch.full((2, 1, 4, 6), 4.0, dtype=torch.float64)
+    expected = local_expectation(centre, torch.softmax(logits, 1), match_mask, radius=4)
+    torch.testing.assert_close(expected_disparity(logits, match_mask), expected)
+    assert expected_disparity(logits, match_mask)[1, 0, 2, 3] == 4.0
+
+
 def test_weight_zero_is_the_supervised_loss_exactly(folder, tmp_path):
     batch = _batch(folder, left_right_mask_dir="lr_mask")
     model = StereoCRFNet(

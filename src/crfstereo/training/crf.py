@@ -155,12 +155,18 @@ def expected_disparity(
         match_mask: bool, broadcastable to ``(B, D, H, W)``.
         radius: ``None`` or the window's half-width ``k >= 0`` in labels.
     """
-    B, D, H, W = logits.shape
     probability = torch.softmax(logits, dim=1)
     if radius is None:
-        middle = (D - 1) // 2
-        centre = torch.full((B, 1, H, W), float(middle), dtype=logits.dtype, device=logits.device)
-        return local_expectation(centre, probability, match_mask, radius=D - 1 - middle)
+        # local_expectation's window over all D labels, without its (B, D, H, W) index gathers:
+        # 1.1-1.8 s instead of 5.4 s forward, softmax included, at 228 x 256 x 512 (one thread,
+        # shared cores); the test checks both give the same values.
+        labels = torch.arange(logits.shape[1], dtype=logits.dtype, device=logits.device)
+        weight = probability * match_mask
+        total = weight.sum(dim=1, keepdim=True)
+        mean = (weight * labels.view(1, -1, 1, 1)).sum(dim=1, keepdim=True)
+        middle = float((logits.shape[1] - 1) // 2)
+        usable = total > 0
+        return torch.where(usable, mean / torch.where(usable, total, 1.0), middle)
     centre = argmax_disparity(logits.detach(), match_mask)
     return local_expectation(centre, probability, match_mask, radius=radius)
 
