@@ -294,7 +294,7 @@ def compile_kernels(
     """Compile ``kernels`` into Numba's on-disk cache with up to ``workers`` processes.
 
     This process goes through the list (longest first) and starts ``workers - 1`` helper
-    processes (``python -m crfstereo.runtime.warmup``) at its first cache miss; each process
+    processes (``python warmup.py``: this file as a script) at its first cache miss; each process
     takes the next entry nobody has taken. With a warm cache this process loads every entry
     and starts no helper.
 
