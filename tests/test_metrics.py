@@ -240,3 +240,68 @@ def test_metrics_by_disparity_bins_by_ground_truth():
     assert empty is None  # the only pixel there is invalid
     with pytest.raises(InputError, match="increasing bin edges"):
         metrics_by_disparity(prediction, truth, valid, [4, 4])
+
+
+def _textureless_reference(grey: np.ndarray, window: int, threshold: float) -> np.ndarray:
+    """Per-pixel loop: central-difference gradient magnitude, box mean with mirrored edges."""
+    height, width = grey.shape
+    magnitude = np.zeros_like(grey)
+    for y in range(height):
+        for x in range(width):
+            # np.gradient's one-sided differences at the borders, central ones inside.
+            x0, x1 = max(x - 1, 0), min(x + 1, width - 1)
+            y0, y1 = max(y - 1, 0), min(y + 1, height - 1)
+            gx = (grey[y, x1] - grey[y, x0]) / (x1 - x0)
+            gy = (grey[y1, x] - grey[y0, x]) / (y1 - y0)
+            magnitude[y, x] = math.hypot(gx, gy)
+    half = window // 2
+    padded = np.pad(magnitude, half, mode="symmetric")  # scipy's "reflect"
+    mask = np.zeros(grey.shape, dtype=bool)
+    for y in range(height):
+        for x in range(width):
+            mask[y, x] = padded[y : y + window, x : x + window].mean() < threshold
+    return mask
+
+
+def test_textureless_mask_matches_a_per_pixel_loop():
+    from crfstereo.metrics import textureless_mask
+
+    rng = np.random.default_rng(0)
+    image = rng.random((3, 9, 14)) * np.linspace(0.0, 1.0, 14)  # texture fading to the left
+    reference = _textureless_reference(image.mean(axis=0), window=5, threshold=0.05)
+    mask = textureless_mask(image, window=5, threshold=0.05)
+    assert mask.dtype == np.bool_ and mask.shape == (9, 14)
+    assert 0 < reference.sum() < reference.size  # the case separates the two regions
+    np.testing.assert_array_equal(mask, reference)
+    np.testing.assert_array_equal(
+        textureless_mask(torch.from_numpy(image), window=5, threshold=0.05), mask
+    )
+
+
+def test_textureless_mask_flat_half_against_textured_half():
+    from crfstereo.metrics import textureless_mask
+
+    rng = np.random.default_rng(1)
+    image = np.full((40, 60), 0.5)
+    image[:, 30:] = rng.random((40, 30))  # right half: random texture
+    mask = textureless_mask(image, window=9)
+    assert mask[:, :25].all()  # flat, and its window clear of the texture's gradient
+    assert not mask[:, 30:].any()
+    assert textureless_mask(np.zeros((1, 5, 5)), window=1).all()
+
+
+@pytest.mark.parametrize(
+    "image, options, match",
+    [
+        (np.zeros(5), {}, "shape"),
+        (np.zeros((1, 5)), {}, "H, W >= 2"),
+        ([[0.0, 1.0]], {}, "numpy array or torch tensor"),
+        (np.zeros((5, 5)), {"window": 4}, "odd window"),
+        (np.zeros((5, 5)), {"threshold": 0.0}, "threshold > 0"),
+    ],
+)
+def test_textureless_mask_bad_input(image, options, match):
+    from crfstereo.metrics import textureless_mask
+
+    with pytest.raises(InputError, match=match):
+        textureless_mask(image, **options)

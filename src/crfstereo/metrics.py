@@ -44,6 +44,7 @@ __all__ = [
     "disparity_metrics_by_region",
     "eth3d_metrics",
     "metrics_by_disparity",
+    "textureless_mask",
 ]
 
 
@@ -294,6 +295,55 @@ def metrics_by_disparity(
             )
         bins.append((low, high, metrics))
     return bins
+
+
+def textureless_mask(
+    image: np.ndarray | torch.Tensor, *, window: int = 9, threshold: float = 2 / 255
+) -> np.ndarray:
+    """Pixels of weak texture: a box-filtered intensity gradient magnitude below ``threshold``.
+
+    The grey image (the channel mean) gets central-difference gradients (``np.gradient``), their
+    magnitude ``sqrt(g_x² + g_y²)`` is averaged over a ``window x window`` box (edges
+    reflected), and a pixel is textureless where that mean is below ``threshold`` (intensity
+    units per pixel; images in ``[0, 1]``). Matching costs are ambiguous there, which is where a
+    CRF's smoothness prior has to carry the disparity.
+
+    Args:
+        image: ``(H, W)``, ``(1, H, W)`` or ``(C, H, W)`` intensities, e.g. ``StereoSample.left``.
+        window: odd box size in pixels, >= 1.
+        threshold: mean gradient magnitude below which a pixel counts as textureless, > 0;
+            the default, 2 / 255, is two grey levels of an 8-bit image per pixel.
+
+    Returns:
+        ``(H, W)`` bool mask.
+
+    Example:
+        >>> flat = np.full((5, 5), 0.5)
+        >>> bool(textureless_mask(flat, window=3).all())
+        True
+    """
+    from scipy.ndimage import uniform_filter
+
+    if isinstance(image, torch.Tensor):
+        image = image.detach().cpu().numpy()
+    if not isinstance(image, np.ndarray):
+        raise InputError(
+            f"expected image as a numpy array or torch tensor, got {type(image).__name__}"
+        )
+    if image.ndim == 3:
+        image = image.mean(axis=0)
+    if image.ndim != 2 or min(image.shape) < 2:
+        raise InputError(
+            f"expected image of shape (H, W) or (C, H, W) with H, W >= 2, got {tuple(image.shape)}"
+        )
+    if not (isinstance(window, int) and window >= 1 and window % 2 == 1):
+        raise InputError(f"expected an odd window >= 1, got {window!r}")
+    if not threshold > 0:
+        raise InputError(f"expected threshold > 0, got {threshold!r}")
+    grey = _check_float(image, "image")
+    gradient_y, gradient_x = np.gradient(grey)
+    magnitude = np.hypot(gradient_x, gradient_y)
+    return uniform_filter(magnitude, size=window, mode="reflect") < threshold
 
 
 def aggregate_metrics(metrics: Sequence[DisparityMetrics]) -> dict[str, DisparityMetrics]:
