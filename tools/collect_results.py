@@ -22,6 +22,9 @@ def main() -> None:
     tables = {}
     for path in sorted(RESULTS.glob("*.json")):
         payload = json.loads(path.read_text())
+        rows = payload.get("rows") if isinstance(payload, dict) else None
+        if not rows or not isinstance(rows, list) or "pipeline" not in rows[0]:
+            continue  # not a `crfstereo table` file (the read-out and pseudo-label studies')
         name, label = path.stem, ""
         for suffix, tag in LABELS.items():
             if name.endswith(suffix):
