@@ -145,10 +145,11 @@ def expected_disparity(
 ) -> torch.Tensor:
     """The CRF's expected disparity ``(B, 1, H, W)``, differentiable in ``logits``.
 
-    ``Q = softmax(logits)`` read out by :func:`crfstereo.readout.local_expectation`: with
-    ``radius=None`` over every label (the window centred on the middle label, wide enough for
-    all ``D``: the plain soft-argmax ``sum_l l Q(l)``), else over the labels within ``radius``
-    of the argmax.
+    The mean label of ``Q = softmax(logits)`` over the matched labels: with ``radius=None``
+    over every label (the soft-argmax ``sum_l l Q(l) / sum_l Q(l)``, the same values as
+    :func:`crfstereo.readout.local_expectation`'s all-label window, computed without its
+    gathers), else ``local_expectation`` over the labels within ``radius`` of the argmax. A
+    pixel with no matched label gets the middle label.
 
     Args:
         logits: ``(B, D, H, W)`` CRF logits (a score).
@@ -158,8 +159,8 @@ def expected_disparity(
     probability = torch.softmax(logits, dim=1)
     if radius is None:
         # local_expectation's window over all D labels, without its (B, D, H, W) index gathers:
-        # 1.1-1.8 s instead of 5.4 s forward, softmax included, at 228 x 256 x 512 (one thread,
-        # shared cores); the test checks both give the same values.
+        # 0.21x its forward + backward time at 228 x 256 x 512 (benchmarks/
+        # bench_expected_disparity.py); the test checks both give the same values.
         labels = torch.arange(logits.shape[1], dtype=logits.dtype, device=logits.device)
         weight = probability * match_mask
         total = weight.sum(dim=1, keepdim=True)
