@@ -1,0 +1,153 @@
+"""Where MC-CNN and the CRF err on the long run's fixed synthetic validation set, by region.
+
+Issue 23's synthetic criterion (the trained CRF's bad1 at most 0.85x the calibrated one's) is
+scored on the set ``tools/train_crf_scale.py`` validates on: 4 ``objects`` + 4 ``road`` scenes,
+256x512, seeds 900 / 901, disparities 0-191, the CRF's argmax over D = 228 labels. This tool
+splits that score by region, for MC-CNN's winner-take-all (its cost volume's argmax) and the
+CRF's argmax, for each ``--weights`` (the calibrated CRF ``mccnn-fast-kitti2012`` by default,
+or a trained MC-CNN + CRF file; a file's own MC-CNN is used for both read-outs).
+
+Regions (each intersected with the valid ground truth, shares of all valid pixels):
+
+- ``left border``: ``x < d``: the matching pixel lies left of the right image, so no label of
+  the cost volume at that column can be right (its match mask allows ``d <= x`` only);
+- ``occluded``: not in the generator's ``nonoccluded_mask`` and not in the left border;
+- ``non-occluded``: the rest;
+- disparity bins of the ground truth (``0-16``, ... px).
+
+"bad1 points" is a region's bad1 pixels as a share of all valid pixels: the regions'
+points add up to the whole set's bad1.
+
+    python tools/synthetic_regions.py --weights mccnn-fast-kitti2012 \
+        --output docs/results/training-scale/synthetic-regions.md --threads 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from train_crf_scale import LABELS, _synthetic  # noqa: E402  (the run's own validation set)
+
+from crfstereo.cost import load_mccnn  # noqa: E402
+from crfstereo.pipeline import load_crf_config  # noqa: E402
+from crfstereo.training.crf import StereoCRFNet, argmax_disparity, load_stereo_crf  # noqa: E402
+
+BINS = ((0, 16), (16, 32), (32, 64), (64, 128), (128, LABELS))
+PHOTO_ROOTS = ("../shared/data/unlabeled/kitti/left", "../shared/data/unlabeled/other/left")
+
+
+def load_model(weights: str) -> StereoCRFNet:
+    """The calibrated CRF (a registry MC-CNN name) or a trained MC-CNN + CRF file."""
+    if Path(weights).expanduser().is_file():
+        return load_stereo_crf(Path(weights).expanduser())
+    crf = replace(load_crf_config(None), compatibility="toeplitz", max_offset=8)
+    return StereoCRFNet(load_mccnn(weights), crf, LABELS)
+
+
+def regions(sample) -> dict[str, np.ndarray]:
+    """``{region: (H, W) bool}`` of one synthetic pair (valid pixels only)."""
+    truth = sample.disparity[0].numpy()
+    valid = sample.valid_mask[0].numpy() & (truth < LABELS)
+    border = np.arange(truth.shape[1])[None, :] < truth
+    nonoccluded = sample.nonoccluded_mask[0].numpy()
+    out = {
+        "all": valid,
+        "non-occluded": valid & nonoccluded & ~border,
+        "occluded": valid & ~nonoccluded & ~border,
+        "left border": valid & border,
+    }
+    for low, high in BINS:
+        out[f"d {low}-{high}"] = valid & (truth >= low) & (truth < high)
+    return out
+
+
+def score(model: StereoCRFNet, sets) -> dict[str, dict[str, list[int]]]:
+    """``{read-out: {region: [bad1 pixels, bad3 pixels, pixels]}}`` summed over the pairs."""
+    totals: dict[str, dict[str, list[int]]] = {"MC-CNN WTA": {}, "CRF argmax": {}}
+    model.eval()
+    for layout, dataset in sets:
+        for index in range(len(dataset)):
+            sample = dataset[index]
+            left, right = sample.left[None], sample.right[None]
+            with torch.no_grad():
+                volume = model.cost(left, right, LABELS)
+                wta = argmax_disparity(volume.similarity, volume.match_mask)
+                logits, mask = model(left, right)
+                crf = argmax_disparity(logits, mask)
+            truth = sample.disparity[0].numpy()
+            masks = regions(sample)
+            masks[layout] = masks["all"]
+            for name, estimate in (("MC-CNN WTA", wta), ("CRF argmax", crf)):
+                error = np.abs(estimate.squeeze().numpy() - truth)
+                for region, where in masks.items():
+                    row = totals[name].setdefault(region, [0, 0, 0])
+                    row[0] += int((error[where] > 1).sum())
+                    row[1] += int((error[where] > 3).sum())
+                    row[2] += int(where.sum())
+    return totals
+
+
+def table(totals: dict[str, dict[str, list[int]]]) -> list[str]:
+    lines = [
+        "| read-out | region | share of pixels | bad1 | bad3 | bad1 points |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, rows in totals.items():
+        everything = rows["all"][2]
+        for region, (bad1, bad3, count) in rows.items():
+            share, points = 100 * count / everything, 100 * bad1 / everything
+            rate1, rate3 = 100 * bad1 / max(count, 1), 100 * bad3 / max(count, 1)
+            lines.append(
+                f"| {name} | {region} | {share:.2f} % | {rate1:.2f} | {rate3:.2f} | {points:.2f} |"
+            )
+    return lines
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--weights", action="append", help="registry MC-CNN name or CRF file")
+    parser.add_argument("--photo-root", action="append", help="photo folder(s) for textures")
+    parser.add_argument("--output", type=Path, help="markdown file (default: print)")
+    parser.add_argument("--threads", type=int, default=None)
+    args = parser.parse_args()
+    if args.threads:
+        from crfstereo.runtime import set_num_threads
+
+        set_num_threads(args.threads)
+    roots = args.photo_root or [root for root in PHOTO_ROOTS if Path(root).is_dir()]
+    options = argparse.Namespace(
+        crop=(256, 512),
+        textures="mixed",
+        photo_root=roots,
+        view_differences=True,
+        max_blur_sigma=0.8,
+        synthetic_disparity=192,
+    )
+    sets = [
+        (layout, _synthetic(options, num_samples=4, seed=seed, layout=layout))
+        for seed, layout in ((900, "objects"), (901, "road"))
+    ]
+    lines = [
+        "# The synthetic validation set, by region",
+        "",
+        "`python tools/synthetic_regions.py " + shlex.join(sys.argv[1:]) + "`",
+        "",
+    ]
+    for weights in args.weights or ["mccnn-fast-kitti2012"]:
+        lines += [f"## `{weights}`", "", *table(score(load_model(weights), sets)), ""]
+    text = "\n".join(lines)
+    if args.output:
+        args.output.write_text(text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
