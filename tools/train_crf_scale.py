@@ -199,6 +199,11 @@ def main() -> None:
     parser.add_argument("--crop", type=int, nargs=2, default=(256, 512))
     parser.add_argument("--val-crop", type=int, nargs=2, default=(256, 512))
     parser.add_argument("--loss", choices=("pl", "ce", "tolerance"), default="pl")
+    parser.add_argument(
+        "--supervise-occluded",
+        action="store_true",
+        help="also supervise the synthetic pairs' occluded pixels (default: non-occluded only)",
+    )
     parser.add_argument("--lr", type=float, default=0.02, help="compatibility learning rate")
     parser.add_argument("--weight-lr", type=float, default=0.5, help="kernel weights' rate")
     parser.add_argument("--scale-lr", type=float, default=0.1, help="unary scale's rate")
@@ -239,6 +244,7 @@ def main() -> None:
         crf_epochs=args.epochs,
         joint_epochs=args.joint_epochs,
         cnn_learning_rate=args.cnn_lr,
+        supervise_occluded=args.supervise_occluded,
         photometric_weight=args.photometric_weight,
         photometric_alpha=args.photometric_alpha,
         photometric_radius=args.photometric_radius,

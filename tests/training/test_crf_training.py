@@ -96,3 +96,37 @@ def test_crf_pipeline_runs_a_trained_file_and_checks_its_label_count(tmp_path, d
     assert disparity.shape == (1, 1, 28, 44) and torch.isfinite(disparity).all()
     with pytest.raises(InputError, match=r"full \(8, 8\) compatibility.*--max-disparity 8"):
         pipeline(sample.left[None], sample.right[None], 6)
+
+
+def test_supervise_occluded_adds_the_occluded_pixels_to_the_loss_and_nothing_else():
+    from crfstereo.data.sample import collate_samples
+    from crfstereo.losses import disparity_distribution_loss_from_logits
+    from crfstereo.training.crf import _supervised_loss
+
+    sample = SyntheticStereo(num_samples=1, height=32, width=64, max_disparity=16, seed=5)[0]
+    batch = collate_samples([sample])
+    occluded = batch["valid_mask"] & ~batch["nonoccluded_mask"]
+    assert occluded.any() and (batch["valid_mask"] & batch["nonoccluded_mask"]).any()
+    logits = torch.randn(1, 16, 32, 64, generator=torch.Generator().manual_seed(0))
+    match_mask = torch.arange(16)[:, None, None] <= torch.arange(64)[None, None, :]
+    match_mask = match_mask.expand(1, 16, 32, 64)
+
+    def expected(mask):
+        return disparity_distribution_loss_from_logits(
+            logits, batch["disparity"], mask, kind="pl", entropy_weight=0.1, match_mask=match_mask
+        )
+
+    base = CRFTrainingConfig(loss="pl", num_labels=16)
+    paper = _supervised_loss(base, batch, logits, match_mask)
+    everything = _supervised_loss(replace(base, supervise_occluded=True), batch, logits, match_mask)
+    torch.testing.assert_close(paper, expected(batch["valid_mask"] & batch["nonoccluded_mask"]))
+    torch.testing.assert_close(everything, expected(batch["valid_mask"]))
+    assert not torch.isclose(paper, everything)
+    # the left-border pixels (x < d: no label can be right) stay out of the supervised set
+    from crfstereo.losses.distribution import training_mask
+
+    border = batch["valid_mask"] & (torch.arange(64) < batch["disparity"].ceil())
+    assert border.any()
+    assert not (
+        training_mask(batch["disparity"], batch["valid_mask"], 16, match_mask) & border
+    ).any()

@@ -88,6 +88,10 @@ class CRFTrainingConfig:
             ``appearance_weight``, ``smoothness_weight``, ``compatibility``): the parameters
             live on very different scales (weights ~20, compatibility ~1).
         cnn_learning_rate: learning rate of MC-CNN in the joint stage.
+        supervise_occluded: also supervise the pixels a reader marks occluded (``False
+            ``nonoccluded_mask``), as the benchmarks score them; ``False`` (default): the paper's
+            loss, on non-occluded pixels only. Pixels whose match lies outside the right image
+            stay out either way (no label can be right there).
         photometric_weight: weight of the photometric loss on the pixels of a pair's
             ``StereoSample.left_right_mask`` (0: none, and the loss is exactly the supervised
             one); it is added to the supervised loss on the pair's labelled pixels, and a pair
@@ -109,6 +113,7 @@ class CRFTrainingConfig:
     crf_learning_rate: float = 0.1
     crf_learning_rates: dict[str, float] | None = None
     cnn_learning_rate: float = 1e-3
+    supervise_occluded: bool = False
     photometric_weight: float = 0.0
     photometric_alpha: float = 0.85
     photometric_radius: int | None = None
@@ -211,9 +216,10 @@ def _loss_fn(config: CRFTrainingConfig):
 
 
 def _supervised_loss(config: CRFTrainingConfig, batch: dict[str, Any], logits, match_mask):
-    """CE / PL / tolerance (+ entropy) on the pair's labelled, non-occluded pixels."""
+    """CE / PL / tolerance (+ entropy) on the pair's labelled pixels: the non-occluded ones
+    unless ``config.supervise_occluded``."""
     mask = batch["valid_mask"]
-    if batch.get("nonoccluded_mask") is not None:
+    if not config.supervise_occluded and batch.get("nonoccluded_mask") is not None:
         mask = mask & batch["nonoccluded_mask"]  # the paper excludes occluded pixels
     return disparity_distribution_loss_from_logits(
         logits,
