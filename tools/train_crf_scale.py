@@ -133,7 +133,8 @@ def training_parts(args, synthetic_size: tuple[int, int] | None = None):
     parts, weights = [], []
     for offset, layout in enumerate(("objects", "road")):  # two streams, half the weight each
         seed = args.synthetic_seed + offset
-        parts.append(_synthetic(stream_args, num_samples=STREAM, seed=seed, layout=layout))
+        length = getattr(args, "synthetic_pairs", None) or STREAM
+        parts.append(_synthetic(stream_args, num_samples=length, seed=seed, layout=layout))
         weights.append(args.synthetic_weight / 2)
     if args.pseudo:
         # the photometric loss reads each pair's left-right mask with it
@@ -186,6 +187,13 @@ def main() -> None:
     parser.add_argument("--max-blur-sigma", type=float, default=0.8)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--synthetic-seed", type=int, default=1000)
+    parser.add_argument(
+        "--synthetic-pairs",
+        type=int,
+        default=None,
+        help="pairs per synthetic stream (default: 10^9, a new scene each draw); with "
+        "--synthetic-seed 900 and 4, the validation scenes themselves (a capacity test only)",
+    )
     parser.add_argument("--val-seed", type=int, default=900)
     parser.add_argument("--val-synthetic", type=int, default=8)
     parser.add_argument("--epoch-steps", type=int, default=100)
