@@ -88,7 +88,7 @@ class CRFTrainingConfig:
             ``appearance_weight``, ``smoothness_weight``, ``compatibility``): the parameters
             live on very different scales (weights ~20, compatibility ~1).
         cnn_learning_rate: learning rate of MC-CNN in the joint stage.
-        supervise_occluded: also supervise the pixels a reader marks occluded (``False
+        supervise_occluded: also supervise the pixels a reader marks occluded (``False`` in
             ``nonoccluded_mask``), as the benchmarks score them; ``False`` (default): the paper's
             loss, on non-occluded pixels only. Pixels whose match lies outside the right image
             stay out either way (no label can be right there).
