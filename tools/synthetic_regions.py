@@ -37,10 +37,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from train_crf_scale import LABELS, _synthetic  # noqa: E402  (the run's own validation set)
 
 from crfstereo.cost import load_mccnn  # noqa: E402
+from crfstereo.metrics import (  # noqa: E402
+    DisparityMetrics,
+    aggregate_metrics,
+    disparity_metrics,
+    metrics_by_disparity,
+)
 from crfstereo.pipeline import load_crf_config  # noqa: E402
 from crfstereo.training.crf import StereoCRFNet, argmax_disparity, load_stereo_crf  # noqa: E402
 
-BINS = ((0, 16), (16, 32), (32, 64), (64, 128), (128, LABELS))
+EDGES = (0, 16, 32, 64, 128, LABELS)
 PHOTO_ROOTS = ("../shared/data/unlabeled/kitti/left", "../shared/data/unlabeled/other/left")
 
 
@@ -58,55 +64,59 @@ def regions(sample) -> dict[str, np.ndarray]:
     valid = sample.valid_mask[0].numpy() & (truth < LABELS)
     border = np.arange(truth.shape[1])[None, :] < truth
     nonoccluded = sample.nonoccluded_mask[0].numpy()
-    out = {
+    return {
         "all": valid,
         "non-occluded": valid & nonoccluded & ~border,
         "occluded": valid & ~nonoccluded & ~border,
         "left border": valid & border,
     }
-    for low, high in BINS:
-        out[f"d {low}-{high}"] = valid & (truth >= low) & (truth < high)
-    return out
 
 
-def score(model: StereoCRFNet, sets) -> dict[str, dict[str, list[int]]]:
-    """``{read-out: {region: [bad1 pixels, bad3 pixels, pixels]}}`` summed over the pairs."""
-    totals: dict[str, dict[str, list[int]]] = {"MC-CNN WTA": {}, "CRF argmax": {}}
+def score(model: StereoCRFNet, sets) -> dict[str, dict[str, DisparityMetrics]]:
+    """``{read-out: {region: metrics of the region's pixels pooled over the pairs}}``."""
+    found: dict[str, dict[str, list[DisparityMetrics]]] = {"MC-CNN WTA": {}, "CRF argmax": {}}
     model.eval()
     for layout, dataset in sets:
         for index in range(len(dataset)):
             sample = dataset[index]
             left, right = sample.left[None], sample.right[None]
             with torch.no_grad():
-                volume = model.cost(left, right, LABELS)
+                volume = model.cost(left, right, LABELS)  # StereoCRFNet.forward, one volume
                 wta = argmax_disparity(volume.similarity, volume.match_mask)
-                logits, mask = model(left, right)
-                crf = argmax_disparity(logits, mask)
-            truth = sample.disparity[0].numpy()
+                logits = model.crf(volume.similarity, left, volume.match_mask).logits
+                crf = argmax_disparity(logits, volume.match_mask)
+            truth = sample.disparity[0]
             masks = regions(sample)
             masks[layout] = masks["all"]
             for name, estimate in (("MC-CNN WTA", wta), ("CRF argmax", crf)):
-                error = np.abs(estimate.squeeze().numpy() - truth)
+                rows, prediction = found[name], estimate[0, 0]
                 for region, where in masks.items():
-                    row = totals[name].setdefault(region, [0, 0, 0])
-                    row[0] += int((error[where] > 1).sum())
-                    row[1] += int((error[where] > 3).sum())
-                    row[2] += int(where.sum())
-    return totals
+                    if where.any():
+                        metrics = disparity_metrics(prediction, truth, where)
+                        rows.setdefault(region, []).append(metrics)
+                bins = metrics_by_disparity(prediction, truth, masks["all"], EDGES)
+                for low, high, metrics in bins:
+                    if metrics is not None:
+                        rows.setdefault(f"d {low:g}-{high:g}", []).append(metrics)
+    return {
+        name: {region: aggregate_metrics(items)["pixel_weighted"] for region, items in rows.items()}
+        for name, rows in found.items()
+    }
 
 
-def table(totals: dict[str, dict[str, list[int]]]) -> list[str]:
+def table(totals: dict[str, dict[str, DisparityMetrics]]) -> list[str]:
     lines = [
         "| read-out | region | share of pixels | bad1 | bad3 | bad1 points |",
         "|---|---|---|---|---|---|",
     ]
     for name, rows in totals.items():
-        everything = rows["all"][2]
-        for region, (bad1, bad3, count) in rows.items():
-            share, points = 100 * count / everything, 100 * bad1 / everything
-            rate1, rate3 = 100 * bad1 / max(count, 1), 100 * bad3 / max(count, 1)
+        everything = rows["all"].num_pixels
+        for region, metrics in rows.items():
+            share = 100 * metrics.num_pixels / everything
+            points = metrics.bad1 * metrics.num_pixels / everything
             lines.append(
-                f"| {name} | {region} | {share:.2f} % | {rate1:.2f} | {rate3:.2f} | {points:.2f} |"
+                f"| {name} | {region} | {share:.2f} % | {metrics.bad1:.2f} | {metrics.bad3:.2f} "
+                f"| {points:.2f} |"
             )
     return lines
 
