@@ -264,6 +264,24 @@ def test_learning_rate_milestones(tmp_path):
     assert rates == pytest.approx(expected)
 
 
+def test_resume_may_change_the_learning_rate_schedule(tmp_path):
+    # 5 steps an epoch; the first epoch runs at 0.01, the resumed one decays from step 5 on.
+    first = _config(tmp_path, "decay", epochs=1, learning_rate=0.01)
+    train(TinyStereoNet(), tiny_loss, tiny_samples(10), config=first, progress=False)
+    decayed = _config(tmp_path, "decay", epochs=2, lr_milestones=(5,), lr_gamma=0.1)
+    with pytest.warns(UserWarning, match=r"new learning-rate schedule \(lr_gamma: .*from step 5"):
+        result = train(
+            TinyStereoNet(),
+            tiny_loss,
+            tiny_samples(10),
+            config=decayed,
+            resume=True,
+            progress=False,
+        )
+    rates = [row["learning_rate"] for row in result.log if "learning_rate" in row]
+    assert rates == pytest.approx([0.01] * 5 + [0.001] * 5)
+
+
 def test_frozen_parameters_stay_fixed(tmp_path):
     model = TinyStereoNet()
     model.features.requires_grad_(False)

@@ -16,8 +16,11 @@ __all__ = ["OPTIMIZERS", "TrainConfig", "build_optimizer"]
 
 OPTIMIZERS = ("adagrad", "sgd", "adam")
 
+# The learning-rate schedule: it is a function of the global step alone, so a resumed run may
+# change it (decay a run that has plateaued); the loop warns when it does.
+_SCHEDULE_FIELDS = frozenset({"lr_milestones", "lr_gamma"})
 # Fields that may change between a run and its resumption; all others must match the checkpoint.
-_RESUMABLE_CHANGES = frozenset(
+_RESUMABLE_CHANGES = _SCHEDULE_FIELDS | frozenset(
     {
         "epochs",
         "max_steps",

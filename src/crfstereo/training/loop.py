@@ -40,7 +40,13 @@ from crfstereo.training.checkpoint import (
     save_checkpoint,
     unwrap_model,
 )
-from crfstereo.training.config import _RESUMABLE_CHANGES, OPTIMIZERS, TrainConfig, build_optimizer
+from crfstereo.training.config import (
+    _RESUMABLE_CHANGES,
+    _SCHEDULE_FIELDS,
+    OPTIMIZERS,
+    TrainConfig,
+    build_optimizer,
+)
 from crfstereo.training.distributed import (
     DistributedContext,
     ResumableDistributedSampler,
@@ -536,6 +542,14 @@ def _initial_state(
         raise InputError(
             f"expected the same training config as checkpoint '{path}', got changes ({details}); "
             "fix by restoring those values or starting a new output_dir"
+        )
+    rescheduled = sorted(key for key in _SCHEDULE_FIELDS if current[key] != saved[key])
+    if rescheduled:
+        details = ", ".join(f"{key}: {saved[key]!r} -> {current[key]!r}" for key in rescheduled)
+        warnings.warn(
+            f"resuming '{path}' with a new learning-rate schedule ({details}): the rate from "
+            f"step {checkpoint['global_step']} on follows the new one",
+            stacklevel=3,
         )
     ranks = checkpoint["ranks"]
     if checkpoint["world_size"] != context.world_size:
