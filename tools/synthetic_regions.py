@@ -20,6 +20,12 @@ points add up to the whole set's bad1.
 
     python tools/synthetic_regions.py --weights mccnn-fast-kitti2012 \
         --output docs/results/training-scale/synthetic-regions.md --threads 2
+
+``--training-scenes EPOCHS`` scores instead scenes the run trained on: the first 4 distinct
+``objects`` and 4 ``road`` scenes its mixture drew in its first ``EPOCHS`` epochs (rebuilt from
+``--mixture-weights``, the weights the run prints as ``parts: [...], weights [...]``, and the
+run's ``--seed``, ``--epoch-steps`` and ``--synthetic-seed``). Scored against the held-out set,
+it tells a model that fits what it saw but does not generalise from one that fits neither.
 """
 
 from __future__ import annotations
@@ -34,9 +40,10 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from train_crf_scale import LABELS, _synthetic  # noqa: E402  (the run's own validation set)
+from train_crf_scale import LABELS, STREAM, _synthetic  # noqa: E402  (the run's own sets)
 
 from crfstereo.cost import load_mccnn  # noqa: E402
+from crfstereo.data import MixtureDataset  # noqa: E402
 from crfstereo.metrics import (  # noqa: E402
     DisparityMetrics,
     aggregate_metrics,
@@ -56,6 +63,41 @@ def load_model(weights: str) -> StereoCRFNet:
         return load_stereo_crf(Path(weights).expanduser())
     crf = replace(load_crf_config(None), compatibility="toeplitz", max_offset=8)
     return StereoCRFNet(load_mccnn(weights), crf, LABELS)
+
+
+def training_scenes(weights, *, epochs: int, seed: int, epoch_steps: int, count: int = 4):
+    """``{layout: [stream item, ...]}``: the first ``count`` distinct items of each synthetic
+    stream (mixture parts 0 and 1, as in ``train_crf_scale.training_parts``) that a mixture
+    with these ``weights`` and ``seed`` draws in epochs ``0 .. epochs - 1``. An item's part and
+    index depend only on the weights and the parts' lengths, so the other parts stand in as
+    one-item ranges."""
+    parts = [range(STREAM), range(STREAM)] + [range(1)] * (len(weights) - 2)
+    mixture = MixtureDataset(parts, weights, length=epoch_steps, seed=seed)
+    found: dict[str, list[int]] = {"objects": [], "road": []}
+    for epoch in range(epochs):
+        mixture.set_epoch(epoch)
+        for index in range(epoch_steps):
+            part, item = mixture.source(index)
+            layout = ("objects", "road")[part] if part < 2 else None
+            if layout and item not in found[layout] and len(found[layout]) < count:
+                found[layout].append(item)
+    short = [layout for layout, items in found.items() if len(items) < count]
+    if short:
+        raise SystemExit(f"fewer than {count} {short} scenes in {epochs} epochs; raise EPOCHS")
+    return found
+
+
+class _Items(torch.utils.data.Dataset):
+    """Items ``indices`` of ``dataset``."""
+
+    def __init__(self, dataset, indices: list[int]) -> None:
+        self.dataset, self.indices = dataset, indices
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, index: int):
+        return self.dataset[self.indices[index]]
 
 
 def regions(sample) -> dict[str, np.ndarray]:
@@ -126,6 +168,23 @@ def main() -> None:
     parser.add_argument("--weights", action="append", help="registry MC-CNN name or CRF file")
     parser.add_argument("--photo-root", action="append", help="photo folder(s) for textures")
     parser.add_argument("--output", type=Path, help="markdown file (default: print)")
+    parser.add_argument(
+        "--training-scenes",
+        type=int,
+        metavar="EPOCHS",
+        help="score the run's training scenes drawn in its first EPOCHS epochs, not the "
+        "validation set",
+    )
+    parser.add_argument(
+        "--mixture-weights",
+        type=float,
+        nargs="+",
+        default=[0.4, 0.4, 0.2],
+        help="the run's part weights, synthetic objects and road first (default: 0.4 0.4 0.2)",
+    )
+    parser.add_argument("--seed", type=int, default=0, help="the run's mixture seed")
+    parser.add_argument("--epoch-steps", type=int, default=100)
+    parser.add_argument("--synthetic-seed", type=int, default=1000)
     parser.add_argument("--threads", type=int, default=None)
     args = parser.parse_args()
     if args.threads:
@@ -141,12 +200,32 @@ def main() -> None:
         max_blur_sigma=0.8,
         synthetic_disparity=192,
     )
-    sets = [
-        (layout, _synthetic(options, num_samples=4, seed=seed, layout=layout))
-        for seed, layout in ((900, "objects"), (901, "road"))
-    ]
+    if args.training_scenes:
+        found = training_scenes(
+            args.mixture_weights,
+            epochs=args.training_scenes,
+            seed=args.seed,
+            epoch_steps=args.epoch_steps,
+        )
+        streams = ((args.synthetic_seed, "objects"), (args.synthetic_seed + 1, "road"))
+        sets = [
+            (
+                layout,
+                _Items(
+                    _synthetic(options, num_samples=STREAM, seed=seed, layout=layout), found[layout]
+                ),
+            )
+            for seed, layout in streams
+        ]
+        title = f"Training scenes of the run (stream items {found})"
+    else:
+        sets = [
+            (layout, _synthetic(options, num_samples=4, seed=seed, layout=layout))
+            for seed, layout in ((900, "objects"), (901, "road"))
+        ]
+        title = "The synthetic validation set"
     lines = [
-        "# The synthetic validation set, by region",
+        f"# {title}, by region",
         "",
         "`python tools/synthetic_regions.py " + shlex.join(sys.argv[1:]) + "`",
         "",
