@@ -24,7 +24,8 @@ points add up to the whole set's bad1.
 ``--training-scenes EPOCHS`` scores instead scenes the run trained on: the first 4 distinct
 ``objects`` and 4 ``road`` scenes its mixture drew in its first ``EPOCHS`` epochs (rebuilt from
 ``--mixture-weights``, the weights the run prints as ``parts: [...], weights [...]``, and the
-run's ``--seed``, ``--epoch-steps`` and ``--synthetic-seed``). Scored against the held-out set,
+run's ``--seed``, ``--epoch-steps`` and ``--synthetic-seed``; a run with the default
+streams, not ``--synthetic-pairs``). Scored against the held-out set,
 it tells a model that fits what it saw but does not generalise from one that fits neither.
 """
 
