@@ -3,8 +3,10 @@ optimiser they name (:func:`build_optimizer`); :mod:`crfstereo.training.loop` ru
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Iterable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -127,3 +129,29 @@ def build_optimizer(parameters: Iterable[Any], config: TrainConfig) -> torch.opt
     return torch.optim.Adam(
         parameters, lr=config.learning_rate, betas=config.betas, weight_decay=config.weight_decay
     )
+
+
+def check_resumable(config: TrainConfig, saved: dict[str, Any], *, path: Path, step: int) -> None:
+    """Refuse resuming checkpoint ``path`` (its config ``saved``, at global step ``step``) with
+    ``config`` when a field outside :data:`_RESUMABLE_CHANGES` differs; warn when the
+    learning-rate schedule does (it applies from ``step`` on)."""
+    saved = TrainConfig.from_dict(saved).to_dict()
+    current = config.to_dict()
+
+    def differences(keys) -> str:
+        return ", ".join(f"{key}: {saved[key]!r} -> {current[key]!r}" for key in sorted(keys))
+
+    changed = [key for key in current if current[key] != saved[key]]
+    refused = [key for key in changed if key not in _RESUMABLE_CHANGES]
+    if refused:
+        raise InputError(
+            f"expected the same training config as checkpoint '{path}', got changes "
+            f"({differences(refused)}); fix by restoring those values or starting a new output_dir"
+        )
+    rescheduled = [key for key in changed if key in _SCHEDULE_FIELDS]
+    if rescheduled:
+        warnings.warn(
+            f"resuming '{path}' with a new learning-rate schedule ({differences(rescheduled)}): "
+            f"the rate from step {step} on follows the new one",
+            stacklevel=4,
+        )

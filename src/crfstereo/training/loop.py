@@ -40,13 +40,7 @@ from crfstereo.training.checkpoint import (
     save_checkpoint,
     unwrap_model,
 )
-from crfstereo.training.config import (
-    _RESUMABLE_CHANGES,
-    _SCHEDULE_FIELDS,
-    OPTIMIZERS,
-    TrainConfig,
-    build_optimizer,
-)
+from crfstereo.training.config import OPTIMIZERS, TrainConfig, build_optimizer, check_resumable
 from crfstereo.training.distributed import (
     DistributedContext,
     ResumableDistributedSampler,
@@ -532,25 +526,7 @@ def _initial_state(
         return fresh
     # On the CPU: RNG states must stay CPU tensors; load_state_dict moves the rest to the device.
     checkpoint = load_checkpoint(path, map_location="cpu")
-    saved = TrainConfig.from_dict(checkpoint["config"]).to_dict()
-    current = config.to_dict()
-    changed = sorted(
-        key for key in current if current[key] != saved[key] and key not in _RESUMABLE_CHANGES
-    )
-    if changed:
-        details = ", ".join(f"{key}: {saved[key]!r} -> {current[key]!r}" for key in changed)
-        raise InputError(
-            f"expected the same training config as checkpoint '{path}', got changes ({details}); "
-            "fix by restoring those values or starting a new output_dir"
-        )
-    rescheduled = sorted(key for key in _SCHEDULE_FIELDS if current[key] != saved[key])
-    if rescheduled:
-        details = ", ".join(f"{key}: {saved[key]!r} -> {current[key]!r}" for key in rescheduled)
-        warnings.warn(
-            f"resuming '{path}' with a new learning-rate schedule ({details}): the rate from "
-            f"step {checkpoint['global_step']} on follows the new one",
-            stacklevel=3,
-        )
+    check_resumable(config, checkpoint["config"], path=path, step=checkpoint["global_step"])
     ranks = checkpoint["ranks"]
     if checkpoint["world_size"] != context.world_size:
         warnings.warn(
