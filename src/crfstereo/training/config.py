@@ -14,12 +14,12 @@ import torch
 from crfstereo._config import JSONConfig
 from crfstereo.errors import InputError
 
-__all__ = ["OPTIMIZERS", "TrainConfig", "build_optimizer"]
+__all__ = ["OPTIMIZERS", "TrainConfig", "build_optimizer", "check_resumable"]
 
 OPTIMIZERS = ("adagrad", "sgd", "adam")
 
 # The learning-rate schedule: it is a function of the global step alone, so a resumed run may
-# change it (decay a run that has plateaued); the loop warns when it does.
+# change it (decay a run that has plateaued); check_resumable warns when it does.
 _SCHEDULE_FIELDS = frozenset({"lr_milestones", "lr_gamma"})
 # Fields that may change between a run and its resumption; all others must match the checkpoint.
 _RESUMABLE_CHANGES = _SCHEDULE_FIELDS | frozenset(
