@@ -88,19 +88,6 @@ def training_scenes(weights, *, epochs: int, seed: int, epoch_steps: int, count:
     return found
 
 
-class _Items(torch.utils.data.Dataset):
-    """Items ``indices`` of ``dataset``."""
-
-    def __init__(self, dataset, indices: list[int]) -> None:
-        self.dataset, self.indices = dataset, indices
-
-    def __len__(self) -> int:
-        return len(self.indices)
-
-    def __getitem__(self, index: int):
-        return self.dataset[self.indices[index]]
-
-
 def regions(sample) -> dict[str, np.ndarray]:
     """``{region: (H, W) bool}`` of one synthetic pair (valid pixels only)."""
     truth = sample.disparity[0].numpy()
@@ -212,7 +199,7 @@ def main() -> None:
         sets = [
             (
                 layout,
-                _Items(
+                torch.utils.data.Subset(
                     _synthetic(options, num_samples=STREAM, seed=seed, layout=layout), found[layout]
                 ),
             )
