@@ -15,7 +15,11 @@ Regions (a pixel may be in several; each is intersected with the valid ground tr
 - occluded: valid but not in the reader's ``nonoccluded_mask`` (only where the reader gives one);
 - textureless: :func:`crfstereo.metrics.textureless_mask` of the left image;
 - near: ground-truth disparity >= each of ``--near`` (px);
-- rest: valid, in none of the above (near at its highest threshold, 64 px by default).
+- rest: valid, in none of the above (near at its highest threshold, 64 px by default);
+- then two more views of the same pixels, which do not change *rest*: the left border
+  (``x < d`` of the ground truth: the match is outside the right image, and training never
+  supervises it) and the pixels outside the ``--crop`` centre crop that the training runs
+  validate on (256x512 by default).
 
     python tools/per_region_error.py --trained /tmp/region/joint-best.safetensors \
         --pseudo ~/crfstereo-runs/pseudo/kitti --cache /tmp/region --threads 1 \
@@ -100,9 +104,14 @@ def _prediction(sample, entry: EvaluationSet, tag: str, weights: str, cache: Pat
 
 
 def region_masks(
-    sample, near: tuple[float, ...], texture_threshold: float
+    sample,
+    near: tuple[float, ...],
+    texture_threshold: float,
+    crop: tuple[int, int] | None = None,
 ) -> dict[str, np.ndarray]:
-    """``{region name: (H, W) bool}``, each within the valid ground truth (``"all"`` first)."""
+    """``{region name: (H, W) bool}``, each within the valid ground truth (``"all"`` first);
+    the left border and, with ``crop`` ``(height, width)``, the pixels outside the centre crop
+    of that size come after ``"rest"`` and are not taken out of it."""
     valid = sample.valid_mask[0].numpy()
     truth = np.where(valid, sample.disparity[0].numpy(), -np.inf)
     regions = {"all": valid}
@@ -116,6 +125,14 @@ def region_masks(
         regions[f"near (>= {threshold:g} px)"] = valid & (truth >= threshold)
     outside &= truth < max(near)
     regions["rest"] = outside
+    columns = np.arange(truth.shape[-1])[None, :]
+    regions["left border (x < d)"] = valid & (columns < truth)
+    if crop is not None:
+        height, width = truth.shape
+        top, left = max((height - crop[0]) // 2, 0), max((width - crop[1]) // 2, 0)
+        inside = np.zeros_like(valid)
+        inside[top : top + crop[0], left : left + crop[1]] = True
+        regions[f"outside the {crop[0]}x{crop[1]} centre crop"] = valid & ~inside
     return regions
 
 
@@ -137,7 +154,9 @@ def error_tables(args, trained_tag: str) -> list[str]:
             labels = _labels(sample)
             calibrated = _prediction(sample, entry, "calibrated", CALIBRATED, args.cache)
             trained = _prediction(sample, entry, trained_tag, str(args.trained), args.cache)
-            regions = region_masks(sample, tuple(args.near), args.texture_threshold)
+            regions = region_masks(
+                sample, tuple(args.near), args.texture_threshold, tuple(args.crop)
+            )
             total = int(regions["all"].sum())
             occlusion = (
                 "occluded = valid but not in the reader's non-occluded mask"
@@ -306,6 +325,14 @@ def main() -> None:
         type=float,
         default=2 / 255,
         help="mean 9x9 gradient magnitude below which a pixel is textureless",
+    )
+    parser.add_argument(
+        "--crop",
+        type=int,
+        nargs=2,
+        default=[256, 512],
+        metavar=("HEIGHT", "WIDTH"),
+        help="the training runs' validation centre crop: a row for the pixels outside it",
     )
     parser.add_argument("--output", type=Path)
     parser.add_argument("--threads", type=int)
