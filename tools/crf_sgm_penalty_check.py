@@ -20,14 +20,13 @@ from pathlib import Path
 
 import torch
 
-from crfstereo.metrics import disparity_metrics
 from crfstereo.pipeline import build_pipeline
 from crfstereo.postprocess.presets import get_preset
 from crfstereo.predict import predict_disparity
 from crfstereo.runtime import set_num_threads
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from per_region_error import SETS, _dataset, _labels  # noqa: E402
+from per_region_error import SETS, _dataset, _labels, _scores  # noqa: E402
 
 
 def main() -> None:
@@ -45,26 +44,22 @@ def main() -> None:
             continue
         dataset = _dataset(entry)
         base = get_preset(entry.preset)
-        for index in range(len(dataset)):
-            sample = dataset[index]
-            labels = _labels(sample)
-            for weights in args.weights:
-                for factor in args.factors:
-                    preset = replace(base, p1=base.p1 * factor, p2=base.p2 * factor)
-                    pipeline = build_pipeline("crf-sgm", weights=weights, preset=preset, post=True)
+        for weights in args.weights:
+            for factor in args.factors:  # one pipeline (one weights load) per set and factor
+                preset = replace(base, p1=base.p1 * factor, p2=base.p2 * factor)
+                pipeline = build_pipeline("crf-sgm", weights=weights, preset=preset, post=True)
+                for index in range(len(dataset)):
+                    sample = dataset[index]
+                    labels = _labels(sample)
                     with torch.no_grad():
                         disparity = predict_disparity(
                             pipeline, sample.left[None], sample.right[None], labels
                         )
-                    metrics = disparity_metrics(
-                        disparity[0, 0].numpy(),
-                        sample.disparity[0].numpy(),
-                        sample.valid_mask[0].numpy(),
-                        max_disparity=labels,
-                    )
+                    valid = sample.valid_mask[0].numpy()
+                    bad1, bad3 = _scores(disparity[0, 0].numpy(), sample, valid, labels)
                     print(
                         f"| {sample.name} | `{Path(weights).name}` | {factor:g} | "
-                        f"{metrics.bad1:.2f} | {metrics.bad3:.2f} |",
+                        f"{bad1:.2f} | {bad3:.2f} |",
                         flush=True,
                     )
 
