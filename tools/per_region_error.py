@@ -129,6 +129,7 @@ def region_masks(
     regions["left border (x < d)"] = valid & (columns < truth)
     if crop is not None:
         height, width = truth.shape
+        # the window of crfstereo.data.transforms.center_crop (as _CentreCropped, clipped)
         top, left = max((height - crop[0]) // 2, 0), max((width - crop[1]) // 2, 0)
         inside = np.zeros_like(valid)
         inside[top : top + crop[0], left : left + crop[1]] = True
