@@ -176,6 +176,13 @@ def main() -> None:
     parser.add_argument("--output", required=True)
     parser.add_argument("--compatibility", choices=("toeplitz", "full"), default="toeplitz")
     parser.add_argument("--max-offset", type=int, default=8, help="Toeplitz band half-width")
+    parser.add_argument(
+        "--unmatched",
+        choices=("mask", "mean"),
+        default="mask",
+        help="labels whose match leaves the right image: masked (the paper) or kept with the "
+        "pixel's mean unary, so the pairwise terms decide them and the loss supervises them",
+    )
     parser.add_argument("--pseudo", action="append", default=[], help="pseudo-label folder(s)")
     parser.add_argument("--synthetic-weight", type=float, default=0.4)
     parser.add_argument("--pseudo-weight", type=float, default=0.35)
@@ -244,6 +251,7 @@ def main() -> None:
     crf = load_crf_config(None)
     if args.compatibility == "toeplitz":
         crf = replace(crf, compatibility="toeplitz", max_offset=args.max_offset)
+    crf = replace(crf, unmatched=args.unmatched)
     config = CRFTrainingConfig(
         weights="mccnn-fast-kitti2012",
         num_labels=LABELS,

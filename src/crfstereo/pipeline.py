@@ -180,6 +180,11 @@ class _LazyCRF(nn.Module):
             )
         return self.crfs[key](similarity, image, match_mask, **options)
 
+    def label_mask(self, match_mask):
+        from crfstereo.crf.unmatched import output_label_mask
+
+        return output_label_mask(self.config.unmatched, match_mask)
+
 
 def _build_wta(*, weights: str | None = None, preset: str | None = None, post: bool = True):
     del preset, post  # raw cost: no SGM, no post-processing
@@ -210,6 +215,9 @@ class _TrainedCRF(nn.Module):
             except InputError as error:
                 raise InputError(f"the CRF in '{self.source}': {error}") from error
         return self.resized[key](similarity, image, match_mask, **options)
+
+    def label_mask(self, match_mask):
+        return self.crf.label_mask(match_mask)
 
 
 # The original program pairs each network with its own parameter column (DESIGN.md section 4).

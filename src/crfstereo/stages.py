@@ -136,7 +136,9 @@ class CRFRegularizer(nn.Module):
             called as ``crf(cost, image, match_mask, from_cost=True, lattice_buffers=...)``:
             the similarity ``-cost`` without a negated volume, the appearance lattice's
             buffers as :func:`crfstereo.runtime.lattice_buffers` says (default ``"auto"``:
-            float16 in inference on the CPU).
+            float16 in inference on the CPU), and with ``crf.label_mask(match_mask)`` giving
+            the labels its output ranges over (the volume's masks for the next stages: every
+            label with the CRF's ``unmatched="mean"``).
         output: ``"negative_log_q"`` or ``"negative_q"``.
         keep: also return the left matching cost (``data_cost``) and marginals ``Q``
             (``marginals``) in the :class:`CostVolume`, for a sub-pixel read-out that uses them
@@ -185,9 +187,16 @@ class CRFRegularizer(nn.Module):
             right_cost, _ = self._regularize(
                 volume.right_cost, right, volume.right_match_mask, False
             )
+        # with the CRF's unmatched="mean" its output ranges over every label
+        masks = {
+            "match_mask": self.crf.label_mask(volume.match_mask),
+            "right_match_mask": self.crf.label_mask(volume.right_match_mask),
+        }
         if not self.keep:
-            return volume.with_cost(cost, right_cost)
-        return replace(volume, cost=cost, right_cost=right_cost, data_cost=volume.cost, marginals=q)
+            return replace(volume.with_cost(cost, right_cost), **masks)
+        return replace(
+            volume, cost=cost, right_cost=right_cost, data_cost=volume.cost, marginals=q, **masks
+        )
 
 
 def _check_subpixel(method: str | None) -> None:

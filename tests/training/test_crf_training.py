@@ -130,3 +130,55 @@ def test_supervise_occluded_adds_the_occluded_pixels_to_the_loss_and_nothing_els
     assert not (
         training_mask(batch["disparity"], batch["valid_mask"], 16, match_mask) & border
     ).any()
+
+
+def test_unmatched_mean_supervises_the_left_border_and_survives_save_and_load(tmp_path, data):
+    """With the CRF's ``unmatched="mean"`` the net ranges over every label, so the loss takes
+    the pixels whose match leaves the right image; the setting travels with the file."""
+    from crfstereo.data.sample import collate_samples
+    from crfstereo.losses.distribution import training_mask
+    from crfstereo.training.crf import StereoCRFNet
+
+    config = _config(tmp_path, joint_epochs=0)
+    config = replace(config, crf=replace(config.crf, unmatched="mean"))
+    model, _ = train_stereo_crf(config, data, progress=False)
+    assert model.crf.config.unmatched == "mean"
+    batch = collate_samples([data[0]])
+    with torch.no_grad():
+        logits, label_mask = model(batch["left"], batch["right"])
+    assert label_mask.all()
+    border = batch["valid_mask"] & (torch.arange(44) < batch["disparity"].ceil())
+    assert border.any()
+    assert (training_mask(batch["disparity"], batch["valid_mask"], 8, label_mask) & border).any()
+    path = save_stereo_crf(tmp_path / "model.safetensors", model)
+    loaded = load_stereo_crf(path)
+    assert loaded.crf.config.unmatched == "mean"
+    with torch.no_grad():
+        torch.testing.assert_close(loaded(batch["left"], batch["right"])[0], logits)
+    # the paper's setting masks those labels, and so keeps them out of the loss
+    paper = StereoCRFNet(model.network, replace(config.crf, unmatched="mask"), 8)
+    with torch.no_grad():
+        _, match_mask = paper(batch["left"], batch["right"])
+    assert not match_mask.all()
+    assert not (
+        training_mask(batch["disparity"], batch["valid_mask"], 8, match_mask) & border
+    ).any()
+
+
+def test_crf_sgm_pipeline_reads_every_label_of_an_unmatched_mean_crf(tmp_path, data):
+    from crfstereo.pipeline import build_pipeline
+    from crfstereo.stages import CRFRegularizer
+
+    model, _ = train_stereo_crf(_config(tmp_path, joint_epochs=0), data, progress=False)
+    model.crf.config = replace(model.crf.config, unmatched="mean")
+    path = save_stereo_crf(tmp_path / "model.safetensors", model)
+    sample = data[0]
+    pipeline = build_pipeline("crf-sgm", weights=str(path))
+    seen = {}
+    regularizer = next(m for m in pipeline.modules() if isinstance(m, CRFRegularizer))
+    regularizer.register_forward_hook(lambda module, args, out: seen.setdefault("volume", out))
+    with torch.no_grad():
+        disparity = pipeline(sample.left[None], sample.right[None], 8)
+    assert disparity.shape == (1, 1, 28, 44) and torch.isfinite(disparity).all()
+    volume = seen["volume"]
+    assert volume.match_mask.all() and volume.right_match_mask.all()

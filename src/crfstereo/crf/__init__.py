@@ -25,9 +25,11 @@ from crfstereo.crf.mean_field import (
 )
 from crfstereo.crf.permutohedral import PermutohedralLattice, permutohedral_filter
 from crfstereo.crf.separable import SeparableGaussian, separable_gaussian_filter
+from crfstereo.crf.unmatched import UNMATCHED, fill_unmatched
 
 __all__ = [
     "FILTERS",
+    "UNMATCHED",
     "BruteForceGaussian",
     "FullCompatibility",
     "GaussianFilter",
@@ -42,6 +44,7 @@ __all__ = [
     "brute_force_gaussian_filter",
     "build_gaussian_filter",
     "gaussian_filter",
+    "fill_unmatched",
     "mean_field",
     "cost_from_logits",
     "paper_compatibility",

@@ -59,6 +59,7 @@ from crfstereo.crf.messages import (
     smoothness_features,
 )
 from crfstereo.crf.permutohedral import resolve_lattice_engine
+from crfstereo.crf.unmatched import check_unmatched, fill_unmatched, output_label_mask
 from crfstereo.errors import InputError
 from crfstereo.runtime import LATTICE_BUFFER_CHOICES
 from crfstereo.runtime.timing import stage
@@ -428,6 +429,10 @@ class MeanFieldConfig:
     ``"full"`` (a ``(D, D)`` matrix) or ``"toeplitz"`` (one prior over ``|i - j| <= max_offset``).
     Both start from the paper's ``mu``. The widths are fixed (not learned), as in the paper.
     ``engine`` chooses the lattice's engine (``"auto"``: Numba on the CPU, PyTorch on CUDA).
+    ``unmatched`` treats the labels whose match leaves the other image
+    (:mod:`crfstereo.crf.unmatched`): ``"mask"`` (the paper: probability 0) or ``"mean"`` (the
+    pixel's mean unary over its matched labels, so the pairwise terms decide them; the CRF then
+    returns every label, and :meth:`MeanFieldCRF.label_mask` says which the next stage reads).
     """
 
     num_iterations: int = 5
@@ -443,8 +448,10 @@ class MeanFieldConfig:
     spatial_filter: str = "separable"
     normalization: str = "symmetric"
     engine: str = "auto"
+    unmatched: str = "mask"
 
     def __post_init__(self) -> None:
+        check_unmatched(self.unmatched)
         if self.compatibility not in ("full", "toeplitz"):
             raise InputError(
                 f"expected compatibility 'full' or 'toeplitz', got {self.compatibility!r}"
@@ -518,6 +525,11 @@ class MeanFieldCRF(nn.Module):
                 getattr(other, name).copy_(values[index])
         return other
 
+    def label_mask(self, match_mask: Tensor | None) -> Tensor | None:
+        """The labels this CRF's output ranges over: ``match_mask`` with ``unmatched="mask"``,
+        every label (a mask of True of its shape) with ``"mean"``."""
+        return output_label_mask(self.config.unmatched, match_mask)
+
     def forward(
         self,
         similarity: Tensor,
@@ -548,6 +560,8 @@ class MeanFieldCRF(nn.Module):
             )
         config = self.config
         dtype = similarity.dtype
+        if config.unmatched == "mean" and match_mask is not None:
+            similarity, match_mask = fill_unmatched(similarity, match_mask), None
 
         def compatibility(message: Tensor) -> Tensor:
             return self.compatibility(message.to(dtype))

@@ -48,7 +48,9 @@ class StereoCRFNet(nn.Module):
     """MC-CNN and the dense CRF as one network.
 
     ``forward(left, right) -> (logits, match_mask)``: ``(B, 3, H, W)`` pair in ``[0, 1]`` ->
-    CRF logits ``(B, D, H, W)`` (a **score**: ``log_softmax`` gives ``log Q``) and the match mask.
+    CRF logits ``(B, D, H, W)`` (a **score**: ``log_softmax`` gives ``log Q``) and the mask of
+    the labels they range over (the match mask; every label with the CRF's ``unmatched="mean"``,
+    so the loss then supervises the pixels whose match leaves the right image too).
 
     Args:
         network: the MC-CNN descriptor network (:class:`crfstereo.cost.MCCNNFast`).
@@ -68,7 +70,7 @@ class StereoCRFNet(nn.Module):
     def forward(self, left: torch.Tensor, right: torch.Tensor):
         volume = self.cost(left, right, self.num_labels)
         result = self.crf(volume.similarity, left, volume.match_mask)
-        return result.logits, volume.match_mask
+        return result.logits, self.crf.label_mask(volume.match_mask)
 
 
 @dataclass(frozen=True)
