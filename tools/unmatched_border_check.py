@@ -7,7 +7,8 @@ Scores are pooled over each set's pixels (every set's pairs have one size, so th
 per-pair means that ``tools/train_crf_scale.py`` logs), with the left border (``x < d`` of the
 ground truth) apart. ``--trained FILE`` (an MC-CNN + CRF file) scores that model too, in its own
 ``unmatched`` setting (mode ``trained``). Issue 23's measurement of where the border error goes;
-no default changes.
+no default changes. ``--export-mean PATH`` also writes the calibrated CRF with the mean fill as
+an MC-CNN + CRF file (for ``tools/per_region_error.py --trained PATH``: the whole images).
 
     python tools/unmatched_border_check.py --threads 1 \
         --output docs/results/training-scale/unmatched-border.json
@@ -62,6 +63,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--modes", nargs="+", choices=MODES, default=list(MODES))
     parser.add_argument("--trained", type=Path, default=None, help="MC-CNN + CRF file")
+    parser.add_argument(
+        "--export-mean", type=Path, default=None, help="write the mean-fill calibrated CRF here"
+    )
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--output", type=Path, default=None, help="JSON of the scores")
     args = parser.parse_args()
@@ -85,6 +89,12 @@ def main() -> None:
     )
     crf = replace(load_crf_config(None), compatibility="toeplitz", max_offset=8)
     net = StereoCRFNet(load_mccnn("mccnn-fast-kitti2012"), crf, train_crf_scale.LABELS).eval()
+    if args.export_mean:
+        from crfstereo.training.crf import save_stereo_crf
+
+        mean = StereoCRFNet(net.network, replace(crf, unmatched="mean"), net.num_labels)
+        origin = "calibrated CRF (crf-default.json), label-difference prior of half-width 8, "
+        save_stereo_crf(args.export_mean, mean, origin=origin + 'unmatched="mean"')
     scores = {}
     modes = list(args.modes)
     if args.trained:
