@@ -140,8 +140,10 @@ class CRFRegularizer(nn.Module):
             the labels its output ranges over (the volume's masks for the next stages: every
             label with the CRF's ``unmatched="mean"``).
         output: ``"negative_log_q"`` or ``"negative_q"``.
-        keep: also return the left matching cost (``data_cost``) and marginals ``Q``
-            (``marginals``) in the :class:`CostVolume`, for a sub-pixel read-out that uses them
+        keep: also return the left matching cost as the CRF read it (``data_cost``: filled by
+            :func:`crfstereo.crf.fill_unmatched` where the CRF keeps every label) and the
+            marginals ``Q`` (``marginals``) in the :class:`CostVolume`, for a sub-pixel read-out
+            that uses them
             (``"cost-parabola"``, ``"sgm-window"``, ``"expectation"``, ``"q-parabola"``).
         marginals: with ``keep``, whether ``Q`` is computed and passed on (default: ``keep``);
             False where the read-out uses the matching cost only (:func:`needs_crf_marginals`),
@@ -194,8 +196,13 @@ class CRFRegularizer(nn.Module):
         }
         if not self.keep:
             return replace(volume.with_cost(cost, right_cost), **masks)
+        data_cost = volume.cost  # the matching cost as the CRF read it
+        if masks["match_mask"] is not volume.match_mask:
+            from crfstereo.crf.unmatched import fill_unmatched
+
+            data_cost = fill_unmatched(volume.cost, volume.match_mask)
         return replace(
-            volume, cost=cost, right_cost=right_cost, data_cost=volume.cost, marginals=q, **masks
+            volume, cost=cost, right_cost=right_cost, data_cost=data_cost, marginals=q, **masks
         )
 
 
