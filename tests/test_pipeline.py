@@ -141,6 +141,36 @@ def test_shipped_trained_crf_runs_by_name(name, post, synthetic_sample):
     assert disparity_metrics(disparity[0], sample.disparity, sample.valid_mask).bad3 < 25
 
 
+def test_shipped_scale_trained_crf_keeps_the_labels_beyond_the_border(synthetic_sample):
+    """``crf-scale-kitti`` (tools/train_crf_scale.py, ``--unmatched mean``): a named weight, not
+    the default; its CRF keeps every label, so the ``crf-sgm`` stages read all of them."""
+    from crfstereo.cost.weights import list_weights
+    from crfstereo.pipeline import DEFAULT_CRF_WEIGHTS
+    from crfstereo.stages import CRFRegularizer
+
+    assert (
+        "crf-scale-kitti" in list_weights("mccnn+crf") and DEFAULT_CRF_WEIGHTS != "crf-scale-kitti"
+    )
+    sample = synthetic_sample
+    pipeline = build_pipeline("crf-sgm", weights="crf-scale-kitti")
+    assert pipeline.regularizer.crf.crf.config.unmatched == "mean"
+    assert pipeline.readout.preset.name == "kitti2012-fast"
+    seen = {}
+    regularizer = next(m for m in pipeline.modules() if isinstance(m, CRFRegularizer))
+    regularizer.register_forward_hook(lambda module, args, out: seen.setdefault("volume", out))
+    with torch.no_grad():
+        disparity = pipeline(sample.left[None], sample.right[None], 16)
+    assert torch.isfinite(disparity).all() and disparity.min() >= 0 and disparity.max() <= 15
+    volume = seen["volume"]
+    assert volume.match_mask.all()
+    # the sgm-window read-out's data cost is the cost as the CRF read it: filled where unmatched
+    from crfstereo.crf import fill_unmatched
+
+    with torch.no_grad():
+        cost = pipeline.cost(sample.left[None], sample.right[None], 16)
+    torch.testing.assert_close(volume.data_cost, fill_unmatched(cost.cost, cost.match_mask))
+
+
 @pytest.mark.parametrize("name", ["crf", "crf-sgm"])
 def test_crf_pipelines_default_to_the_trained_crf_and_its_preset(name):
     """Without --weights: ``crf-trained-kitti`` and the preset its registry entry records
