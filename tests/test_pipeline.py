@@ -141,9 +141,10 @@ def test_shipped_trained_crf_runs_by_name(name, post, synthetic_sample):
     assert disparity_metrics(disparity[0], sample.disparity, sample.valid_mask).bad3 < 25
 
 
-def test_shipped_scale_trained_crf_keeps_the_labels_beyond_the_border(synthetic_sample):
+@pytest.mark.parametrize("name", ["crf", "crf-sgm"])
+def test_shipped_scale_trained_crf_keeps_the_labels_beyond_the_border(name, synthetic_sample):
     """``crf-scale-kitti`` (tools/train_crf_scale.py, ``--unmatched mean``): a named weight, not
-    the default; its CRF keeps every label, so the ``crf-sgm`` stages read all of them."""
+    the default; its CRF keeps every label, so the stages after it read all of them."""
     from crfstereo.cost.weights import list_weights
     from crfstereo.pipeline import DEFAULT_CRF_WEIGHTS
     from crfstereo.stages import CRFRegularizer
@@ -152,7 +153,7 @@ def test_shipped_scale_trained_crf_keeps_the_labels_beyond_the_border(synthetic_
         "crf-scale-kitti" in list_weights("mccnn+crf") and DEFAULT_CRF_WEIGHTS != "crf-scale-kitti"
     )
     sample = synthetic_sample
-    pipeline = build_pipeline("crf-sgm", weights="crf-scale-kitti")
+    pipeline = build_pipeline(name, weights="crf-scale-kitti")
     assert pipeline.regularizer.crf.crf.config.unmatched == "mean"
     assert pipeline.readout.preset.name == "kitti2012-fast"
     seen = {}

@@ -143,8 +143,8 @@ class CRFRegularizer(nn.Module):
         keep: also return the left matching cost as the CRF read it (``data_cost``: filled by
             :func:`crfstereo.crf.fill_unmatched` where the CRF keeps every label) and the
             marginals ``Q`` (``marginals``) in the :class:`CostVolume`, for a sub-pixel read-out
-            that uses them
-            (``"cost-parabola"``, ``"sgm-window"``, ``"expectation"``, ``"q-parabola"``).
+            that uses them (``"cost-parabola"``, ``"sgm-window"``, ``"expectation"``,
+            ``"q-parabola"``).
         marginals: with ``keep``, whether ``Q`` is computed and passed on (default: ``keep``);
             False where the read-out uses the matching cost only (:func:`needs_crf_marginals`),
             one volume fewer.
