@@ -16,7 +16,6 @@ import sys
 import tempfile
 from pathlib import Path
 
-import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -54,16 +53,12 @@ def main() -> None:
                 disparity = per_region_error._prediction(
                     sample, entry, "variant", args.weights, Path(cache)
                 )
-                truth = sample.disparity[0].numpy()
-                valid = sample.valid_mask[0].numpy()
-                border = valid & (np.arange(truth.shape[-1])[None, :] < truth)
-                for name, mask in (("all", valid), ("left border (x < d)", border)):
-                    error = np.abs(disparity - truth)[mask]
-                    print(
-                        f"{sample.name} {name}: bad1 {100 * (error > 1).mean():.2f} "
-                        f"bad3 {100 * (error > 3).mean():.2f}",
-                        flush=True,
-                    )
+                # only "all" and the border are read; the near / textureless settings do not matter
+                regions = per_region_error.region_masks(sample, (64.0,), 2 / 255)
+                labels = per_region_error._labels(sample)
+                for name in ("all", "left border (x < d)"):
+                    bad1, bad3 = per_region_error._scores(disparity, sample, regions[name], labels)
+                    print(f"{sample.name} {name}: bad1 {bad1:.2f} bad3 {bad3:.2f}", flush=True)
 
 
 if __name__ == "__main__":

@@ -53,6 +53,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from train_crf_dev import DATA, SPLITS, _CentreCropped  # noqa: E402  (the dev tools' parts)
 
+from crfstereo.crf import UNMATCHED  # noqa: E402
 from crfstereo.data import MixtureDataset, build_dataset  # noqa: E402
 from crfstereo.pipeline import load_crf_config
 from crfstereo.training import TrainConfig
@@ -178,7 +179,7 @@ def main() -> None:
     parser.add_argument("--max-offset", type=int, default=8, help="Toeplitz band half-width")
     parser.add_argument(
         "--unmatched",
-        choices=("mask", "mean"),
+        choices=UNMATCHED,
         default="mask",
         help="labels whose match leaves the right image: masked (the paper) or kept with the "
         "pixel's mean unary, so the pairwise terms decide them and the loss supervises them",

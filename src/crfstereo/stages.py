@@ -170,8 +170,18 @@ class CRFRegularizer(nn.Module):
         self.keep = keep
         self.marginals = keep if marginals is None else keep and marginals
 
+    def _unary(self, cost: torch.Tensor, mask: torch.Tensor | None):
+        """``(cost as the CRF reads it, mask to pass it)``: for a CRF that keeps every label
+        (``unmatched="mean"``, :meth:`~crfstereo.crf.MeanFieldCRF.label_mask`) the cost is
+        filled here, once, and passed without a mask, so the CRF does not fill it again."""
+        if mask is None or self.crf.label_mask(mask) is mask:
+            return cost, mask
+        from crfstereo.crf.unmatched import fill_unmatched
+
+        return fill_unmatched(cost, mask), None
+
     def _regularize(
-        self, cost: torch.Tensor, image: torch.Tensor, mask: torch.Tensor, marginals: bool
+        self, cost: torch.Tensor, image: torch.Tensor, mask: torch.Tensor | None, marginals: bool
     ):
         from crfstereo.runtime import lattice_buffers
 
@@ -183,12 +193,12 @@ class CRFRegularizer(nn.Module):
             )
 
     def forward(self, volume: CostVolume, left: torch.Tensor, right: torch.Tensor) -> CostVolume:
-        cost, q = self._regularize(volume.cost, left, volume.match_mask, self.marginals)
+        data_cost, mask = self._unary(volume.cost, volume.match_mask)
+        cost, q = self._regularize(data_cost, left, mask, self.marginals)
         right_cost = None
         if volume.right_cost is not None:
-            right_cost, _ = self._regularize(
-                volume.right_cost, right, volume.right_match_mask, False
-            )
+            right_unary, right_mask = self._unary(volume.right_cost, volume.right_match_mask)
+            right_cost, _ = self._regularize(right_unary, right, right_mask, False)
         # with the CRF's unmatched="mean" its output ranges over every label
         masks = {
             "match_mask": self.crf.label_mask(volume.match_mask),
@@ -196,11 +206,6 @@ class CRFRegularizer(nn.Module):
         }
         if not self.keep:
             return replace(volume.with_cost(cost, right_cost), **masks)
-        data_cost = volume.cost  # the matching cost as the CRF read it
-        if masks["match_mask"] is not volume.match_mask:
-            from crfstereo.crf.unmatched import fill_unmatched
-
-            data_cost = fill_unmatched(volume.cost, volume.match_mask)
         return replace(
             volume, cost=cost, right_cost=right_cost, data_cost=data_cost, marginals=q, **masks
         )

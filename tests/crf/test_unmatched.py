@@ -5,13 +5,13 @@ from dataclasses import replace
 import pytest
 import torch
 
+from crfstereo.cost import match_mask
 from crfstereo.crf import MeanFieldConfig, MeanFieldCRF, fill_unmatched
 from crfstereo.errors import InputError
 
 
-def _match_mask(num_labels, width):
-    # left-referenced: label d has a match where x - d >= 0
-    return (torch.arange(width)[None, :] - torch.arange(num_labels)[:, None] >= 0)[None, :, None]
+def _match_mask(num_labels, width, reference="left"):
+    return match_mask(num_labels, width, reference=reference)  # (1, D, 1, W)
 
 
 def _reference_fill(volume, mask):
@@ -39,7 +39,7 @@ def test_fill_unmatched_matches_the_per_pixel_reference():
     # column 0 has label 0 only: every other label takes its value
     torch.testing.assert_close(filled[:, :, :, 0], volume[:, :1, :, 0].expand(-1, 6, -1))
     # a right-referenced mask (x + d <= W - 1) and a full (B, D, H, W) mask work alike
-    right = _match_mask(6, 9).flip(-1)
+    right = _match_mask(6, 9, reference="right")
     torch.testing.assert_close(fill_unmatched(volume, right), _reference_fill(volume, right))
     full = torch.rand(2, 6, 3, 9, generator=torch.Generator().manual_seed(1)) > 0.5
     torch.testing.assert_close(fill_unmatched(volume, full), _reference_fill(volume, full))

@@ -4,7 +4,7 @@ A left pixel at column ``x`` has no match for ``d > x`` (its match ``x - d`` is 
 right image); the right-referenced volume has none for ``x + d > W - 1``. The paper's CRF gives
 those labels probability 0 (``"mask"``), so a pixel whose true disparity exceeds ``x`` is wrong
 whatever the CRF learns, and training never sees it: 5-9 % of the pixels of the 256x512
-validation crops (KITTI, FlyingThings3D, Middlebury, synthetic), 99-100 % of them wrong
+validation crops (KITTI, FlyingThings3D, Middlebury, synthetic), 98.6-100 % of them wrong
 (docs/training.md). ``"mean"`` keeps every label: an unmatched label's unary is the pixel's mean
 unary over its matched labels (neither preferred nor ruled out), so the messages from the
 pixel's neighbours decide it, and a loss can supervise it.
