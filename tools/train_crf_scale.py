@@ -210,6 +210,18 @@ def main() -> None:
         "--joint-epochs", type=int, default=0, help="then MC-CNN + CRF end to end (stage 2)"
     )
     parser.add_argument("--cnn-lr", type=float, default=2e-4, help="MC-CNN's rate, joint stage")
+    parser.add_argument(
+        "--joint-optimizer",
+        choices=("adagrad", "adam"),
+        default=None,
+        help="the joint stage's optimiser (default: Adagrad, as the CRF stage)",
+    )
+    parser.add_argument(
+        "--joint-crf-rate-scale",
+        type=float,
+        default=1.0,
+        help="the CRF's rates (--lr, --weight-lr, --scale-lr) times this in the joint stage",
+    )
     parser.add_argument("--milestones", type=int, nargs="*", default=[2500, 3500])
     parser.add_argument("--gamma", type=float, default=0.3)
     parser.add_argument("--crop", type=int, nargs=2, default=(256, 512))
@@ -261,6 +273,8 @@ def main() -> None:
         crf_epochs=args.epochs,
         joint_epochs=args.joint_epochs,
         cnn_learning_rate=args.cnn_lr,
+        joint_optimizer=args.joint_optimizer,
+        joint_crf_rate_scale=args.joint_crf_rate_scale,
         supervise_occluded=args.supervise_occluded,
         photometric_weight=args.photometric_weight,
         photometric_alpha=args.photometric_alpha,

@@ -182,3 +182,31 @@ def test_crf_sgm_pipeline_reads_every_label_of_an_unmatched_mean_crf(tmp_path, d
     assert disparity.shape == (1, 1, 28, 44) and torch.isfinite(disparity).all()
     volume = seen["volume"]
     assert volume.match_mask.all() and volume.right_match_mask.all()
+
+
+def test_joint_stage_may_change_optimizer_and_scale_the_crf_rates(tmp_path, data):
+    rates = {"appearance_weight": 0.5, "smoothness_weight": 0.5, "unary_scale": 0.1}
+    config = _config(
+        tmp_path,
+        crf_learning_rates=rates,
+        joint_optimizer="adam",
+        joint_crf_rate_scale=0.1,
+        cnn_learning_rate=2e-5,
+    )
+    train_stereo_crf(config, data, progress=False)
+    run = tmp_path / "run"
+    crf_stage = torch.load(run / "crf" / "checkpoint.pt", weights_only=False)["optimizer"]
+    joint = torch.load(run / "joint" / "checkpoint.pt", weights_only=False)["optimizer"]
+    assert all("sum" in state for state in crf_stage["state"].values())  # Adagrad
+    assert all("exp_avg" in state for state in joint["state"].values())  # Adam
+    # one group per rate: the compatibility and unary scale at 0.1, the kernel weights at 0.5
+    assert sorted(group["lr"] for group in crf_stage["param_groups"]) == [0.1, 0.5]
+    joint_rates = sorted(group["lr"] for group in joint["param_groups"])
+    assert joint_rates == pytest.approx([2e-5, 0.01, 0.05])  # MC-CNN's rate as given
+    train_stereo_crf(config, data, resume=True, progress=False)  # both stages resume
+
+
+@pytest.mark.parametrize("changes", [{"joint_optimizer": "rmsprop"}, {"joint_crf_rate_scale": 0.0}])
+def test_joint_stage_options_are_checked(changes):
+    with pytest.raises(InputError, match="joint_"):
+        CRFTrainingConfig(**changes)

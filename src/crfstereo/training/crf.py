@@ -90,6 +90,13 @@ class CRFTrainingConfig:
             ``appearance_weight``, ``smoothness_weight``, ``compatibility``): the parameters
             live on very different scales (weights ~20, compatibility ~1).
         cnn_learning_rate: learning rate of MC-CNN in the joint stage.
+        joint_optimizer: the joint stage's optimiser (a name of
+            :data:`crfstereo.training.config.OPTIMIZERS`); ``None`` (default): ``loop``'s, as
+            in the CRF stage. Adagrad's step shrinks as its squared gradients add up; Adam's
+            does not, so a long joint stage keeps moving.
+        joint_crf_rate_scale: the CRF's rates times this in the joint stage (1: as in the CRF
+            stage); Adam moves each parameter by about its rate every step, Adagrad by its
+            rate on the first step only, so the same rates are not the same speed.
         supervise_occluded: also supervise the pixels a reader marks occluded (``False`` in
             ``nonoccluded_mask``), as the benchmarks score them; ``False`` (default): the paper's
             loss, on non-occluded pixels only. Pixels whose match lies outside the right image
@@ -115,6 +122,8 @@ class CRFTrainingConfig:
     crf_learning_rate: float = 0.1
     crf_learning_rates: dict[str, float] | None = None
     cnn_learning_rate: float = 1e-3
+    joint_optimizer: str | None = None
+    joint_crf_rate_scale: float = 1.0
     supervise_occluded: bool = False
     photometric_weight: float = 0.0
     photometric_alpha: float = 0.85
@@ -133,6 +142,17 @@ class CRFTrainingConfig:
     )
 
     def __post_init__(self) -> None:
+        from crfstereo.training.config import OPTIMIZERS
+
+        if self.joint_optimizer is not None and self.joint_optimizer not in OPTIMIZERS:
+            raise InputError(
+                f"expected joint_optimizer in {OPTIMIZERS} or None (the loop's), got "
+                f"{self.joint_optimizer!r}"
+            )
+        if not (math.isfinite(self.joint_crf_rate_scale) and self.joint_crf_rate_scale > 0):
+            raise InputError(
+                f"expected a finite joint_crf_rate_scale > 0, got {self.joint_crf_rate_scale}"
+            )
         if not (math.isfinite(self.photometric_weight) and self.photometric_weight >= 0):
             raise InputError(
                 f"expected a finite photometric_weight >= 0 (0 = none), got "
@@ -281,11 +301,14 @@ def train_stereo_crf(
         for parameter in model.network.parameters():
             parameter.requires_grad_(joint)
         groups = _crf_parameter_groups(model.crf, config)
+        loop = replace(config.loop, epochs=epochs, output_dir=str(output / name))
         if joint:
+            for group in groups:
+                group["lr"] *= config.joint_crf_rate_scale
             groups.append(
                 {"params": list(model.network.parameters()), "lr": config.cnn_learning_rate}
             )
-        loop = replace(config.loop, epochs=epochs, output_dir=str(output / name))
+            loop = replace(loop, optimizer=config.joint_optimizer or loop.optimizer)
         result = train(
             model,
             loss_fn,

@@ -1,0 +1,186 @@
+"""The calibrated CRF's argmax on training crops for wider appearance kernels and more
+mean-field iterations: does a longer reach help where the labels must come from neighbours?
+
+Issue 23's question after session 18: with ``unmatched="mean"`` the labels beyond the left
+border and the occluded pixels can only be right if the pairwise terms carry the neighbours'
+labels there, and the shipped widths (``theta_alpha`` 18.65 px, 5 iterations) may not reach
+far enough. Each setting is scored, as ``tools/train_crf_scale.py`` validates (the CRF's argmax,
+mean over pairs of bad1 / bad3), on *training* data only, so that a setting can be chosen here
+without the validation pairs: the first ``--scenes`` scenes of each synthetic training pool
+(seeds 1000 / 1001, the ``objects`` and ``road`` layouts of ``--synthetic-pairs 32``) and the
+256x512 centre crops of the three dev training pairs. ``--validation`` also scores the runs'
+validation sets (for the record, once a setting is chosen). ``--whole`` scores instead what
+the acceptance measures, MC-CNN–CRF–SGM with post-processing on the *whole* dev training pairs
+(KITTI 2015 / 2012 000001, FlyingThings3D A/0000/0006, Middlebury 2005 Art and Books at a third,
+with ``tools/per_region_error.py``'s presets), each setting written as an MC-CNN + CRF file
+beside ``--output``, and the shipped calibrated CRF (``mccnn-fast-kitti2012``) first as the
+reference. ``--trained FILE`` scores a trained MC-CNN + CRF file (in its own settings) on the
+same sets after the sweep: on a pooled run (``--synthetic-pairs``), ``--scenes`` of at most
+the pool's size are scenes it trained on, which tells underfitting from a failure to
+generalise. No default changes.
+
+    python tools/crf_reach_check.py --threads 2 --theta-alpha 18.65 30 50 \\
+        --iterations 5 10 --output docs/results/training-scale/crf-reach.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import train_crf_scale  # noqa: E402
+from train_crf_dev import _CentreCropped  # noqa: E402
+
+from crfstereo.cost import load_mccnn  # noqa: E402
+from crfstereo.pipeline import load_crf_config  # noqa: E402
+from crfstereo.runtime import set_num_threads  # noqa: E402
+from crfstereo.training.crf import StereoCRFNet, evaluate_stereo_crf  # noqa: E402
+
+# The defaults of tools/train_crf_scale.py, with the photographs the runs use.
+STREAM_ARGS = dict(
+    val_crop=(256, 512),
+    val_synthetic=8,
+    val_seed=900,
+    textures="mixed",
+    photo_root=["../shared/data/unlabeled/kitti/left", "../shared/data/unlabeled/other/left"],
+    view_differences=True,
+    max_blur_sigma=0.8,
+    crop=(256, 512),
+    synthetic_disparity=192,
+)
+
+
+def training_sets(scenes: int) -> dict[str, torch.utils.data.Dataset]:
+    """The first ``scenes`` items of each synthetic training pool and the dev training crops."""
+    args = argparse.Namespace(**STREAM_ARGS)
+    sets = {}
+    for offset, layout in enumerate(("objects", "road")):
+        sets[f"train-{layout}"] = train_crf_scale._synthetic(
+            args, num_samples=scenes, seed=1000 + offset, layout=layout
+        )
+    dev = ("kitti2015", "kitti2012", "flyingthings3d")
+    for name in dev:
+        dataset = train_crf_scale.build_dataset(name, train_crf_scale.DATA / name, split="train")
+        sets[f"train-{name}"] = _CentreCropped(dataset, 256, 512)
+    return sets
+
+
+WHOLE_SETS = (  # (name, reader, root, split, preset): the dev training pairs, whole
+    ("kitti2015", "kitti2015", "kitti2015", "train", "kitti2015-fast"),
+    ("kitti2012", "kitti2012", "kitti2012", "train", "kitti2012-fast"),
+    ("flyingthings3d", "flyingthings3d", "flyingthings3d", "train", "kitti2012-fast"),
+    ("middlebury2005", "middlebury2005", "middlebury2005-third", "middlebury2005-train.txt",
+     "kitti2012-fast"),
+)  # fmt: skip
+
+
+def whole_scores(weights: str) -> dict[str, float]:
+    """``{set_bad1, set_bad3}`` of MC-CNN–CRF–SGM with post-processing over each set's whole
+    training pairs (pooled over the pairs' valid pixels), with ``weights``."""
+    from crfstereo.pipeline import build_pipeline
+    from crfstereo.predict import predict_disparity
+
+    row = {}
+    for name, reader, root, split, preset in WHOLE_SETS:
+        if split.endswith(".txt"):
+            split = train_crf_scale.SPLITS / split
+        dataset = train_crf_scale.build_dataset(reader, train_crf_scale.DATA / root, split=split)
+        pipeline = build_pipeline("crf-sgm", weights=weights, preset=preset, post=True)
+        counts = torch.zeros(3)
+        for index in range(len(dataset)):
+            sample = dataset[index]
+            labels = min(sample.max_disparity or 228, sample.left.shape[-1] - 1)
+            with torch.no_grad():
+                disparity = predict_disparity(
+                    pipeline, sample.left[None], sample.right[None], labels
+                )[0, 0]
+            truth, valid = sample.disparity[0], sample.valid_mask[0]
+            error = (disparity.float() - truth).abs()
+            counts += torch.tensor(
+                [float(valid.sum()), float(((error > 1) & valid).sum()),
+                 float(((error > 3) & valid).sum())]
+            )  # fmt: skip
+        row[f"{name}_bad1"] = float(100 * counts[1] / counts[0])
+        row[f"{name}_bad3"] = float(100 * counts[2] / counts[0])
+    return row
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--theta-alpha", type=float, nargs="+", default=[18.65])
+    parser.add_argument("--iterations", type=int, nargs="+", default=[5])
+    parser.add_argument("--unmatched", choices=("mask", "mean"), default="mean")
+    parser.add_argument("--scenes", type=int, default=4, help="scenes per synthetic pool")
+    parser.add_argument("--validation", action="store_true", help="also the validation sets")
+    parser.add_argument(
+        "--whole", action="store_true", help="MC-CNN–CRF–SGM + post on the whole training pairs"
+    )
+    parser.add_argument("--trained", type=Path, nargs="*", default=[], help="MC-CNN + CRF files")
+    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--output", type=Path, default=None, help="JSON of the scores")
+    args = parser.parse_args()
+    if args.threads:
+        set_num_threads(args.threads)
+    sets = {} if args.whole else training_sets(args.scenes)
+    if args.validation:
+        sets.update(train_crf_scale._validation_sets(argparse.Namespace(**STREAM_ARGS)))
+    base = replace(load_crf_config(None), compatibility="toeplitz", max_offset=8)
+    network = load_mccnn("mccnn-fast-kitti2012")
+    scores = []
+    if args.whole:
+        scores.append({"weights": "mccnn-fast-kitti2012", **whole_scores("mccnn-fast-kitti2012")})
+        print(scores[-1], flush=True)
+    settings = list(itertools.product(args.theta_alpha, args.iterations)) + args.trained
+    for setting in settings:
+        if isinstance(setting, Path):
+            from crfstereo.training.crf import load_stereo_crf
+
+            net = load_stereo_crf(setting).eval()
+            theta, iterations = net.crf.config.theta_alpha, net.crf.config.num_iterations
+            row = {"trained": str(setting), "theta_alpha": theta, "num_iterations": iterations}
+            row["unmatched"] = net.crf.config.unmatched
+        else:
+            theta, iterations = setting
+            crf = replace(
+                base, theta_alpha=theta, num_iterations=iterations, unmatched=args.unmatched
+            )
+            net = StereoCRFNet(network, crf, train_crf_scale.LABELS).eval()
+            row = {"theta_alpha": theta, "num_iterations": iterations, "unmatched": args.unmatched}
+        start = time.perf_counter()
+        with torch.no_grad():
+            for name, dataset in sets.items():
+                for key, value in evaluate_stereo_crf(net, dataset).items():
+                    row[f"{name}_{key}"] = value
+        if args.whole and isinstance(setting, Path):
+            row.update(whole_scores(str(setting)))
+        elif args.whole:
+            from crfstereo.training.crf import save_stereo_crf
+
+            folder = (args.output or Path("crf-reach.json")).with_suffix("")
+            folder.mkdir(parents=True, exist_ok=True)
+            path = folder / f"theta{theta:g}-t{iterations}-{args.unmatched}.safetensors"
+            save_stereo_crf(path, net, origin=f"calibrated CRF, {row}")
+            row["weights"] = str(path)
+            row.update(whole_scores(str(path)))
+        else:
+            synthetic = [row[f"train-{layout}_bad1"] for layout in ("objects", "road")]
+            real = [row[f"train-{n}_bad1"] for n in ("kitti2015", "kitti2012", "flyingthings3d")]
+            row["train_synthetic_bad1"] = sum(synthetic) / 2
+            row["train_real_bad1"] = sum(real) / 3
+        row["seconds"] = time.perf_counter() - start
+        scores.append(row)
+        print({k: round(v, 2) if isinstance(v, float) else v for k, v in row.items()}, flush=True)
+        if args.output:  # after every setting, so a stopped sweep keeps what it measured
+            args.output.write_text(json.dumps(scores, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()
