@@ -3,24 +3,20 @@ mean-field iterations: does a longer reach help where the labels must come from 
 
 Issue 23's question after session 18: with ``unmatched="mean"`` the labels beyond the left
 border and the occluded pixels can only be right if the pairwise terms carry the neighbours'
-labels there, and the shipped widths (``theta_alpha`` 18.65 px, 5 iterations) may not reach
-far enough. Each setting is scored, as ``tools/train_crf_scale.py`` validates (the CRF's argmax,
-mean over pairs of bad1 / bad3), on *training* data only, so that a setting can be chosen here
-without the validation pairs: the first ``--scenes`` scenes of each synthetic training pool
-(seeds 1000 / 1001, the ``objects`` and ``road`` layouts of ``--synthetic-pairs 32``) and the
-256x512 centre crops of the three dev training pairs. ``--validation`` also scores the runs'
-validation sets (for the record, once a setting is chosen). ``--whole`` scores instead what
-the acceptance measures, MC-CNN–CRF–SGM with post-processing on the *whole* dev training pairs
-(KITTI 2015 / 2012 000001, FlyingThings3D A/0000/0006, Middlebury 2005 Art and Books at a third,
-with ``tools/per_region_error.py``'s presets), each setting written as an MC-CNN + CRF file
-beside ``--output``, and the shipped calibrated CRF (``mccnn-fast-kitti2012``) first as the
-reference. ``--trained FILE`` scores a trained MC-CNN + CRF file (in its own settings) on the
-same sets after the sweep: on a pooled run (``--synthetic-pairs``), ``--scenes`` of at most
+labels there, and the shipped widths (``theta_alpha`` 45 px, 5 iterations; the paper's
+18.65 px) may not reach far enough. Each setting is scored as ``tools/train_crf_scale.py``
+validates (the CRF's argmax, mean over pairs of bad1 / bad3), on *training* data only, so that
+a setting can be chosen without the validation pairs: the first ``--scenes`` scenes of each
+synthetic training pool (seeds 1000 / 1001, the ``objects`` and ``road`` layouts of
+``--synthetic-pairs 32``) and the 256x512 centre crops of the three dev training pairs.
+``--validation`` also scores the runs' validation sets (for the record, once a setting is
+chosen). ``--trained FILE`` scores a trained MC-CNN + CRF file (in its own settings) on the
+same sets after the sweep: for a pooled run (``--synthetic-pairs``), ``--scenes`` of at most
 the pool's size are scenes it trained on, which tells underfitting from a failure to
 generalise. No default changes.
 
-    python tools/crf_reach_check.py --threads 2 --theta-alpha 18.65 30 50 \\
-        --iterations 5 10 --output docs/results/training-scale/crf-reach.json
+    python tools/crf_reach_check.py --threads 2 --theta-alpha 18.65 40 80 \\
+        --iterations 5 10 --output docs/results/training-scale/crf-reach-1.json
 """
 
 from __future__ import annotations
@@ -73,72 +69,30 @@ def training_sets(scenes: int) -> dict[str, torch.utils.data.Dataset]:
     return sets
 
 
-WHOLE_SETS = (  # (name, reader, root, split, preset): the dev training pairs, whole
-    ("kitti2015", "kitti2015", "kitti2015", "train", "kitti2015-fast"),
-    ("kitti2012", "kitti2012", "kitti2012", "train", "kitti2012-fast"),
-    ("flyingthings3d", "flyingthings3d", "flyingthings3d", "train", "kitti2012-fast"),
-    ("middlebury2005", "middlebury2005", "middlebury2005-third", "middlebury2005-train.txt",
-     "kitti2012-fast"),
-)  # fmt: skip
-
-
-def whole_scores(weights: str) -> dict[str, float]:
-    """``{set_bad1, set_bad3}`` of MC-CNN–CRF–SGM with post-processing over each set's whole
-    training pairs (pooled over the pairs' valid pixels), with ``weights``."""
-    from crfstereo.pipeline import build_pipeline
-    from crfstereo.predict import predict_disparity
-
-    row = {}
-    for name, reader, root, split, preset in WHOLE_SETS:
-        if split.endswith(".txt"):
-            split = train_crf_scale.SPLITS / split
-        dataset = train_crf_scale.build_dataset(reader, train_crf_scale.DATA / root, split=split)
-        pipeline = build_pipeline("crf-sgm", weights=weights, preset=preset, post=True)
-        counts = torch.zeros(3)
-        for index in range(len(dataset)):
-            sample = dataset[index]
-            labels = min(sample.max_disparity or 228, sample.left.shape[-1] - 1)
-            with torch.no_grad():
-                disparity = predict_disparity(
-                    pipeline, sample.left[None], sample.right[None], labels
-                )[0, 0]
-            truth, valid = sample.disparity[0], sample.valid_mask[0]
-            error = (disparity.float() - truth).abs()
-            counts += torch.tensor(
-                [float(valid.sum()), float(((error > 1) & valid).sum()),
-                 float(((error > 3) & valid).sum())]
-            )  # fmt: skip
-        row[f"{name}_bad1"] = float(100 * counts[1] / counts[0])
-        row[f"{name}_bad3"] = float(100 * counts[2] / counts[0])
-    return row
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--theta-alpha", type=float, nargs="+", default=[18.65])
-    parser.add_argument("--iterations", type=int, nargs="+", default=[5])
+    parser.add_argument(
+        "--theta-alpha", type=float, nargs="+", default=None, help="px (default: the shipped)"
+    )
+    parser.add_argument("--iterations", type=int, nargs="+", default=None, help="(the shipped)")
     parser.add_argument("--unmatched", choices=("mask", "mean"), default="mean")
     parser.add_argument("--scenes", type=int, default=4, help="scenes per synthetic pool")
     parser.add_argument("--validation", action="store_true", help="also the validation sets")
-    parser.add_argument(
-        "--whole", action="store_true", help="MC-CNN–CRF–SGM + post on the whole training pairs"
-    )
     parser.add_argument("--trained", type=Path, nargs="*", default=[], help="MC-CNN + CRF files")
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--output", type=Path, default=None, help="JSON of the scores")
     args = parser.parse_args()
     if args.threads:
         set_num_threads(args.threads)
-    sets = {} if args.whole else training_sets(args.scenes)
+    sets = training_sets(args.scenes)
     if args.validation:
         sets.update(train_crf_scale._validation_sets(argparse.Namespace(**STREAM_ARGS)))
     base = replace(load_crf_config(None), compatibility="toeplitz", max_offset=8)
     network = load_mccnn("mccnn-fast-kitti2012")
     scores = []
-    if args.whole:
-        scores.append({"weights": "mccnn-fast-kitti2012", **whole_scores("mccnn-fast-kitti2012")})
-        print(scores[-1], flush=True)
-    settings = list(itertools.product(args.theta_alpha, args.iterations)) + args.trained
+    thetas = args.theta_alpha or [base.theta_alpha]
+    settings = list(itertools.product(thetas, args.iterations or [base.num_iterations]))
+    settings += args.trained
     for setting in settings:
         if isinstance(setting, Path):
             from crfstereo.training.crf import load_stereo_crf
@@ -159,22 +113,10 @@ def main() -> None:
             for name, dataset in sets.items():
                 for key, value in evaluate_stereo_crf(net, dataset).items():
                     row[f"{name}_{key}"] = value
-        if args.whole and isinstance(setting, Path):
-            row.update(whole_scores(str(setting)))
-        elif args.whole:
-            from crfstereo.training.crf import save_stereo_crf
-
-            folder = (args.output or Path("crf-reach.json")).with_suffix("")
-            folder.mkdir(parents=True, exist_ok=True)
-            path = folder / f"theta{theta:g}-t{iterations}-{args.unmatched}.safetensors"
-            save_stereo_crf(path, net, origin=f"calibrated CRF, {row}")
-            row["weights"] = str(path)
-            row.update(whole_scores(str(path)))
-        else:
-            synthetic = [row[f"train-{layout}_bad1"] for layout in ("objects", "road")]
-            real = [row[f"train-{n}_bad1"] for n in ("kitti2015", "kitti2012", "flyingthings3d")]
-            row["train_synthetic_bad1"] = sum(synthetic) / 2
-            row["train_real_bad1"] = sum(real) / 3
+        synthetic = [row[f"train-{layout}_bad1"] for layout in ("objects", "road")]
+        real = [row[f"train-{n}_bad1"] for n in ("kitti2015", "kitti2012", "flyingthings3d")]
+        row["train_synthetic_bad1"] = sum(synthetic) / 2
+        row["train_real_bad1"] = sum(real) / 3
         row["seconds"] = time.perf_counter() - start
         scores.append(row)
         print({k: round(v, 2) if isinstance(v, float) else v for k, v in row.items()}, flush=True)
