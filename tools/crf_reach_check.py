@@ -33,38 +33,25 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import train_crf_scale  # noqa: E402
-from train_crf_dev import _CentreCropped  # noqa: E402
+from train_crf_dev import _CentreCropped, _real  # noqa: E402
 
 from crfstereo.cost import load_mccnn  # noqa: E402
 from crfstereo.pipeline import load_crf_config  # noqa: E402
 from crfstereo.runtime import set_num_threads  # noqa: E402
 from crfstereo.training.crf import StereoCRFNet, evaluate_stereo_crf  # noqa: E402
 
-# The defaults of tools/train_crf_scale.py, with the photographs the runs use.
-STREAM_ARGS = dict(
-    val_crop=(256, 512),
-    val_synthetic=8,
-    val_seed=900,
-    textures="mixed",
-    photo_root=["../shared/data/unlabeled/kitti/left", "../shared/data/unlabeled/other/left"],
-    view_differences=True,
-    max_blur_sigma=0.8,
-    crop=(256, 512),
-    synthetic_disparity=192,
-)
-
 
 def training_sets(scenes: int) -> dict[str, torch.utils.data.Dataset]:
     """The first ``scenes`` items of each synthetic training pool and the dev training crops."""
-    args = argparse.Namespace(**STREAM_ARGS)
+    args = train_crf_scale.run_defaults()
     sets = {}
     for offset, layout in enumerate(("objects", "road")):
         sets[f"train-{layout}"] = train_crf_scale._synthetic(
             args, num_samples=scenes, seed=1000 + offset, layout=layout
         )
-    dev = ("kitti2015", "kitti2012", "flyingthings3d")
-    for name in dev:
-        dataset = train_crf_scale.build_dataset(name, train_crf_scale.DATA / name, split="train")
+    for name, dataset in zip(
+        ("kitti2015", "kitti2012", "flyingthings3d"), _real("train"), strict=True
+    ):
         sets[f"train-{name}"] = _CentreCropped(dataset, 256, 512)
     return sets
 
@@ -86,7 +73,7 @@ def main() -> None:
         set_num_threads(args.threads)
     sets = training_sets(args.scenes)
     if args.validation:
-        sets.update(train_crf_scale._validation_sets(argparse.Namespace(**STREAM_ARGS)))
+        sets.update(train_crf_scale._validation_sets(train_crf_scale.run_defaults()))
     base = replace(load_crf_config(None), compatibility="toeplitz", max_offset=8)
     network = load_mccnn("mccnn-fast-kitti2012")
     scores = []

@@ -41,7 +41,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from train_crf_scale import LABELS, STREAM, _synthetic  # noqa: E402  (the run's own sets)
+from train_crf_scale import LABELS, PHOTO_ROOTS, STREAM, _synthetic, run_defaults  # noqa: E402
 
 from crfstereo.cost import load_mccnn  # noqa: E402
 from crfstereo.data import MixtureDataset  # noqa: E402
@@ -55,7 +55,6 @@ from crfstereo.pipeline import load_crf_config  # noqa: E402
 from crfstereo.training.crf import StereoCRFNet, argmax_disparity, load_stereo_crf  # noqa: E402
 
 EDGES = (0, 16, 32, 64, 128, LABELS)
-PHOTO_ROOTS = ("../shared/data/unlabeled/kitti/left", "../shared/data/unlabeled/other/left")
 
 
 def load_model(weights: str) -> StereoCRFNet:
@@ -180,14 +179,7 @@ def main() -> None:
 
         set_num_threads(args.threads)
     roots = args.photo_root or [root for root in PHOTO_ROOTS if Path(root).is_dir()]
-    options = argparse.Namespace(
-        crop=(256, 512),
-        textures="mixed",
-        photo_root=roots,
-        view_differences=True,
-        max_blur_sigma=0.8,
-        synthetic_disparity=192,
-    )
+    options = run_defaults(roots)  # the run's rendering options
     if args.training_scenes:
         found = training_scenes(
             args.mixture_weights,

@@ -51,7 +51,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from train_crf_dev import DATA, SPLITS, _CentreCropped  # noqa: E402  (the dev tools' parts)
+from train_crf_dev import DATA, SPLITS, _CentreCropped, _real  # noqa: E402  (the dev tools' parts)
 
 from crfstereo.crf import UNMATCHED  # noqa: E402
 from crfstereo.data import MixtureDataset, build_dataset  # noqa: E402
@@ -147,12 +147,7 @@ def training_parts(args, synthetic_size: tuple[int, int] | None = None):
         ]
         parts.append(torch.utils.data.ConcatDataset(pseudo))
         weights.append(args.pseudo_weight)
-    dev = [
-        build_dataset("kitti2015", DATA / "kitti2015", split="train"),
-        build_dataset("kitti2012", DATA / "kitti2012", split="train"),
-        build_dataset("flyingthings3d", DATA / "flyingthings3d", split="train"),
-    ]
-    parts.append(torch.utils.data.ConcatDataset(dev))
+    parts.append(torch.utils.data.ConcatDataset(_real("train")))
     weights.append(args.dev_weight)
     return parts, weights
 
@@ -172,7 +167,17 @@ def evaluate_sets(model, sets) -> dict[str, float]:
     return metrics
 
 
-def main() -> None:
+PHOTO_ROOTS = ("../shared/data/unlabeled/kitti/left", "../shared/data/unlabeled/other/left")
+
+
+def run_defaults(photo_roots=PHOTO_ROOTS) -> argparse.Namespace:
+    """This tool's options at their defaults, with the photographs the runs texture from: what
+    the diagnostic tools rebuild the runs' synthetic and validation sets with."""
+    roots = [option for root in photo_roots for option in ("--photo-root", str(root))]
+    return build_parser().parse_args(["--output", "-", *roots])
+
+
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--output", required=True)
     parser.add_argument("--compatibility", choices=("toeplitz", "full"), default="toeplitz")
@@ -252,7 +257,11 @@ def main() -> None:
         help="warp by Q's mean over the labels within K of its argmax (default: all labels)",
     )
     parser.add_argument("--threads", type=int, default=None)
-    args = parser.parse_args()
+    return parser
+
+
+def main() -> None:
+    args = build_parser().parse_args()
     if args.threads:
         from crfstereo.runtime import set_num_threads
 

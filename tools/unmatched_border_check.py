@@ -71,22 +71,7 @@ def main() -> None:
     args = parser.parse_args()
     if args.threads:
         set_num_threads(args.threads)
-    sets = train_crf_scale._validation_sets(
-        argparse.Namespace(
-            val_crop=(256, 512),
-            val_synthetic=8,
-            val_seed=900,
-            textures="mixed",
-            photo_root=[
-                "../shared/data/unlabeled/kitti/left",
-                "../shared/data/unlabeled/other/left",
-            ],
-            view_differences=True,
-            max_blur_sigma=0.8,
-            crop=(256, 512),
-            synthetic_disparity=192,
-        )  # fmt: skip  (the defaults of tools/train_crf_scale.py)
-    )
+    sets = train_crf_scale._validation_sets(train_crf_scale.run_defaults())
     crf = replace(load_crf_config(None), compatibility="toeplitz", max_offset=8)
     net = StereoCRFNet(load_mccnn("mccnn-fast-kitti2012"), crf, train_crf_scale.LABELS).eval()
     if args.export_mean:

@@ -10,10 +10,6 @@ from crfstereo.crf import MeanFieldConfig, MeanFieldCRF, fill_unmatched
 from crfstereo.errors import InputError
 
 
-def _match_mask(num_labels, width, reference="left"):
-    return match_mask(num_labels, width, reference=reference)  # (1, D, 1, W)
-
-
 def _reference_fill(volume, mask):
     """One pixel at a time: unmatched entries get the mean of the pixel's matched ones."""
     B, D, H, W = volume.shape
@@ -32,14 +28,14 @@ def test_fill_unmatched_matches_the_per_pixel_reference():
     volume = torch.randn(
         2, 6, 3, 9, dtype=torch.float64, generator=torch.Generator().manual_seed(0)
     )
-    mask = _match_mask(6, 9)
+    mask = match_mask(6, 9)
     filled = fill_unmatched(volume, mask)
     torch.testing.assert_close(filled, _reference_fill(volume, mask))
     assert torch.equal(filled[mask.expand_as(volume)], volume[mask.expand_as(volume)])
     # column 0 has label 0 only: every other label takes its value
     torch.testing.assert_close(filled[:, :, :, 0], volume[:, :1, :, 0].expand(-1, 6, -1))
     # a right-referenced mask (x + d <= W - 1) and a full (B, D, H, W) mask work alike
-    right = _match_mask(6, 9, reference="right")
+    right = match_mask(6, 9, reference="right")
     torch.testing.assert_close(fill_unmatched(volume, right), _reference_fill(volume, right))
     full = torch.rand(2, 6, 3, 9, generator=torch.Generator().manual_seed(1)) > 0.5
     torch.testing.assert_close(fill_unmatched(volume, full), _reference_fill(volume, full))
@@ -47,7 +43,7 @@ def test_fill_unmatched_matches_the_per_pixel_reference():
 
 def test_fill_unmatched_passes_gradients_to_the_matched_entries():
     volume = torch.randn(1, 4, 2, 5, dtype=torch.float64, requires_grad=True)
-    mask = _match_mask(4, 5)
+    mask = match_mask(4, 5)
     assert torch.autograd.gradcheck(lambda v: fill_unmatched(v, mask), (volume,))
     fill_unmatched(volume, mask).sum().backward()
     # column 0: its one matched label stands for all four
@@ -57,9 +53,9 @@ def test_fill_unmatched_passes_gradients_to_the_matched_entries():
 
 def test_fill_unmatched_rejects_bad_shapes():
     with pytest.raises(InputError, match=r"\(B, D, H, W\)"):
-        fill_unmatched(torch.zeros(4, 2, 5), _match_mask(4, 5)[0])
+        fill_unmatched(torch.zeros(4, 2, 5), match_mask(4, 5)[0])
     with pytest.raises(InputError, match="broadcastable"):
-        fill_unmatched(torch.zeros(1, 4, 2, 5), _match_mask(4, 6))
+        fill_unmatched(torch.zeros(1, 4, 2, 5), match_mask(4, 6))
 
 
 def test_config_checks_unmatched():
@@ -73,7 +69,7 @@ def test_mean_mode_is_the_unmasked_crf_on_the_filled_volume():
     generator = torch.Generator().manual_seed(2)
     similarity = torch.randn(1, D, H, W, generator=generator)
     image = torch.rand(1, 3, H, W, generator=generator)
-    mask = _match_mask(D, W)
+    mask = match_mask(D, W)
     masked = MeanFieldCRF(MeanFieldConfig(num_iterations=3), num_labels=D)
     mean = MeanFieldCRF(replace(masked.config, unmatched="mean"), num_labels=D)
     mean.load_state_dict(masked.state_dict())
